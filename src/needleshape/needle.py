@@ -1,0 +1,426 @@
+"""The sensorized needle: geometry, material, FBG layout and calibration.
+
+Two file formats are read:
+
+- the lab's JSON (JHU LCSR, ``needle_params_*.json``): sensor locations measured from the needle
+  **base**, calibration matrices keyed by location strings ("65.0", "99"), optional ``weights``,
+  ``Reference Wavelengths`` and ``Central Core CH``;
+- needleshape's own JSON (``"format": "needleshape-needle"``): explicit units, AA positions from the
+  **tip**, versioned. Both convert into each other without loss.
+
+See ``docs/conventions.md`` for units, AA and channel order.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._io import atomic_write_text, check_output_path
+from .errors import NeedleFileError
+
+FORMAT_NAME = "needleshape-needle"
+FORMAT_VERSION = 1
+
+#: Material assumed when a file has none; only the ratio GJ/EI = 1/(1+nu) shapes the needle.
+DEFAULT_YOUNGS_MODULUS = 200_000.0  # N/mm^2, stainless steel
+DEFAULT_POISSON_RATIO = 0.29
+
+# Keys of the lab's format that needleshape interprets; any other key is kept verbatim.
+_JHU_KNOWN = {
+    "serial number", "length", "diameter", "Emod", "pratio", "# channels", "# active areas",
+    "Sensor Locations", "Calibration Matrices", "weights", "Reference Wavelengths", "Central Core CH",
+}
+
+
+def _array(value: Any, shape: tuple[int, ...] | None, what: str, source: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise NeedleFileError(f"{source}: {what} is not numeric") from None
+    if shape is not None and arr.shape != shape:
+        raise NeedleFileError(f"{source}: {what} has shape {arr.shape}, expected {shape}")
+    if not np.all(np.isfinite(arr)):
+        raise NeedleFileError(f"{source}: {what} contains NaN or inf")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Needle:
+    """A sensorized needle.
+
+    Attributes
+    ----------
+    serial : str
+        Serial number or name.
+    length_mm : float
+        Full needle length (mm).
+    diameter_mm : float or None
+        Outer diameter (mm); None if the file has none (stiffness then uses defaults).
+    youngs_modulus : float or None
+        E (N/mm^2).
+    poisson_ratio : float or None
+        nu.
+    n_channels : int
+        Number of fibres / cores (including a central core).
+    aa_from_tip_mm : ndarray, shape (n_aa,)
+        Distance of each active area from the tip (mm), in the file's AA order.
+    calibration : ndarray, shape (n_aa, 2, n_cal)
+        Per-AA matrix from temperature-compensated wavelength shifts (nm) to curvature
+        (omega_1, omega_2) in **1/m** (the lab's unit). ``n_cal`` is ``n_channels`` or, with a
+        central core, ``n_channels - 1``.
+    weights : ndarray, shape (n_aa,), or None
+        Per-AA weights of the fit (eq. 9), applied to the squared residuals.
+    reference_wavelengths_nm : ndarray, shape (n_channels, n_aa), or None
+        Unstrained wavelengths, if the file has them.
+    central_core_channel : int or None
+        1-based channel of a multicore fibre's central core (temperature reference).
+    calibrated : bool
+        False for a file without calibration matrices (``calibration`` is then all zeros).
+    assumptions : tuple of str
+        What the loader had to assume (e.g. default material), for the user to see.
+    extra : dict
+        Keys of the lab's format that needleshape does not interpret, kept for writing back.
+    """
+
+    serial: str
+    length_mm: float
+    n_channels: int
+    aa_from_tip_mm: np.ndarray
+    calibration: np.ndarray
+    diameter_mm: float | None = None
+    youngs_modulus: float | None = None
+    poisson_ratio: float | None = None
+    weights: np.ndarray | None = None
+    reference_wavelengths_nm: np.ndarray | None = None
+    central_core_channel: int | None = None
+    calibrated: bool = True
+    assumptions: tuple[str, ...] = ()
+    extra: dict = field(default_factory=dict)
+    source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        src = self.source
+        if not (isinstance(self.length_mm, (int, float)) and math.isfinite(self.length_mm) and self.length_mm > 0):
+            raise NeedleFileError(f"{src}: needle length must be a positive number, got {self.length_mm!r}")
+        if not isinstance(self.n_channels, (int, np.integer)) or self.n_channels < 1:
+            raise NeedleFileError(f"{src}: number of channels must be a positive integer, got {self.n_channels!r}")
+        aa = _array(self.aa_from_tip_mm, None, "AA positions", src).reshape(-1)
+        if aa.size == 0:
+            raise NeedleFileError(f"{src}: the needle has no active areas")
+        if np.any(aa < 0) or np.any(aa > self.length_mm):
+            raise NeedleFileError(f"{src}: AA positions {aa.tolist()} mm from the tip lie outside the needle (length {self.length_mm} mm)")
+        n_cal = self.n_channels - (1 if self.central_core_channel is not None else 0)
+        if self.central_core_channel is not None and not 1 <= self.central_core_channel <= self.n_channels:
+            raise NeedleFileError(f"{src}: central core channel {self.central_core_channel} is not one of the {self.n_channels} channels")
+        cal = _array(self.calibration, (aa.size, 2, n_cal), "calibration matrices (AA, 2, channels)", src)
+        object.__setattr__(self, "aa_from_tip_mm", aa)
+        object.__setattr__(self, "calibration", cal)
+        if self.weights is not None:
+            w = _array(self.weights, (aa.size,), "weights", src)
+            if np.any(w < 0):
+                raise NeedleFileError(f"{src}: weights must be >= 0, got {w.tolist()}")
+            object.__setattr__(self, "weights", w)
+        if self.reference_wavelengths_nm is not None:
+            ref = _array(self.reference_wavelengths_nm, None, "reference wavelengths", src)
+            if ref.size != self.n_channels * aa.size:
+                raise NeedleFileError(f"{src}: {ref.size} reference wavelengths, expected {self.n_channels * aa.size} (channels x AAs)")
+            ref = ref.reshape(self.n_channels, aa.size)
+            if np.any(ref <= 0):
+                raise NeedleFileError(f"{src}: reference wavelengths must be > 0 nm")
+            object.__setattr__(self, "reference_wavelengths_nm", ref)
+        for name in ("diameter_mm", "youngs_modulus"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise NeedleFileError(f"{src}: {name} must be positive, got {v!r}")
+        if self.poisson_ratio is not None and not (-1 < self.poisson_ratio < 0.5):
+            raise NeedleFileError(f"{src}: Poisson ratio must lie in (-1, 0.5), got {self.poisson_ratio!r}")
+        for arr in (self.aa_from_tip_mm, self.calibration, self.weights, self.reference_wavelengths_nm):
+            if arr is not None:
+                arr.setflags(write=False)
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def n_aa(self) -> int:
+        """Number of active areas."""
+        return int(self.aa_from_tip_mm.size)
+
+    @property
+    def n_cal(self) -> int:
+        """Number of calibrated channels (columns of each calibration matrix)."""
+        return int(self.calibration.shape[2])
+
+    @property
+    def stiffness(self) -> np.ndarray:
+        """B = [EI, EI, GJ] in N mm^2 (eq. 5), with defaults where the file has no material data."""
+        d = self.diameter_mm if self.diameter_mm is not None else 1.0
+        e = self.youngs_modulus if self.youngs_modulus is not None else DEFAULT_YOUNGS_MODULUS
+        nu = self.poisson_ratio if self.poisson_ratio is not None else DEFAULT_POISSON_RATIO
+        inertia = math.pi * d**4 / 64.0
+        shear = e / (2.0 * (1.0 + nu))
+        return np.array([e * inertia, e * inertia, shear * 2.0 * inertia])
+
+    def aa_s_mm(self, depth_mm: float) -> np.ndarray:
+        """Arclength (mm from the insertion point) of each AA at insertion depth ``depth_mm``."""
+        return depth_mm - self.aa_from_tip_mm
+
+    def inserted(self, depth_mm: float) -> np.ndarray:
+        """Which AAs are inside the tissue at ``depth_mm`` (bool array, shape (n_aa,))."""
+        return self.aa_from_tip_mm < depth_mm
+
+    def __repr__(self) -> str:
+        return (f"Needle({self.serial!r}, length={self.length_mm} mm, {self.n_channels} channels, "
+                f"AAs at {self.aa_from_tip_mm.tolist()} mm from tip)")
+
+    # ------------------------------------------------------------------ lab format
+    @classmethod
+    def from_jhu_dict(cls, d: dict, source: str = "<dict>") -> Needle:
+        """Build a needle from the lab's JSON structure (locations from the base)."""
+        if not isinstance(d, dict):
+            raise NeedleFileError(f"{source}: expected a JSON object at the top level")
+        try:
+            length = float(d["length"])
+            n_channels = int(d["# channels"])
+            locations = d["Sensor Locations"]
+        except KeyError as exc:
+            raise NeedleFileError(f"{source}: missing key {exc.args[0]!r}") from None
+        except (TypeError, ValueError) as exc:
+            raise NeedleFileError(f"{source}: bad value ({exc})") from None
+        if not isinstance(locations, dict) or not locations:
+            raise NeedleFileError(f"{source}: 'Sensor Locations' must be a non-empty object")
+        try:
+            order = sorted(locations, key=lambda k: int(k))
+            loc = np.array([float(locations[k]) for k in order])
+        except (TypeError, ValueError):
+            raise NeedleFileError(f"{source}: 'Sensor Locations' must map AA numbers to mm") from None
+        n_aa_declared = d.get("# active areas")
+        if n_aa_declared is not None and int(n_aa_declared) != loc.size:
+            raise NeedleFileError(f"{source}: '# active areas' is {n_aa_declared} but {loc.size} sensor locations are given")
+        central = d.get("Central Core CH")
+        central = int(central) if central is not None else None
+        n_cal = n_channels - (1 if central is not None else 0)
+        assumptions: list[str] = []
+
+        def by_location(table: dict, what: str) -> list:
+            # the lab keys matrices by the location's string, written "65.0" or "99": match numerically
+            numeric = {}
+            for key, value in table.items():
+                try:
+                    numeric[float(key)] = value
+                except ValueError:
+                    raise NeedleFileError(f"{source}: {what} key {key!r} is not a sensor location") from None
+            missing = [float(x) for x in loc if float(x) not in numeric]
+            if missing:
+                raise NeedleFileError(f"{source}: {what} has no entry for sensor location(s) {missing}")
+            unknown = sorted(set(numeric) - set(float(x) for x in loc))
+            if unknown:
+                raise NeedleFileError(f"{source}: {what} has entries for unknown location(s) {unknown}")
+            return [numeric[float(x)] for x in loc]
+
+        calibrated = bool(d.get("Calibration Matrices"))
+        if calibrated:
+            mats = by_location(d["Calibration Matrices"], "'Calibration Matrices'")
+            cal = _array(mats, None, "'Calibration Matrices'", source)
+            if cal.shape != (loc.size, 2, n_cal):
+                raise NeedleFileError(f"{source}: each calibration matrix must be 2 x {n_cal} (got {cal.shape[1:]})")
+        else:
+            cal = np.zeros((loc.size, 2, n_cal))
+            assumptions.append("no calibration matrices in the file: curvatures cannot be computed until it is calibrated")
+        weights = None
+        zero_weights = None
+        if d.get("weights"):
+            weights = np.array(by_location(d["weights"], "'weights'"), dtype=float)
+            if np.all(weights == 0):
+                # the lab writes all-zero weights to mean "not set"; zero weights would discard every AA
+                assumptions.append("all weights are 0 in the file: treated as equal weights")
+                zero_weights = d["weights"]
+                weights = None
+        ref = d.get("Reference Wavelengths")
+        material = {k: d.get(k) for k in ("diameter", "Emod", "pratio")}
+        if any(v is None for v in material.values()):
+            assumptions.append(
+                f"no material data ({', '.join(k for k, v in material.items() if v is None)}): "
+                f"stiffness from E = {DEFAULT_YOUNGS_MODULUS:g} N/mm^2, nu = {DEFAULT_POISSON_RATIO}, d = 1 mm "
+                "(only GJ/EI shapes the needle)")
+        extra = {k: v for k, v in d.items() if k not in _JHU_KNOWN}
+        try:
+            return cls(
+                serial=str(d.get("serial number", Path(source).stem)),
+                length_mm=length,
+                n_channels=n_channels,
+                aa_from_tip_mm=length - loc,
+                calibration=cal,
+                diameter_mm=None if material["diameter"] is None else float(material["diameter"]),
+                youngs_modulus=None if material["Emod"] is None else float(material["Emod"]),
+                poisson_ratio=None if material["pratio"] is None else float(material["pratio"]),
+                weights=weights,
+                reference_wavelengths_nm=None if ref is None else ref,
+                central_core_channel=central,
+                calibrated=calibrated,
+                assumptions=tuple(assumptions),
+                extra={"jhu": extra, "jhu_location_keys": list(d.get("Calibration Matrices", {}) or {}),
+                       "jhu_keys": list(d), "jhu_zero_weights": zero_weights},
+                source=source,
+            )
+        except (TypeError, ValueError) as exc:
+            raise NeedleFileError(f"{source}: bad value ({exc})") from None
+
+    def to_jhu_dict(self) -> dict:
+        """The lab's JSON structure (locations from the base); keeps keys it does not interpret."""
+        loc = self.length_mm - self.aa_from_tip_mm
+        keys = list(self.extra.get("jhu_location_keys") or [])
+        if len(keys) != self.n_aa or any(float(k) != float(x) for k, x in zip(keys, loc)):
+            keys = [repr(float(x)) for x in loc]
+        out: dict[str, Any] = {"serial number": self.serial, "length": self.length_mm}
+        present = self.extra.get("jhu_keys")
+        for key, value in (("diameter", self.diameter_mm), ("Emod", self.youngs_modulus), ("pratio", self.poisson_ratio)):
+            if value is not None or present is None or key in present:
+                out[key] = value
+        out["# channels"] = self.n_channels
+        out["# active areas"] = self.n_aa
+        out["Sensor Locations"] = {str(i + 1): float(x) for i, x in enumerate(loc)}
+        if self.calibrated:
+            out["Calibration Matrices"] = {k: self.calibration[i].tolist() for i, k in enumerate(keys)}
+        if self.weights is not None:
+            out["weights"] = {k: float(self.weights[i]) for i, k in enumerate(keys)}
+        elif self.extra.get("jhu_zero_weights") is not None:
+            out["weights"] = dict(self.extra["jhu_zero_weights"])
+        if self.reference_wavelengths_nm is not None:
+            out["Reference Wavelengths"] = self.reference_wavelengths_nm.reshape(-1).tolist()
+        if self.central_core_channel is not None:
+            out["Central Core CH"] = self.central_core_channel
+        out.update(self.extra.get("jhu", {}))
+        if present:  # the input's key order, so a diff against the input shows only real changes
+            out = {k: out[k] for k in present if k in out} | {k: v for k, v in out.items() if k not in present}
+        return out
+
+    # ------------------------------------------------------------------ own format
+    def to_dict(self) -> dict:
+        """needleshape's own JSON structure (versioned, explicit units, AAs from the tip)."""
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "serial": self.serial,
+            "length_mm": self.length_mm,
+            "diameter_mm": self.diameter_mm,
+            "youngs_modulus_n_per_mm2": self.youngs_modulus,
+            "poisson_ratio": self.poisson_ratio,
+            "n_channels": self.n_channels,
+            "central_core_channel": self.central_core_channel,
+            "calibrated": self.calibrated,
+            "active_areas": [
+                {
+                    "distance_from_tip_mm": float(self.aa_from_tip_mm[i]),
+                    "calibration_1_per_m_per_nm": self.calibration[i].tolist(),
+                    **({"weight": float(self.weights[i])} if self.weights is not None else {}),
+                }
+                for i in range(self.n_aa)
+            ],
+            "reference_wavelengths_nm": None if self.reference_wavelengths_nm is None else self.reference_wavelengths_nm.tolist(),
+            "assumptions": list(self.assumptions),
+            "jhu_extra": self.extra,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<dict>") -> Needle:
+        """Build a needle from needleshape's own JSON structure."""
+        if d.get("format") != FORMAT_NAME:
+            raise NeedleFileError(f"{source}: not a needleshape needle file (format {d.get('format')!r})")
+        if d.get("version") != FORMAT_VERSION:
+            raise NeedleFileError(f"{source}: needle file version {d.get('version')!r} is not supported (expected {FORMAT_VERSION})")
+        try:
+            aas = d["active_areas"]
+            if not isinstance(aas, list) or not aas:
+                raise NeedleFileError(f"{source}: 'active_areas' must be a non-empty list")
+            has_w = ["weight" in a for a in aas]
+            if any(has_w) and not all(has_w):
+                raise NeedleFileError(f"{source}: either every active area has a 'weight' or none has")
+            return cls(
+                serial=str(d["serial"]),
+                length_mm=float(d["length_mm"]),
+                n_channels=int(d["n_channels"]),
+                aa_from_tip_mm=[float(a["distance_from_tip_mm"]) for a in aas],
+                calibration=[a["calibration_1_per_m_per_nm"] for a in aas],
+                diameter_mm=d.get("diameter_mm"),
+                youngs_modulus=d.get("youngs_modulus_n_per_mm2"),
+                poisson_ratio=d.get("poisson_ratio"),
+                weights=[a["weight"] for a in aas] if all(has_w) else None,
+                reference_wavelengths_nm=d.get("reference_wavelengths_nm"),
+                central_core_channel=d.get("central_core_channel"),
+                calibrated=bool(d.get("calibrated", True)),
+                assumptions=tuple(d.get("assumptions", ())),
+                extra=dict(d.get("jhu_extra") or {}),
+                source=source,
+            )
+        except KeyError as exc:
+            raise NeedleFileError(f"{source}: missing key {exc.args[0]!r}") from None
+        except (TypeError, ValueError) as exc:
+            raise NeedleFileError(f"{source}: bad value ({exc})") from None
+
+    # ------------------------------------------------------------------ files
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> Needle:
+        """Load a needle file of either format (detected from its content).
+
+        Raises
+        ------
+        NeedleFileError
+            Missing file, invalid JSON, missing keys, wrongly shaped matrices, ...
+        """
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise NeedleFileError(f"{path}: needle file not found") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise NeedleFileError(f"{path}: cannot read needle file ({exc})") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise NeedleFileError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+        if isinstance(d, dict) and d.get("format") == FORMAT_NAME:
+            return cls.from_dict(d, source=str(path))
+        return cls.from_jhu_dict(d, source=str(path))
+
+    def save(self, path: str | os.PathLike, format: str = "needleshape", *, inputs: tuple = ()) -> Path:
+        """Write the needle as JSON, atomically; ``format`` is ``"needleshape"`` or ``"jhu"``.
+
+        ``inputs`` are paths that must not be overwritten (the needle's own source is one).
+        """
+        if format not in ("needleshape", "jhu"):
+            raise NeedleFileError(f"{path}: unknown needle file format {format!r} (needleshape or jhu)")
+        out = check_output_path(path, (self.source if self.source and not self.source.startswith("<") else None, *inputs))
+        payload = self.to_dict() if format == "needleshape" else self.to_jhu_dict()
+        return atomic_write_text(out, json.dumps(payload, indent=2) + "\n")
+
+    def with_calibration(self, calibration: np.ndarray, weights: np.ndarray | None = None) -> Needle:
+        """A copy with new calibration matrices (and optionally weights)."""
+        return replace(self, calibration=np.asarray(calibration, float), calibrated=True,
+                       weights=self.weights if weights is None else np.asarray(weights, float))
+
+
+def example_needle_path() -> Path:
+    """Path of the bundled example needle (the paper's 3-fibre, 3-AA needle)."""
+    return Path(str(resources.files("needleshape") / "data" / "example_needle.json"))
+
+
+def example_needle() -> Needle:
+    """The paper's needle: AAs 70, 26 and 11 mm from the tip, calibration pinv(C_i) of Section III-A."""
+    return Needle.from_file(example_needle_path())
+
+
+def paper_calibration_matrices() -> np.ndarray:
+    """The paper's C_1..C_3 (bottom, middle, tip; shape (3, 3, 2): shift nm per curvature 1/m)."""
+    c = np.array([
+        [[-0.2686, 0.039, 0.2295], [-0.1234, 0.239, -0.1156]],
+        [[-0.24, 0.0498, 0.1901], [-0.0779, 0.2478, -0.1699]],
+        [[-0.1355, 0.0227, 0.1128], [-0.0559, 0.143, -0.0871]],
+    ])
+    return np.transpose(c, (0, 2, 1))
