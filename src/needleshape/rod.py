@@ -1,0 +1,331 @@
+"""The inextensible elastic rod with intrinsic curvature (Section II-A of the paper).
+
+Given omega_init = omega(0), the intrinsic curvature omega_0(s) and the stiffness B, the
+Euler-Poincaré equation (6)
+
+    B d/ds (omega - omega_0) + omega x B (omega - omega_0) = 0
+
+is integrated for omega(s); frames follow dR/ds = R hat(omega) (7) and positions
+r(s) = int_0^s R e_3 (8). We integrate (6) for u = omega - omega_0,
+
+    u' = -B^{-1} (omega x B u),
+
+which needs omega_0 but not its derivative, so intrinsic curvatures with kinks (layer boundaries)
+or jumps (needle rotations) are handled without special cases.
+
+Numerics (all fourth order, on a uniform grid of N = round(L / ds) steps):
+
+- u by classical Runge-Kutta (omega_0 sampled exactly at nodes and mid-points);
+- R by the fourth-order Magnus integrator with two Gauss points and the exponential map on SO(3)
+  (Rodrigues), so R stays orthonormal to rounding error;
+- r by the end-point corrected trapezoid rule, using t' = R (omega x e_3);
+- omega between nodes (at sensors) by cubic Hermite interpolation of u plus the exact omega_0.
+
+The intrinsic curvature is linear in its parameters: omega_0(s) = sum_i kappa_c[i] * phi_i(s),
+with basis functions phi_i(s) in R^3 supplied by an *intrinsic* object (``n_params`` and
+``basis(s)``). :class:`SingleLayer` is eq. (2); layered tissue and needle rotation build other
+bases (``needleshape.tissue``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numba import njit
+
+from .errors import DepthError, EstimationError
+
+GAUSS_1 = 0.5 - math.sqrt(3.0) / 6.0
+GAUSS_2 = 0.5 + math.sqrt(3.0) / 6.0
+
+
+class Intrinsic(Protocol):
+    """What the rod needs of an intrinsic curvature: omega_0(s) = sum_i kappa_c[i] phi_i(s)."""
+
+    n_params: int
+
+    def basis(self, s_mm: np.ndarray) -> np.ndarray:
+        """phi_i(s), shape (n_params, len(s), 3), in the units that make kappa_c 1/mm."""
+        ...
+
+
+@dataclass(frozen=True)
+class SingleLayer:
+    """Eq. (2): omega_0(s) = [kappa_c (1 - s/L)^2, 0, 0] for an insertion of depth L (mm)."""
+
+    depth_mm: float
+    n_params: int = 1
+
+    def basis(self, s_mm: np.ndarray) -> np.ndarray:
+        s = np.asarray(s_mm, dtype=float)
+        out = np.zeros((1, s.size, 3))
+        out[0, :, 0] = (1.0 - s.reshape(-1) / self.depth_mm) ** 2
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class RodSolution:
+    """A solved rod.
+
+    Attributes
+    ----------
+    s_mm : ndarray, shape (N+1,)
+        Arclength from the insertion point (0) to the tip (L), mm.
+    curvature : ndarray, shape (N+1, 3)
+        omega(s) in 1/mm (body frame).
+    intrinsic_curvature : ndarray, shape (N+1, 3)
+        omega_0(s) in 1/mm.
+    frames : ndarray, shape (N+1, 3, 3)
+        R(s), body frame in the insertion frame.
+    positions_mm : ndarray, shape (N+1, 3)
+        r(s) in the insertion frame, mm.
+    """
+
+    s_mm: np.ndarray
+    curvature: np.ndarray
+    intrinsic_curvature: np.ndarray
+    frames: np.ndarray
+    positions_mm: np.ndarray
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        return self.positions_mm[-1]
+
+
+def rot_x(theta_rad: float) -> np.ndarray:
+    """Rotation about x by ``theta_rad`` (the paper's R0 = Rot_x(theta0))."""
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+# ---------------------------------------------------------------------- grids
+@dataclass(frozen=True, eq=False)
+class Grid:
+    """The integration grid of one insertion depth, with omega_0's basis sampled on it.
+
+    ``phi`` has shape (n_params, 4, N+1, 3): index 1 = node k, 0 = mid-point of step k,
+    2 and 3 = the two Gauss points of step k (the last entry of 0, 2, 3 is unused).
+    """
+
+    depth_mm: float
+    h: float
+    n_steps: int
+    s_mm: np.ndarray
+    phi: np.ndarray
+
+
+def make_grid(depth_mm: float, ds_mm: float, intrinsic: Intrinsic) -> Grid:
+    """Sample the basis of ``intrinsic`` on the grid of ``depth_mm`` with step ~``ds_mm``."""
+    if not (math.isfinite(depth_mm) and depth_mm > 0):
+        raise DepthError(f"insertion depth must be > 0 mm, got {depth_mm}")
+    if not (math.isfinite(ds_mm) and ds_mm > 0):
+        raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
+    n = max(2, int(round(depth_mm / ds_mm)))
+    h = depth_mm / n
+    s = np.linspace(0.0, depth_mm, n + 1)
+    starts = s[:-1]
+    pts = np.concatenate([s, starts + 0.5 * h, starts + GAUSS_1 * h, starts + GAUSS_2 * h])
+    b = np.asarray(intrinsic.basis(pts), dtype=float)
+    p = intrinsic.n_params
+    if b.shape != (p, pts.size, 3):
+        raise EstimationError(f"intrinsic basis has shape {b.shape}, expected {(p, pts.size, 3)}")
+    phi = np.zeros((p, 4, n + 1, 3))
+    phi[:, 1] = b[:, : n + 1]
+    phi[:, 0, :n] = b[:, n + 1 : 2 * n + 1]
+    phi[:, 2, :n] = b[:, 2 * n + 1 : 3 * n + 1]
+    phi[:, 3, :n] = b[:, 3 * n + 1 :]
+    return Grid(depth_mm, h, n, s, phi)
+
+
+# ---------------------------------------------------------------------- kernels
+@njit(cache=True, fastmath=False)
+def _w0(phi, kc, which, k, out):
+    out[0] = 0.0
+    out[1] = 0.0
+    out[2] = 0.0
+    for i in range(kc.size):
+        out[0] += kc[i] * phi[i, which, k, 0]
+        out[1] += kc[i] * phi[i, which, k, 1]
+        out[2] += kc[i] * phi[i, which, k, 2]
+
+
+@njit(cache=True)
+def _f(u, w0, b, out):
+    # u' = -B^{-1} (w x B u), B diagonal
+    w0_ = u[0] + w0[0]
+    w1_ = u[1] + w0[1]
+    w2_ = u[2] + w0[2]
+    bu0 = b[0] * u[0]
+    bu1 = b[1] * u[1]
+    bu2 = b[2] * u[2]
+    out[0] = -(w1_ * bu2 - w2_ * bu1) / b[0]
+    out[1] = -(w2_ * bu0 - w0_ * bu2) / b[1]
+    out[2] = -(w0_ * bu1 - w1_ * bu0) / b[2]
+
+
+@njit(cache=True)
+def integrate_u(u0, kc, phi, h, n_steps, b):
+    """RK4 for u on the grid; returns u and u' at the nodes, shape (n_steps+1, 3) each."""
+    u = np.empty((n_steps + 1, 3))
+    du = np.empty((n_steps + 1, 3))
+    w0a = np.empty(3)
+    w0m = np.empty(3)
+    w0b = np.empty(3)
+    k1 = np.empty(3)
+    k2 = np.empty(3)
+    k3 = np.empty(3)
+    k4 = np.empty(3)
+    tmp = np.empty(3)
+    u[0] = u0
+    _w0(phi, kc, 1, 0, w0a)
+    _f(u[0], w0a, b, k1)
+    for k in range(n_steps):
+        _w0(phi, kc, 0, k, w0m)
+        _w0(phi, kc, 1, k + 1, w0b)
+        du[k] = k1
+        for j in range(3):
+            tmp[j] = u[k, j] + 0.5 * h * k1[j]
+        _f(tmp, w0m, b, k2)
+        for j in range(3):
+            tmp[j] = u[k, j] + 0.5 * h * k2[j]
+        _f(tmp, w0m, b, k3)
+        for j in range(3):
+            tmp[j] = u[k, j] + h * k3[j]
+        _f(tmp, w0b, b, k4)
+        for j in range(3):
+            u[k + 1, j] = u[k, j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        _f(u[k + 1], w0b, b, k1)
+    du[n_steps] = k1
+    return u, du
+
+
+@njit(cache=True)
+def _hermite(theta, h, ya, yb, da, db):
+    t2 = theta * theta
+    t3 = t2 * theta
+    return ((2 * t3 - 3 * t2 + 1) * ya + (t3 - 2 * t2 + theta) * h * da
+            + (-2 * t3 + 3 * t2) * yb + (t3 - t2) * h * db)
+
+
+@njit(cache=True)
+def _expm_so3(v, out):
+    # Rodrigues: exp(hat(v)), with a series for tiny angles so that R stays exactly orthonormal
+    th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    if th2 < 1e-12:
+        a = 1.0 - th2 / 6.0
+        bb = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        bb = (1.0 - math.cos(th)) / th2
+    x, y, z = v[0], v[1], v[2]
+    out[0, 0] = 1.0 - bb * (y * y + z * z)
+    out[0, 1] = -a * z + bb * x * y
+    out[0, 2] = a * y + bb * x * z
+    out[1, 0] = a * z + bb * x * y
+    out[1, 1] = 1.0 - bb * (x * x + z * z)
+    out[1, 2] = -a * x + bb * y * z
+    out[2, 0] = -a * y + bb * x * z
+    out[2, 1] = a * x + bb * y * z
+    out[2, 2] = 1.0 - bb * (x * x + y * y)
+
+
+@njit(cache=True)
+def shape_kernel(u, du, kc, phi, h, n_steps, r0):
+    """Curvature, frames and positions at the nodes from u, u' (see the module docstring)."""
+    n1 = n_steps + 1
+    w = np.empty((n1, 3))
+    w0n = np.empty((n1, 3))
+    frames = np.empty((n1, 3, 3))
+    pos = np.zeros((n1, 3))
+    g1 = np.empty(3)
+    g2 = np.empty(3)
+    w0g = np.empty(3)
+    omega = np.empty(3)
+    e = np.empty((3, 3))
+    tmp = np.empty(3)
+    for k in range(n1):
+        _w0(phi, kc, 1, k, tmp)
+        for j in range(3):
+            w0n[k, j] = tmp[j]
+            w[k, j] = u[k, j] + tmp[j]
+    frames[0] = r0
+    c = math.sqrt(3.0) / 12.0 * h * h
+    for k in range(n_steps):
+        _w0(phi, kc, 2, k, w0g)
+        for j in range(3):
+            g1[j] = _hermite(GAUSS_1, h, u[k, j], u[k + 1, j], du[k, j], du[k + 1, j]) + w0g[j]
+        _w0(phi, kc, 3, k, w0g)
+        for j in range(3):
+            g2[j] = _hermite(GAUSS_2, h, u[k, j], u[k + 1, j], du[k, j], du[k + 1, j]) + w0g[j]
+        omega[0] = 0.5 * h * (g1[0] + g2[0]) + c * (g1[1] * g2[2] - g1[2] * g2[1])
+        omega[1] = 0.5 * h * (g1[1] + g2[1]) + c * (g1[2] * g2[0] - g1[0] * g2[2])
+        omega[2] = 0.5 * h * (g1[2] + g2[2]) + c * (g1[0] * g2[1] - g1[1] * g2[0])
+        _expm_so3(omega, e)
+        for i in range(3):
+            for j in range(3):
+                frames[k + 1, i, j] = (frames[k, i, 0] * e[0, j] + frames[k, i, 1] * e[1, j]
+                                       + frames[k, i, 2] * e[2, j])
+        # r' = t = R e3, t' = R (w x e3) = R [w1, -w0, 0]: end-point corrected trapezoid (4th order)
+        for i in range(3):
+            ta = frames[k, i, 2]
+            tb = frames[k + 1, i, 2]
+            dta = frames[k, i, 0] * w[k, 1] - frames[k, i, 1] * w[k, 0]
+            dtb = frames[k + 1, i, 0] * w[k + 1, 1] - frames[k + 1, i, 1] * w[k + 1, 0]
+            pos[k + 1, i] = pos[k, i] + 0.5 * h * (ta + tb) + h * h / 12.0 * (dta - dtb)
+    return w, w0n, frames, pos
+
+
+def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
+    kc = np.atleast_1d(np.asarray(kappa_c, dtype=float)).reshape(-1)
+    if kc.size != intrinsic.n_params:
+        raise EstimationError(f"{kc.size} kappa_c values given, the intrinsic curvature has {intrinsic.n_params} parameters")
+    return kc
+
+
+def solve_on_grid(w_init: np.ndarray, kappa_c: np.ndarray, grid: Grid, stiffness: np.ndarray,
+                  theta0_rad: float = 0.0) -> RodSolution:
+    """Solve the rod on a prepared :class:`Grid` (the fast path used by the estimator)."""
+    kc = np.ascontiguousarray(kappa_c, dtype=float)
+    w_init = np.asarray(w_init, dtype=float)
+    w00 = np.einsum("i,ij->j", kc, grid.phi[:, 1, 0])
+    b = np.ascontiguousarray(stiffness, dtype=float)
+    u, du = integrate_u(w_init - w00, kc, grid.phi, grid.h, grid.n_steps, b)
+    w, w0n, frames, pos = shape_kernel(u, du, kc, grid.phi, grid.h, grid.n_steps, rot_x(theta0_rad))
+    return RodSolution(grid.s_mm, w, w0n, frames, pos)
+
+
+def integrate(w_init, kappa_c, depth_mm: float, stiffness, *, theta0_rad: float = 0.0,
+              ds_mm: float = 0.5, intrinsic: Intrinsic | None = None) -> RodSolution:
+    """Solve the rod (eqs. 6-8) for given omega_init and kappa_c.
+
+    Parameters
+    ----------
+    w_init : array_like, shape (3,)
+        omega(0) in 1/mm.
+    kappa_c : float or array_like, shape (n_params,)
+        Intrinsic curvature parameters (1/mm for eq. 2).
+    depth_mm : float
+        Inserted length L (mm).
+    stiffness : array_like, shape (3,)
+        [EI, EI, GJ] (N mm^2); only the ratios matter.
+    theta0_rad : float
+        Initial rotation, R(0) = Rot_x(theta0).
+    ds_mm : float
+        Step; the grid uses N = round(L / ds) equal steps.
+    intrinsic : Intrinsic, optional
+        Default :class:`SingleLayer` ``(depth_mm)``.
+
+    Returns
+    -------
+    RodSolution
+    """
+    intrinsic = SingleLayer(depth_mm) if intrinsic is None else intrinsic
+    grid = make_grid(depth_mm, ds_mm, intrinsic)
+    b = np.asarray(stiffness, dtype=float).reshape(3)
+    if not np.all(np.isfinite(b)) or np.any(b <= 0):
+        raise EstimationError(f"stiffness must be 3 positive numbers, got {b.tolist()}")
+    return solve_on_grid(np.asarray(w_init, float).reshape(3), _as_params(kappa_c, intrinsic), grid, b, theta0_rad)
