@@ -1,0 +1,308 @@
+"""Wire protocols of the Hyperion and sm130: byte layouts, clients against the simulators,
+malformed frames, lost peaks and disconnects. All on loopback, each test well under a second."""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+
+import numpy as np
+import pytest
+
+from needleshape.errors import NeedleShapeError
+from needleshape.interrogators import (
+    HyperionClient,
+    HyperionSimulator,
+    InterrogatorProtocolError,
+    PeakFrame,
+    SM130Client,
+    SM130Simulator,
+    assign_peaks,
+    frame_to_grid,
+    open_client,
+    parse_url,
+)
+from needleshape.interrogators import hyperion, sm130
+
+BASE = np.array([[1530.0, 1540.0, 1550.0], [1531.0, 1541.0, 1551.0], [1532.0, 1542.0, 1552.0]])
+
+
+class DriftSource:
+    """Peaks that drift linearly in time; the 2nd grating of channel 2 is lost every 10th sample."""
+
+    n_channels = 3
+
+    def __init__(self, rate_hz: float = 1000.0):
+        self.rate_hz = rate_hz
+
+    def peaks(self, t_s: float) -> list[np.ndarray]:
+        out = [row + 0.01 * t_s for row in BASE]
+        if round(t_s * self.rate_hz) % 10 == 0:
+            out[1] = out[1][[0, 2]]
+        return out
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 10.0))
+
+
+# -- Hyperion bytes ------------------------------------------------------------------------------------
+def test_hyperion_request_layout_matches_luna():
+    raw = hyperion.encode_request("#SetPeakDataStreamingDivider", "4")
+    options, reserved, cmd_len, arg_len = struct.unpack("<BBHI", raw[:8])
+    assert (options, reserved, cmd_len, arg_len) == (0, 0, 28, 1)
+    assert raw[8:] == b"#SetPeakDataStreamingDivider4"
+
+
+def test_hyperion_peak_content_round_trip_and_layout():
+    frame = PeakFrame.from_channels([BASE[0], BASE[1][:2], np.array([])], 1700000000.123456789, "42")
+    content = hyperion.encode_peaks(frame, 42)
+    length, version, _, serial, sec, ns = struct.unpack("<HHIQII", content[:24])
+    assert length == 24 + 2 * 3 and serial == 42 and sec == 1700000000
+    assert abs(ns - 123456789) < 1000  # float64 time stamp: sub-microsecond
+    assert np.frombuffer(content[24:30], "<i2").tolist() == [3, 2, 0]
+    assert np.array_equal(np.frombuffer(content[30:], "<f8"), np.r_[BASE[0], BASE[1][:2]])
+    back = hyperion.decode_peaks(content)
+    assert back.counts.tolist() == [3, 2, 0]
+    assert np.array_equal(back.channel(2), BASE[1][:2])
+    assert back.channel(3).size == 0
+
+
+@pytest.mark.parametrize(
+    "mutate",
+    [
+        lambda c: c[:10],  # shorter than the header
+        lambda c: c[:-8],  # one wavelength missing
+        lambda c: c + b"\0" * 8,  # one too many
+        lambda c: struct.pack("<H", 23) + c[2:],  # header length below 24
+        lambda c: c[:24] + struct.pack("<h", -1) + c[26:],  # negative count
+    ],
+)
+def test_hyperion_decode_rejects_inconsistent_content(mutate):
+    content = hyperion.encode_peaks(PeakFrame.from_channels(list(BASE), 1.5), 1)
+    with pytest.raises(InterrogatorProtocolError):
+        hyperion.decode_peaks(mutate(content))
+
+
+# -- Hyperion client against the simulator -------------------------------------------------------------
+def test_hyperion_commands_and_stream():
+    async def main():
+        async with HyperionSimulator(DriftSource(), rate_hz=1000, serial=777) as sim:
+            async with HyperionClient("127.0.0.1", sim.port) as client:
+                assert sim.stream_port == sim.port + 1
+                assert await client.serial_number() == "777"
+                assert await client.channel_count() == 3
+                with pytest.raises(hyperion.HyperionError, match="Unknown command"):
+                    await client.command("#NoSuchCommand")
+                frames = []
+                async for frame in client.stream():
+                    frames.append(frame)
+                    if len(frames) == 150:
+                        break
+                await client.set_streaming_divider(5)
+                single = await client.peaks()
+                return frames, single
+
+    frames, single = run(main())
+    t = np.array([f.timestamp_s for f in frames])
+    # every sample, in order, 1 ms apart: nothing dropped by the stream
+    assert np.allclose(np.diff(t), 1e-3, atol=2e-6)
+    assert all(f.serial == "777" for f in frames)
+    lost = [f for f in frames if f.counts[1] == 2]
+    assert 10 <= len(lost) <= 20
+    assert single.counts.size == 3
+
+
+def test_hyperion_divider_thins_the_stream():
+    async def main():
+        async with HyperionSimulator(DriftSource(), rate_hz=1000) as sim:
+            async with HyperionClient("127.0.0.1", sim.port) as client:
+                await client.set_streaming_divider(4)
+                with pytest.raises(hyperion.HyperionError):
+                    await client.set_streaming_divider(0)
+                out = []
+                async for frame in client.stream():
+                    out.append(frame.timestamp_s)
+                    if len(out) == 20:
+                        return np.diff(out)
+
+    assert np.allclose(run(main()), 4e-3, atol=2e-6)
+
+
+def test_hyperion_disconnect_on_request_then_reconnect():
+    async def main():
+        async with HyperionSimulator(DriftSource(), rate_hz=1000) as sim:
+            client = HyperionClient("127.0.0.1", sim.port, timeout_s=0.5)
+            n = 0
+            async for _ in client.stream():
+                n += 1
+                if n == 5:
+                    sim.drop_connections(0.3)
+            await client.close()  # the stream ended by itself when the instrument hung up
+            with pytest.raises((ConnectionError, OSError, asyncio.IncompleteReadError, asyncio.TimeoutError)):
+                fresh = HyperionClient("127.0.0.1", sim.port, timeout_s=0.5)
+                await fresh.serial_number()  # refused while "down"
+            await asyncio.sleep(0.35)
+            async with HyperionClient("127.0.0.1", sim.port) as again:
+                return n, await again.serial_number()
+
+    n, serial = run(main())
+    assert n >= 5 and serial == "1001"
+
+
+def test_hyperion_client_survives_malformed_frames():
+    good = hyperion.encode_response(hyperion.encode_peaks(PeakFrame.from_channels(list(BASE), 10.0), 5))
+    bad_content = hyperion.encode_response(hyperion.encode_peaks(PeakFrame.from_channels(list(BASE), 11.0), 5)[:-8])
+    error_status = hyperion.encode_response(b"", "overflow", status=3)
+    out_of_step = struct.pack("<BBHI", 0, 0, 0, 0x7FFFFFFF)
+
+    async def serve_stream(reader, writer):
+        writer.write(good + bad_content + error_status + good + out_of_step + good)
+        await writer.drain()
+        await asyncio.sleep(0.5)
+        writer.close()
+
+    async def serve_command(reader, writer):
+        while True:
+            head = await reader.readexactly(8)
+            _, _, n, m = struct.unpack("<BBHI", head)
+            await reader.readexactly(n + m)
+            writer.write(hyperion.encode_response(message="ok"))
+
+    async def main():
+        cmd = await asyncio.start_server(serve_command, "127.0.0.1", 0)
+        port = cmd.sockets[0].getsockname()[1]
+        try:
+            stream = await asyncio.start_server(serve_stream, "127.0.0.1", port + 1)
+        except OSError:
+            pytest.skip("next port up is taken")
+        client = HyperionClient("127.0.0.1", port)
+        got = []
+        with pytest.raises(InterrogatorProtocolError, match="out of step"):
+            async for frame in client.stream():
+                got.append(frame)
+        await client.close()
+        cmd.close()
+        stream.close()
+        return got, client.bad_frames
+
+    got, bad = run(main())
+    assert len(got) == 2 and bad == 2
+    assert np.array_equal(got[0].wavelengths_nm, BASE.ravel())
+
+
+# -- sm130 ---------------------------------------------------------------------------------------------
+def test_sm130_data_layout():
+    frame = PeakFrame.from_channels([BASE[0], BASE[1], BASE[2][:1]], 1234.5, "9")
+    payload = sm130.encode_data(frame, 9)
+    assert len(payload) == 88 + 4 * 7
+    assert np.frombuffer(payload[16:24], "<i2").tolist() == [3, 3, 1, 0]
+    serial, usec, sec = struct.unpack("<III", payload[28:40])
+    assert (serial, usec, sec) == (9, 500000, 1234)
+    assert struct.unpack("<I", payload[72:76])[0] == sm130.GRANULARITY
+    assert struct.unpack("<H", payload[50:52])[0] == 88
+    peaks = np.frombuffer(payload[88:], "<i4") / sm130.GRANULARITY
+    assert np.allclose(peaks, np.r_[BASE[0], BASE[1], BASE[2][:1]], atol=1e-6)
+    back = sm130.decode_data(payload)
+    assert back.timestamp_s == pytest.approx(1234.5)
+    assert np.allclose(back.channel(3), BASE[2][:1], atol=1e-6)
+    reply = sm130.encode_reply(payload)
+    assert reply[:10] == b"%010d" % len(payload)
+
+
+def test_sm130_decode_rejects_bad_payloads():
+    payload = sm130.encode_data(PeakFrame.from_channels(list(BASE), 1.0), 1)
+    with pytest.raises(InterrogatorProtocolError):
+        sm130.decode_data(payload[:50])
+    with pytest.raises(InterrogatorProtocolError):
+        sm130.decode_data(payload[:-4])
+    flagged = bytearray(payload)
+    flagged[46] = 2
+    with pytest.raises(sm130.SM130Error):
+        sm130.decode_data(bytes(flagged))
+
+
+def test_sm130_commands_and_buffered_stream():
+    async def main():
+        async with SM130Simulator(DriftSource(), rate_hz=1000, serial=31) as sim:
+            async with SM130Client("127.0.0.1", sim.port) as client:
+                idn = await client.idn()
+                sn = await client.serial_number()
+                err = (await client.command("#BOGUS")).decode()
+                latest = await client.peaks()
+                frames = []
+                async for frame in client.stream():
+                    frames.append(frame)
+                    if len(frames) == 100:
+                        break
+                return idn, sn, err, latest, frames
+
+    idn, sn, err, latest, frames = run(main())
+    assert "sm130" in idn and sn == "31" and err.startswith("ERROR")
+    assert latest.counts.tolist()[:3] in ([3, 3, 3], [3, 2, 3])
+    t = np.array([f.timestamp_s for f in frames])
+    assert np.allclose(np.diff(t), 1e-3, atol=2e-6)  # buffered: every sample once
+    grid = assign_peaks(frames[0], BASE, 2.5)
+    assert np.allclose(grid[0], BASE[0] + 0.01 * (t[0] - t[0]), atol=0.01)
+
+
+def test_sm130_client_survives_bad_reply_and_reports_broken_prefix():
+    good = sm130.encode_reply(sm130.encode_data(PeakFrame.from_channels(list(BASE), 5.0), 1))
+    short = sm130.encode_reply(sm130.encode_data(PeakFrame.from_channels(list(BASE), 6.0), 1)[:-4])
+    replies = [good, short, sm130.encode_reply(sm130.encode_data(PeakFrame.from_channels(list(BASE), 7.0), 1)), b"garbage!!!"]
+
+    async def serve(reader, writer):
+        for reply in replies:
+            await reader.readline()
+            writer.write(reply)
+            await writer.drain()
+        await reader.readline()
+
+    async def main():
+        server = await asyncio.start_server(serve, "127.0.0.1", 0)
+        client = SM130Client("127.0.0.1", server.sockets[0].getsockname()[1])
+        got = []
+        with pytest.raises(InterrogatorProtocolError, match="not a number"):
+            async for frame in client.stream():
+                got.append(frame.timestamp_s)
+        await client.close()
+        server.close()
+        return got, client.bad_frames
+
+    got, bad = run(main())
+    assert got == [5.0, 7.0] and bad == 1
+
+
+def test_sm130_refuses_more_than_four_channels():
+    class Wide:
+        n_channels = 7
+
+        def peaks(self, t):
+            return [np.array([1550.0])] * 7
+
+    with pytest.raises(ValueError, match="4 channels"):
+        SM130Simulator(Wide())
+
+
+# -- mapping peaks onto gratings -----------------------------------------------------------------------
+def test_assign_peaks_places_lost_peak_at_its_grating():
+    frame = PeakFrame.from_channels([BASE[0] + 0.3, BASE[1][[0, 2]] - 0.2, BASE[2][[1]]], 0.0)
+    grid = assign_peaks(frame, BASE, window_nm=2.5)
+    assert np.allclose(grid[0], BASE[0] + 0.3)
+    assert np.isnan(grid[1, 1]) and np.allclose(grid[1, [0, 2]], BASE[1, [0, 2]] - 0.2)
+    assert np.isnan(grid[2, [0, 2]]).all() and grid[2, 1] == BASE[2, 1]
+    # a peak outside every window (a ghost reflection) is ignored
+    ghost = PeakFrame.from_channels([np.r_[BASE[0], 1600.0], BASE[1], BASE[2]], 0.0)
+    assert np.allclose(assign_peaks(ghost, BASE), BASE)
+    # without references, only complete channels can be placed
+    g2 = frame_to_grid(frame, 3, 3)
+    assert np.allclose(g2[0], BASE[0] + 0.3) and np.isnan(g2[1:]).all()
+
+
+def test_parse_url():
+    assert parse_url("hyperion://10.0.0.55") == ("hyperion", "10.0.0.55", 51971)
+    assert parse_url("sm130://localhost:2000") == ("sm130", "localhost", 2000)
+    assert isinstance(open_client("sm130://127.0.0.1:1"), SM130Client)
+    for bad in ("ftp://x", "hyperion://", "hyperion://h:notaport"):
+        with pytest.raises(NeedleShapeError):
+            parse_url(bad)
