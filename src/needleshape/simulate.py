@@ -1,0 +1,645 @@
+"""Simulated needle insertions: a Kirchhoff rod in tissue and the forward FBG model.
+
+The simulator gives ground truth that none of needleshape's shape models assume. The needle is an
+inextensible, unshearable Kirchhoff rod with no intrinsic curvature, clamped at the insertion point
+(s = 0, ``R(0) = Rot_x(theta0)``: the guide hole's misalignment) and free at the tip (s = L). The
+tissue loads it with
+
+* a distributed load ``q`` (N/mm) normal to the needle, towards the bevel side (the reaction of the
+  tissue the bevel pushes aside, the paper's uniform-load analogy, ref. [24]);
+* an elastic (Winkler) foundation ``k`` (N/mm^2) pulling each point back towards the insertion
+  axis, the tissue's resistance to lateral displacement;
+* the bevel force ``F`` (N) at the tip, normal to the needle.
+
+Each property is set per tissue layer; layers are slabs along the insertion axis z and blend over
+``transition_mm`` so that the boundary-value problem stays smooth. The bevel direction is turned
+about the needle by a small angle per trial, which bends the needle out of the yz plane a little.
+
+In the insertion frame (``docs/conventions.md``) the static balance of a rod with internal force
+``n`` and moment ``m`` (both in the insertion frame) is
+
+    r' = R e3,   R' = R [w]x,   n' = -f,   m' = -r' x n,   w = B^-1 R^T m,
+
+with ``r(0) = 0``, ``R(0) = Rot_x(theta0)``, ``n(L) = F R(L) d``, ``m(L) = 0``. It is solved as a
+boundary-value problem with :func:`scipy.integrate.solve_bvp` (collocation), continuing in the load
+if Newton does not converge from the straight needle.
+
+The forward FBG model averages the true curvature over each grating's length, maps it to
+wavelength shifts with the needle's physical strain map (the paper's C_i for the paper's needle),
+adds a temperature drift common to the gratings of an AA and interrogator noise, and writes the
+lab's interrogator log. :func:`miscalibrate` simulates the jig or beam-theory calibration of the
+needle to give the needle file a realistic calibration error.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.integrate import solve_bvp
+
+from . import fbg
+from .errors import InputFileError, NeedleShapeError
+
+__all__ = [
+    "TissueLayer", "Tissue", "TISSUES", "tissue_preset", "load_tissue", "Insertion", "sample_insertion",
+    "RodSimulation", "solve_rod", "simulate_insertion", "grating_curvatures", "fbg_samples",
+    "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths",
+]
+
+
+# ---------------------------------------------------------------------------------------- tissue
+@dataclass(frozen=True)
+class TissueLayer:
+    """One slab of tissue, perpendicular to the insertion axis.
+
+    Attributes
+    ----------
+    name : str
+    thickness_mm : float
+        Extent along z (mm); ``inf`` for the last layer.
+    distributed_load_n_per_mm : float
+        Load ``q`` normal to the needle, towards the bevel side (N/mm).
+    foundation_n_per_mm2 : float
+        Winkler foundation stiffness ``k`` (N/mm per mm of needle, i.e. N/mm^2).
+    bevel_force_n : float
+        Bevel force ``F`` at the tip while the tip is in this layer (N).
+    theta0_deg : float
+        Mean misalignment of the guide hole (deg) when this is the first layer.
+    theta0_std_deg : float
+        Trial-to-trial spread of theta0 (deg).
+    """
+
+    name: str
+    thickness_mm: float
+    distributed_load_n_per_mm: float
+    foundation_n_per_mm2: float
+    bevel_force_n: float
+    theta0_deg: float = 1.0
+    theta0_std_deg: float = 0.4
+
+    def __post_init__(self) -> None:
+        for key in ("distributed_load_n_per_mm", "foundation_n_per_mm2", "bevel_force_n", "theta0_std_deg"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputFileError(f"tissue layer {self.name!r}: {key} must be finite and >= 0, got {v!r}")
+        if not (self.thickness_mm > 0):
+            raise InputFileError(f"tissue layer {self.name!r}: thickness_mm must be > 0, got {self.thickness_mm!r}")
+        if not math.isfinite(self.theta0_deg):
+            raise InputFileError(f"tissue layer {self.name!r}: theta0_deg must be finite")
+
+
+@dataclass(frozen=True)
+class Tissue:
+    """Layered tissue: layers in the order the needle meets them.
+
+    Attributes
+    ----------
+    name : str
+    layers : tuple of TissueLayer
+    load_variability : float
+        Relative (log-normal) trial-to-trial spread of each layer's loads.
+    bevel_angle_std_deg : float
+        Spread of the bevel's orientation about the needle axis (deg); it bends out of plane.
+    transition_mm : float
+        Width over which the properties blend at a layer boundary (mm).
+    """
+
+    name: str
+    layers: tuple[TissueLayer, ...]
+    load_variability: float = 0.15
+    bevel_angle_std_deg: float = 3.0
+    transition_mm: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.layers:
+            raise InputFileError(f"tissue {self.name!r}: no layers")
+        object.__setattr__(self, "layers", tuple(self.layers))
+        for layer in self.layers[:-1]:
+            if not math.isfinite(layer.thickness_mm):
+                raise InputFileError(f"tissue {self.name!r}: only the last layer may be infinitely thick")
+        if not (self.load_variability >= 0 and self.bevel_angle_std_deg >= 0 and self.transition_mm > 0):
+            raise InputFileError(f"tissue {self.name!r}: variabilities must be >= 0 and transition_mm > 0")
+
+    @property
+    def boundaries_mm(self) -> np.ndarray:
+        """z of each boundary between layers (mm), shape (n_layers - 1,)."""
+        return np.cumsum([layer.thickness_mm for layer in self.layers[:-1]])
+
+    def layer_index(self, z_mm: float) -> int:
+        """Index of the layer containing depth ``z_mm``."""
+        return int(np.searchsorted(self.boundaries_mm, z_mm, side="right"))
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (the format :func:`load_tissue` reads)."""
+        layers = []
+        for layer in self.layers:
+            d = {k: getattr(layer, k) for k in TissueLayer.__dataclass_fields__}
+            if not math.isfinite(d["thickness_mm"]):
+                d["thickness_mm"] = None
+            layers.append(d)
+        return {"name": self.name, "layers": layers, "load_variability": self.load_variability,
+                "bevel_angle_std_deg": self.bevel_angle_std_deg, "transition_mm": self.transition_mm}
+
+    @classmethod
+    def from_dict(cls, d: Mapping, source: str = "<dict>") -> Tissue:
+        """Build from the dict of :meth:`to_dict` (a missing/null thickness means infinite)."""
+        if not isinstance(d, Mapping) or not isinstance(d.get("layers"), list) or not d["layers"]:
+            raise InputFileError(f"{source}: a tissue file needs a non-empty 'layers' list")
+        known = set(TissueLayer.__dataclass_fields__)
+        layers = []
+        try:
+            for i, item in enumerate(d["layers"]):
+                if not isinstance(item, Mapping):
+                    raise InputFileError(f"{source}: layer {i + 1} is not an object")
+                unknown = set(item) - known
+                if unknown:
+                    raise InputFileError(f"{source}: layer {i + 1} has unknown keys {sorted(unknown)}")
+                kw = dict(item)
+                kw.setdefault("name", f"layer{i + 1}")
+                thick = kw.get("thickness_mm")
+                kw["thickness_mm"] = math.inf if thick is None else float(thick)
+                for key in ("distributed_load_n_per_mm", "foundation_n_per_mm2", "bevel_force_n"):
+                    if key not in kw:
+                        raise InputFileError(f"{source}: layer {i + 1} has no {key!r}")
+                    kw[key] = float(kw[key])
+                for key in ("theta0_deg", "theta0_std_deg"):
+                    if key in kw:
+                        kw[key] = float(kw[key])
+                layers.append(TissueLayer(**kw))
+            opts = {k: float(d[k]) for k in ("load_variability", "bevel_angle_std_deg", "transition_mm") if k in d}
+            return cls(name=str(d.get("name", Path(source).stem)), layers=tuple(layers), **opts)
+        except InputFileError as exc:
+            msg = str(exc)
+            raise InputFileError(msg if msg.startswith(source) else f"{source}: {msg}") from None
+        except (TypeError, ValueError) as exc:
+            raise InputFileError(f"{source}: bad value in tissue file ({exc})") from None
+
+
+# Loads chosen so that at L = 90 mm the paper's needle (EI = 6441 N mm^2) reaches base curvatures of
+# about 0.0017 (soft) and 0.0027 1/mm (hard) and tip deflections of about 4 and 6 mm (Table II,
+# Fig. 9); the distributed load carries about 70 % of the base moment, the bevel force the rest. The
+# foundation makes the base curvature grow more slowly than L^2 with depth.
+_SOFT = TissueLayer("soft", math.inf, distributed_load_n_per_mm=2.3e-3, foundation_n_per_mm2=3.0e-4,
+                    bevel_force_n=0.047, theta0_deg=1.3, theta0_std_deg=0.35)
+_HARD = TissueLayer("hard", math.inf, distributed_load_n_per_mm=4.3e-3, foundation_n_per_mm2=6.0e-4,
+                    bevel_force_n=0.093, theta0_deg=1.7, theta0_std_deg=0.7)
+
+#: Built-in tissues: the paper's soft and hard phantoms and the soft-hard double layer (z* = 45 mm).
+TISSUES: dict[str, Tissue] = {
+    "soft": Tissue("soft", (_SOFT,), bevel_angle_std_deg=2.0),
+    "hard": Tissue("hard", (_HARD,), bevel_angle_std_deg=4.0),
+    "soft-hard": Tissue("soft-hard", (replace(_SOFT, thickness_mm=45.0), _HARD), bevel_angle_std_deg=4.0),
+}
+
+
+def tissue_preset(name: str) -> Tissue:
+    """A built-in tissue (``soft``, ``hard`` or ``soft-hard``)."""
+    try:
+        return TISSUES[name]
+    except KeyError:
+        raise InputFileError(f"unknown tissue {name!r} (built in: {', '.join(TISSUES)}; or a JSON file)") from None
+
+
+def load_tissue(spec: str | os.PathLike) -> Tissue:
+    """A built-in tissue by name, or a tissue JSON file (see :meth:`Tissue.to_dict`)."""
+    if isinstance(spec, str) and spec in TISSUES:
+        return TISSUES[spec]
+    path = Path(spec)
+    if not path.is_file():
+        raise InputFileError(f"{path}: no such tissue file (built in: {', '.join(TISSUES)})")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputFileError(f"{path}: not a JSON tissue file ({exc})") from None
+    return Tissue.from_dict(d, source=str(path))
+
+
+@dataclass(frozen=True)
+class Insertion:
+    """The random parts of one trial.
+
+    Attributes
+    ----------
+    theta0_rad : float
+        Initial rotation about x at the insertion point.
+    bevel_angle_rad : float
+        Rotation of the bevel (load direction) about the needle axis; 0 bends in the yz plane.
+    load_scale : ndarray, shape (n_layers,)
+        Multiplier of each layer's loads for this trial.
+    """
+
+    theta0_rad: float = 0.0
+    bevel_angle_rad: float = 0.0
+    load_scale: np.ndarray = field(default_factory=lambda: np.ones(1))
+
+
+def sample_insertion(tissue: Tissue, rng: np.random.Generator) -> Insertion:
+    """Draw theta0 (from the first layer), the bevel angle and per-layer load scales."""
+    first = tissue.layers[0]
+    theta0 = math.radians(rng.normal(first.theta0_deg, first.theta0_std_deg))
+    bevel = math.radians(rng.normal(0.0, tissue.bevel_angle_std_deg))
+    sigma = tissue.load_variability
+    scale = np.exp(rng.normal(-0.5 * sigma**2, sigma, size=len(tissue.layers)))  # mean 1
+    return Insertion(theta0_rad=theta0, bevel_angle_rad=bevel, load_scale=scale)
+
+
+# ---------------------------------------------------------------------------------------- rod
+@dataclass(frozen=True, eq=False)
+class RodSimulation:
+    """A solved rod, sampled on a uniform arclength grid.
+
+    Attributes
+    ----------
+    depth_mm : float
+        Inserted length L (mm).
+    s_mm : ndarray, shape (N,)
+        Arclength from the insertion point, 0..L.
+    positions_mm : ndarray, shape (N, 3)
+        r(s) in the insertion frame (mm).
+    frames : ndarray, shape (N, 3, 3)
+        R(s) (columns: body axes in the insertion frame).
+    curvature : ndarray, shape (N, 3)
+        Body curvature and torsion w(s) = B^-1 R^T m (1/mm).
+    force_n : ndarray, shape (N, 3)
+        Internal force n(s), insertion frame (N).
+    moment_nmm : ndarray, shape (N, 3)
+        Internal moment m(s), insertion frame (N mm).
+    theta0_rad : float
+    tissue : str
+    nodes : int
+        Collocation nodes of the final mesh.
+    """
+
+    depth_mm: float
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    frames: np.ndarray
+    curvature: np.ndarray
+    force_n: np.ndarray
+    moment_nmm: np.ndarray
+    theta0_rad: float
+    tissue: str
+    nodes: int
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Tip position r(L), shape (3,)."""
+        return self.positions_mm[-1]
+
+    def curvature_at(self, s_mm: np.ndarray) -> np.ndarray:
+        """w at arclengths ``s_mm`` (linear interpolation; 0 outside the tissue, s < 0).
+
+        The needle is clamped in the guide before the insertion point, so it is straight there.
+        """
+        s = np.asarray(s_mm, dtype=float)
+        out = np.stack([np.interp(s, self.s_mm, self.curvature[:, i]) for i in range(3)], axis=-1)
+        out[s < 0] = 0.0
+        return out
+
+
+def _rot_x(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _smooth_layers(tissue: Tissue, values: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Per-layer values blended across boundaries with a tanh step of width transition_mm."""
+    out = np.full_like(z, values[0], dtype=float)
+    for b, lo, hi in zip(tissue.boundaries_mm, values[:-1], values[1:]):
+        out += (hi - lo) * 0.5 * (1.0 + np.tanh((z - b) / tissue.transition_mm))
+    return out
+
+
+def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None = None,
+              insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
+              ds_mm: float = 0.25, tol: float = 1e-6) -> RodSimulation:
+    """Solve the clamped Kirchhoff rod in tissue (a boundary-value problem).
+
+    Parameters
+    ----------
+    stiffness : sequence of 3 floats
+        [EI, EI, GJ] (N mm^2), e.g. ``Needle.stiffness``.
+    depth_mm : float
+        Inserted length L (mm).
+    tissue : Tissue, optional
+        Loads; ``None`` for no tissue (only ``tip_moment_body_nmm`` loads the rod).
+    insertion : Insertion, optional
+        theta0, bevel angle and load scales of this trial (default: none of them).
+    tip_moment_body_nmm : sequence of 3 floats
+        An extra moment applied at the tip, in the tip's body frame (N mm); for validation (a pure end
+        moment bends the rod into an exact circular arc).
+    ds_mm : float
+        Spacing of the output grid (mm).
+    tol : float
+        Relative collocation tolerance of :func:`scipy.integrate.solve_bvp`.
+
+    Returns
+    -------
+    RodSimulation
+
+    Raises
+    ------
+    NeedleShapeError
+        If the depth is not positive or the solver does not converge even with load continuation.
+    """
+    b = np.asarray(stiffness, dtype=float).reshape(3)
+    if not (depth_mm > 0 and math.isfinite(depth_mm)):
+        raise NeedleShapeError(f"simulation: insertion depth must be > 0 mm, got {depth_mm!r}")
+    if np.any(b <= 0):
+        raise NeedleShapeError(f"simulation: stiffness must be positive, got {b.tolist()}")
+    ins = insertion or Insertion()
+    length = float(depth_mm)
+    r0 = _rot_x(ins.theta0_rad)
+    if tissue is None:
+        q_layer = k_layer = f_layer = np.zeros(1)
+        tissue_name = "none"
+        blend = lambda v, z: np.full_like(z, v[0], dtype=float)  # noqa: E731
+    else:
+        scale = np.broadcast_to(np.asarray(ins.load_scale, float), (len(tissue.layers),))
+        q_layer = scale * [layer.distributed_load_n_per_mm for layer in tissue.layers]
+        k_layer = scale * [layer.foundation_n_per_mm2 for layer in tissue.layers]
+        f_layer = scale * [layer.bevel_force_n for layer in tissue.layers]
+        tissue_name = tissue.name
+        blend = lambda v, z: _smooth_layers(tissue, np.asarray(v, float), z)  # noqa: E731
+    # load direction in the body frame: towards -y (the bevel side, conventions) turned by the bevel angle
+    d_body = -np.array([math.sin(ins.bevel_angle_rad), math.cos(ins.bevel_angle_rad), 0.0])
+    tip_m = np.asarray(tip_moment_body_nmm, dtype=float).reshape(3)
+
+    def make(load: float):
+        def fun(s, y):
+            m = y.shape[1]
+            rot = y[3:12].reshape(3, 3, m)
+            nf, mm = y[12:15], y[15:18]
+            w = np.einsum("ijk,ik->jk", rot, mm) / b[:, None]
+            dr = rot[:, 2, :]
+            # R' = R [w]x, column by column: (R [w]x) e_j = R (w x e_j)
+            drot = np.empty_like(rot)
+            drot[:, 0] = rot[:, 1] * w[2] - rot[:, 2] * w[1]
+            drot[:, 1] = rot[:, 2] * w[0] - rot[:, 0] * w[2]
+            drot[:, 2] = rot[:, 0] * w[1] - rot[:, 1] * w[0]
+            z = y[2]
+            direction = np.einsum("ijk,j->ik", rot, d_body)
+            f = load * blend(q_layer, z) * direction
+            f[:2] -= load * blend(k_layer, z) * y[:2]
+            dm = -np.cross(dr, nf, axis=0)
+            return np.concatenate([dr, drot.reshape(9, m), -f, dm])
+
+        def bc(ya, yb):
+            rot_l = yb[3:12].reshape(3, 3)
+            f_tip = load * blend(f_layer, np.array([yb[2]]))[0] * (rot_l @ d_body)
+            return np.concatenate([ya[:3], ya[3:12] - r0.ravel(), yb[12:15] - f_tip,
+                                   yb[15:18] - load * (rot_l @ tip_m)])
+
+        return fun, bc
+
+    n0 = max(21, int(length / 2.0) + 1)
+    s_init = np.linspace(0.0, length, n0)
+    y = np.zeros((18, n0))
+    y[:3] = np.outer(r0[:, 2], s_init)
+    y[3:12] = r0.ravel()[:, None]
+    guess = (s_init, y)
+    sol = None
+    # continuation in the load: try the full load first, then ramp up if Newton fails
+    for ramp in ((1.0,), (0.25, 0.5, 0.75, 1.0), tuple(np.linspace(0.1, 1.0, 10))):
+        guess_i = guess
+        ok = True
+        for load in ramp:
+            fun, bc = make(load)
+            sol = solve_bvp(fun, bc, guess_i[0], guess_i[1], tol=tol, bc_tol=1e-9, max_nodes=20000)
+            if sol.status != 0:
+                ok = False
+                break
+            guess_i = (sol.x, sol.y)
+        if ok:
+            break
+    else:
+        raise NeedleShapeError(f"simulation: the rod did not converge in tissue {tissue_name!r} at "
+                               f"{length} mm ({sol.message}); loads too large?")
+
+    n_out = max(2, int(round(length / ds_mm)) + 1)
+    s = np.linspace(0.0, length, n_out)
+    yy = sol.sol(s)
+    rot = yy[3:12].reshape(3, 3, n_out).transpose(2, 0, 1)
+    # the collocation solution is orthonormal only to the tolerance: project onto SO(3) (polar part)
+    u, _, vt = np.linalg.svd(rot)
+    rot = u @ vt
+    mm = yy[15:18].T
+    w = np.einsum("kij,ki->kj", rot, mm) / b
+    return RodSimulation(depth_mm=length, s_mm=s, positions_mm=yy[:3].T.copy(), frames=rot, curvature=w,
+                         force_n=yy[12:15].T.copy(), moment_nmm=mm.copy(), theta0_rad=float(ins.theta0_rad),
+                         tissue=tissue_name, nodes=int(sol.x.size))
+
+
+def simulate_insertion(needle, tissue: Tissue, depth_mm: float, insertion: Insertion | None = None,
+                       **kwargs) -> RodSimulation:
+    """The needle's rod (its stiffness) inserted ``depth_mm`` into ``tissue``; see :func:`solve_rod`."""
+    if depth_mm > needle.length_mm:
+        raise NeedleShapeError(f"simulation: depth {depth_mm} mm exceeds the needle length {needle.length_mm} mm")
+    return solve_rod(needle.stiffness, depth_mm, tissue, insertion, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------- FBG forward model
+def grating_curvatures(sim: RodSimulation, needle, *, grating_length_mm: float = 5.0,
+                       n_points: int = 9) -> np.ndarray:
+    """Curvature each AA's gratings see: the true (w1, w2) averaged over the grating length.
+
+    Parameters
+    ----------
+    sim : RodSimulation
+    needle : Needle
+        Gives the AA positions.
+    grating_length_mm : float
+        Length of a grating (mm); 0 samples the curvature at the AA centre.
+    n_points : int
+        Gauss-Legendre points of the average.
+
+    Returns
+    -------
+    ndarray, shape (n_aa, 2)
+        1/mm. AAs outside the tissue (s < 0) see the straight, clamped part: 0.
+    """
+    s_aa = needle.aa_s_mm(sim.depth_mm)
+    if grating_length_mm <= 0:
+        return sim.curvature_at(s_aa)[:, :2]
+    x, wts = np.polynomial.legendre.leggauss(n_points)
+    half = 0.5 * grating_length_mm
+    pts = s_aa[:, None] + half * x[None, :]
+    # a grating reaching past the tip only has fibre up to the tip
+    pts = np.minimum(pts, sim.depth_mm)
+    w = sim.curvature_at(pts)[..., :2]  # (n_aa, n_points, 2)
+    return np.einsum("apk,p->ak", w, wts) / wts.sum()
+
+
+def default_reference_wavelengths(needle) -> np.ndarray:
+    """Plausible unstrained wavelengths when the needle file has none: (n_channels, n_aa) in nm.
+
+    Gratings of one fibre are written a few nm apart in the C band, as in the lab's needles.
+    """
+    if needle.reference_wavelengths_nm is not None:
+        return np.asarray(needle.reference_wavelengths_nm, float)
+    c = np.arange(needle.n_channels)[:, None]
+    a = np.arange(needle.n_aa)[None, :]
+    return 1530.0 + 5.0 * a + 0.3 * c + 0.0 * c * a
+
+
+def fbg_samples(needle, curvature_per_mm: np.ndarray, rng: np.random.Generator, *,
+                reference_nm: np.ndarray | None = None, n_samples: int = 200, rate_hz: float = 100.0,
+                noise_pm: float = 1.0, temperature_offset_nm: float = 0.02,
+                temperature_drift_nm_per_s: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """Interrogator samples for a static curvature, through the needle's **true** strain map.
+
+    ``needle`` here is the physical needle (its calibration is the exact inverse of its strain map);
+    give the estimator a :func:`miscalibrate`-d copy.
+
+    Parameters
+    ----------
+    needle : Needle
+    curvature_per_mm : ndarray, shape (n_aa, 2)
+        Curvature seen by each AA (:func:`grating_curvatures`), 1/mm.
+    rng : numpy.random.Generator
+    reference_nm : ndarray, shape (n_channels, n_aa), optional
+        Unstrained wavelengths (default :func:`default_reference_wavelengths`).
+    n_samples, rate_hz : int, float
+        Length and rate of the recording.
+    noise_pm : float
+        Standard deviation of the interrogator's white noise per peak (pm); the sm130 resolves 1 pm.
+    temperature_offset_nm : float
+        Standard deviation of the temperature shift against the reference (nm; ~10 pm/K).
+    temperature_drift_nm_per_s : float
+        Standard deviation of a linear temperature drift during the recording (nm/s).
+
+    Returns
+    -------
+    wavelengths_nm : ndarray, shape (n_samples, n_channels, n_aa)
+    time_s : ndarray, shape (n_samples,)
+        Seconds since midnight, starting at 12:00:00.
+    """
+    ref = default_reference_wavelengths(needle) if reference_nm is None else np.asarray(reference_nm, float)
+    t = np.arange(n_samples) / rate_hz
+    # temperature acts on every grating of a cross-section alike (one AA); compensation removes it
+    offset = rng.normal(0.0, temperature_offset_nm, size=needle.n_aa)
+    drift = rng.normal(0.0, temperature_drift_nm_per_s, size=needle.n_aa)
+    base = fbg.wavelengths_for_curvatures(needle, curvature_per_mm, ref)
+    temp = offset[None, :] + t[:, None] * drift[None, :]  # (n_samples, n_aa)
+    w = base[None] + temp[:, None, :]
+    w = w + rng.normal(0.0, noise_pm * 1e-3, size=w.shape)
+    return w, 12 * 3600.0 + t
+
+
+def _fit_calibration(shifts: np.ndarray, kappa_per_m: np.ndarray) -> np.ndarray:
+    """Least-squares 2 x n_cal matrix with kappa = C shifts (rows of the inputs are observations)."""
+    sol, *_ = np.linalg.lstsq(shifts, kappa_per_m, rcond=None)
+    return sol.T
+
+
+def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repeats: int = 5,
+                 noise_pm: float = 1.0) -> object:
+    """The needle with the calibration a simulated calibration experiment would give it.
+
+    The physical strain map is the one ``needle``'s calibration inverts exactly. The experiment
+    bends the needle with known curvatures in the yz and xz planes, reads the gratings through that
+    map (with temperature-compensated 1 pm-class noise) and fits each AA's matrix by least squares,
+    as the lab does. Its errors are those of the experiment:
+
+    ``"jig"`` (grooves of constant curvature, 0-2.94 1/m, Section III-A)
+        a systematic holder misalignment (1.5 deg std) and groove seating/neutral-axis error
+        (3 % std per AA), and per-placement orientation (1 deg) and curvature (2 %) scatter.
+    ``"beam"`` (cantilever with a known tip deflection, ref. [10])
+        curvatures from beam theory, k = 3 d (l - x) / l^3, with the AA position (0.5 mm std) and
+        the effective clamp point (1 mm std) uncertain, the tip deflection read to 0.02 mm and a
+        1 deg orientation bias.
+
+    Parameters
+    ----------
+    needle : Needle
+    rng : numpy.random.Generator
+    method : {"jig", "beam"}
+    repeats : int
+        Placements per curvature and plane.
+    noise_pm : float
+        Noise of the averaged shift per grating (pm).
+
+    Returns
+    -------
+    Needle
+        A copy with the fitted calibration, and the method recorded in ``assumptions``.
+    """
+    if method not in ("jig", "beam"):
+        raise NeedleShapeError(f"calibration method must be 'jig' or 'beam', got {method!r}")
+    ref = default_reference_wavelengths(needle)
+    n_aa = needle.n_aa
+    new = np.empty_like(needle.calibration)
+    for a in range(n_aa):
+        if method == "jig":
+            nominal = np.linspace(0.0, 2.9412, 12)
+            bias_angle = math.radians(rng.normal(0.0, 1.5))
+            bias_scale = 1.0 + rng.normal(0.0, 0.03)
+        else:
+            nominal = np.linspace(0.0, 3.0, 7)
+            bias_angle = math.radians(rng.normal(0.0, 1.0))
+            # a cantilever of free length l clamped near the base: at the AA (d from the free tip)
+            # k = 3 delta d / l^3; the AA position and the effective clamp point are uncertain
+            free_l = max(120.0, float(needle.aa_from_tip_mm.max()) + 20.0)
+            d_nom = max(float(needle.aa_from_tip_mm[a]), 1.0)
+            l_true = free_l + rng.normal(0.0, 1.0)
+            d_true = d_nom + rng.normal(0.0, 0.5)
+            bias_scale = (d_true / l_true**3) / (d_nom / free_l**3)
+        shifts, targets = [], []
+        for plane in (0, 1):
+            for k in nominal:
+                for _ in range(repeats):
+                    if method == "jig":
+                        ang = bias_angle + math.radians(rng.normal(0.0, 1.0))
+                        k_true = k * bias_scale * (1.0 + rng.normal(0.0, 0.02))
+                    else:
+                        ang = bias_angle
+                        k_true = k * bias_scale * (1.0 + rng.normal(0.0, 0.02 / 5.0))  # 0.02 mm of ~5 mm
+                    # the curvature vector the needle really has, turned by the placement angle
+                    vec = np.array([math.cos(ang), math.sin(ang)]) if plane == 0 else \
+                        np.array([-math.sin(ang), math.cos(ang)])
+                    kap = np.zeros((n_aa, 2))
+                    kap[a] = k_true * vec * 1e-3
+                    w = fbg.wavelengths_for_curvatures(needle, kap, ref)
+                    w = w + rng.normal(0.0, noise_pm * 1e-3, size=w.shape)
+                    comp = fbg.compensate_temperature(w - ref, needle.central_core_channel)
+                    shifts.append(comp[:, a])
+                    targets.append(np.array([k, 0.0]) if plane == 0 else np.array([0.0, k]))
+        new[a] = _fit_calibration(np.array(shifts), np.array(targets))
+    note = f"calibration simulated by the {method} method (needleshape.simulate.miscalibrate)"
+    out = needle.with_calibration(new)
+    return replace(out, assumptions=tuple(needle.assumptions) + (note,), serial=f"{needle.serial}-{method}")
+
+
+# ---------------------------------------------------------------------------------------- ground truth
+def image_truth(sim: RodSimulation, rng: np.random.Generator | None = None, *, spacing_mm: float = 1.0,
+                noise_mm: float = 0.05) -> np.ndarray:
+    """In-plane ground truth as image analysis gives it: (z, y) at uniform z, with pixel noise.
+
+    The paper's camera resolves 10 mm in 55 px (0.18 mm/px); a skeleton's centre line is good to a
+    fraction of a pixel, hence 0.05 mm.
+
+    Returns
+    -------
+    ndarray, shape (M, 2)
+        Columns z_mm, y_mm, from z = 0 to the tip's z.
+    """
+    z, y = sim.positions_mm[:, 2], sim.positions_mm[:, 1]
+    zs = np.arange(0.0, z[-1], spacing_mm)
+    zs = np.append(zs, z[-1]) if z[-1] - zs[-1] > 1e-9 else zs
+    ys = np.interp(zs, z, y)
+    if rng is not None and noise_mm > 0:
+        ys = ys + rng.normal(0.0, noise_mm, size=ys.shape)
+    return np.column_stack([zs, ys])
+
+
+def truth_3d(sim: RodSimulation, *, spacing_mm: float = 1.0) -> np.ndarray:
+    """Exact 3D ground truth (as from CT): (x, y, z) at uniform arclength; shape (M, 3)."""
+    s = np.arange(0.0, sim.depth_mm, spacing_mm)
+    s = np.append(s, sim.depth_mm) if sim.depth_mm - s[-1] > 1e-9 else s
+    return np.column_stack([np.interp(s, sim.s_mm, sim.positions_mm[:, i]) for i in range(3)])
