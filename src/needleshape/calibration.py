@@ -812,11 +812,12 @@ def validate(manifest: Manifest | str | os.PathLike, needle: Needle, *,
 
 
 def _bending_order(label: str) -> tuple:
-    head, _, rest = label.partition(" ")
+    # "90 deg" -> by angle; "xz -5 mm" -> by plane, then deflection
+    parts = label.split()
     try:
-        return (0, float(head), "")
+        return (0, "", float(parts[0]))
     except ValueError:
-        return (1, head, rest)
+        return (1, parts[0], float(parts[1]))
 
 
 def comparison_markdown(a: ValidationReport, b: ValidationReport) -> str:
@@ -858,7 +859,7 @@ def infer_angle_convention(manifest: Manifest | str | os.PathLike, needle: Needl
         raise CalibrationError(f"{man.path}: angle conventions apply to jig manifests only")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        meas = [m for m in load_measurements(man, needle, ("calibration", "validation"))
+        meas = [m for m in load_measurements(man, needle, ("calibration",))
                 if m.row.curvature_1_per_m > 0]
     if not meas:
         raise CalibrationError(f"{man.path}: no rows with a curvature to infer the angle convention from")

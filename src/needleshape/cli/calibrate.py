@@ -1,0 +1,182 @@
+"""``needleshape calibrate jig|beam|validate``: fit and validate FBG calibration matrices.
+
+Examples::
+
+    needleshape calibrate jig manifest.csv --needle needle.json -o new_needle.json --report report.md
+    needleshape calibrate beam manifest.csv --needle needle.json -o new_needle.json
+    needleshape calibrate validate manifest.csv --needle new_needle.json --compare needle.json --csv table.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .. import calibration as cal
+from .._io import atomic_write_text, check_output_path
+from ..errors import CalibrationError, NeedleShapeError
+from ..needle import Needle
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "calibrate", help="fit and validate FBG calibration matrices (jig or beam theory)",
+        description="Fit FBG calibration matrices from a manifest of recordings (jig grooves or a "
+                    "cantilever beam) and validate them like Table I of Kim et al.")
+    sub = parser.add_subparsers(dest="calibrate_command", metavar="METHOD", parser_class=type(parser))
+    sub.required = True
+
+    def common(p: argparse.ArgumentParser, *, output: bool) -> None:
+        p.add_argument("manifest", type=Path, help="manifest CSV of the recordings")
+        p.add_argument("--needle", type=Path, required=True, help="needle file (lab JSON or needleshape)")
+        if output:
+            p.add_argument("-o", "--output", type=Path, required=True, help="new needle file (never the input)")
+            p.add_argument("--format", choices=("jhu", "needleshape"), default=None,
+                           help="format of the new needle file (default: the input's)")
+            p.add_argument("--aa-weights", default=None, metavar="W1,W2,...|residual",
+                           help="per-AA weights to store: numbers, or 'residual' for inverse residual variance")
+            p.add_argument("--report", type=Path, default=None, help="also write the report (markdown) here")
+        p.add_argument("--csv", type=Path, default=None, help="write the validation table as CSV")
+        p.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                       help="write shift-vs-curvature plots (Fig. 4) into DIR (needs matplotlib)")
+
+    jig = sub.add_parser("jig", help="grooves of known constant curvature at several bending angles")
+    common(jig, output=True)
+    jig.add_argument("--angles", default=cal.DEFAULT_ANGLE_CONVENTION, metavar="CONVENTION",
+                     help=f"curvature direction at 0 and 90 deg, e.g. '{cal.DEFAULT_ANGLE_CONVENTION}' "
+                          "(the lab's; 'lab' is an alias)")
+    jig.set_defaults(handler=_fit)
+
+    beam = sub.add_parser("beam", help="cantilever with known tip deflections in two perpendicular planes")
+    common(beam, output=True)
+    beam.set_defaults(handler=_fit, angles=cal.DEFAULT_ANGLE_CONVENTION)
+
+    val = sub.add_parser("validate", help="Table I style validation of a needle's calibration")
+    common(val, output=False)
+    val.add_argument("--compare", type=Path, default=None, metavar="OTHER_NEEDLE",
+                     help="a second calibration to compare on the same validation rows")
+    val.add_argument("--angles", default=cal.DEFAULT_ANGLE_CONVENTION, metavar="CONVENTION",
+                     help="jig angle convention (as for 'calibrate jig')")
+    val.add_argument("--on", choices=("validation", "calibration"), default="validation",
+                     help="rows to validate on (default: validation)")
+    val.set_defaults(handler=_validate)
+
+
+def _warn(args, message: str) -> None:
+    print(f"needleshape calibrate {args.calibrate_command}: warning: {message}", file=sys.stderr)
+
+
+def _outputs(args, *paths) -> None:
+    """Refuse outputs equal to an input, and two outputs that are the same file, before any work."""
+    inputs = [args.manifest, args.needle, getattr(args, "compare", None)]
+    seen: set[Path] = set()
+    for p in paths:
+        if p is None:
+            continue
+        check_output_path(p, inputs)
+        if p.resolve() in seen:
+            raise NeedleShapeError(f"{p}: given as two different outputs")
+        seen.add(p.resolve())
+
+
+def _aa_weights(text: str | None):
+    if text is None or text.strip().lower() == "residual":
+        return None if text is None else "residual"
+    try:
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise CalibrationError(f"--aa-weights {text!r}: give comma-separated numbers or 'residual'") from None
+
+
+def _plot(args, measurements, needle: Needle, name: str) -> Path:
+    folder = args.plot
+    if not folder.is_dir():
+        raise NeedleShapeError(f"{folder}: plot folder does not exist")
+    return cal.plot_shifts(measurements, needle, folder / name)
+
+
+def _fit(args) -> int:
+    method = args.calibrate_command
+    _outputs(args, args.output, args.report, args.csv)
+    if args.plot is not None and not args.plot.is_dir():
+        raise NeedleShapeError(f"{args.plot}: plot folder does not exist")
+    needle = Needle.from_file(args.needle)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        manifest = cal.read_manifest(args.manifest)
+        if manifest.kind != method:
+            raise CalibrationError(f"{args.manifest}: a {manifest.kind} manifest; use 'calibrate {manifest.kind}'")
+        result = cal.calibrate(manifest, needle, convention=args.angles, aa_weights=_aa_weights(args.aa_weights))
+        parts = [result.summary_markdown()]
+        if method == "jig" and needle.calibrated:
+            implied, _ = cal.infer_angle_convention(manifest, needle)
+            if implied != result.convention:
+                _warn(args, f"the input needle's matrices imply angles '{implied}', the fit used "
+                            f"'{result.convention}' (see --angles)")
+        if manifest.with_role("validation"):
+            measurements = cal.load_measurements(manifest, needle, ("validation",), args.angles)
+            new = cal.validate(manifest, result.needle, label=f"new fit ({args.output.name})", measurements=measurements)
+            parts.append(new.to_markdown())
+            reports = [new]
+            if needle.calibrated:
+                old = cal.validate(manifest, needle, label=f"input ({args.needle.name})", measurements=measurements)
+                parts.append(cal.comparison_markdown(new, old))
+                reports.append(old)
+        else:
+            reports = []
+            parts.append("No validation rows in the manifest.\n")
+    for w in caught:
+        _warn(args, str(w.message))
+    text = "\n".join(parts)
+    if args.plot is not None:
+        _plot(args, result.measurements, result.needle, f"calibration_{method}_shifts.png")
+    if args.csv is not None:
+        if not reports:
+            raise CalibrationError(f"{args.manifest}: no validation rows for --csv")
+        atomic_write_text(args.csv, _csv(reports))
+    if args.report is not None:
+        atomic_write_text(args.report, text)
+    cal.write_calibrated_needle(result.needle, args.output, format=args.format, inputs=(args.manifest,))
+    sys.stdout.write(text)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _csv(reports) -> str:
+    first, *rest = (r.to_csv() for r in reports)
+    return first + "".join(r.split("\n", 1)[1] for r in rest)
+
+
+def _validate(args) -> int:
+    _outputs(args, args.csv)
+    if args.plot is not None and not args.plot.is_dir():
+        raise NeedleShapeError(f"{args.plot}: plot folder does not exist")
+    needle = Needle.from_file(args.needle)
+    other = Needle.from_file(args.compare) if args.compare is not None else None
+    if other is not None and (other.n_channels, other.n_aa) != (needle.n_channels, needle.n_aa):
+        raise CalibrationError(f"{args.compare}: {other.n_channels} channels x {other.n_aa} AAs, "
+                               f"{args.needle} has {needle.n_channels} x {needle.n_aa}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        manifest = cal.read_manifest(args.manifest)
+        measurements = cal.load_measurements(manifest, needle, (args.on,), args.angles)
+        if not measurements:
+            raise CalibrationError(f"{args.manifest}: no {args.on} rows")
+        reports = [cal.validate(manifest, needle, label=args.needle.name, measurements=measurements)]
+        if other is not None:
+            reports.append(cal.validate(manifest, other, label=args.compare.name, measurements=measurements))
+    for w in caught:
+        _warn(args, str(w.message))
+    text = reports[0].to_markdown()
+    if other is not None:
+        text += "\n" + reports[1].to_markdown() + "\n" + cal.comparison_markdown(*reports)
+    if args.plot is not None:
+        _plot(args, measurements, needle, f"validation_shifts_{args.needle.stem}.png")
+    if args.csv is not None:
+        atomic_write_text(args.csv, _csv(reports))
+    sys.stdout.write(text)
+    return 0
