@@ -532,28 +532,25 @@ def fbg_samples(needle, curvature_per_mm: np.ndarray, rng: np.random.Generator, 
     return w, 12 * 3600.0 + t
 
 
-def _fit_calibration(shifts: np.ndarray, kappa_per_m: np.ndarray) -> np.ndarray:
-    """Least-squares 2 x n_cal matrix with kappa = C shifts (rows of the inputs are observations)."""
-    sol, *_ = np.linalg.lstsq(shifts, kappa_per_m, rcond=None)
-    return sol.T
-
-
 def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repeats: int = 5,
-                 noise_pm: float = 1.0) -> object:
+                 noise_pm: float = 1.0):
     """The needle with the calibration a simulated calibration experiment would give it.
 
     The physical strain map is the one ``needle``'s calibration inverts exactly. The experiment
-    bends the needle with known curvatures in the yz and xz planes, reads the gratings through that
-    map (with temperature-compensated 1 pm-class noise) and fits each AA's matrix by least squares,
-    as the lab does. Its errors are those of the experiment:
+    bends the needle by known curvatures in the yz and xz planes, reads the gratings through that
+    map (averaged shifts with ``noise_pm`` noise), compensates temperature and fits each AA's
+    matrix by least squares with :func:`needleshape.calibration.fit_calibration_matrices`, as the
+    lab does. Its errors are those of the experiment:
 
-    ``"jig"`` (grooves of constant curvature, 0-2.94 1/m, Section III-A)
-        a systematic holder misalignment (1.5 deg std) and groove seating/neutral-axis error
-        (3 % std per AA), and per-placement orientation (1 deg) and curvature (2 %) scatter.
-    ``"beam"`` (cantilever with a known tip deflection, ref. [10])
-        curvatures from beam theory, k = 3 d (l - x) / l^3, with the AA position (0.5 mm std) and
-        the effective clamp point (1 mm std) uncertain, the tip deflection read to 0.02 mm and a
-        1 deg orientation bias.
+    ``"jig"`` (grooves of constant curvature 0-2.94 1/m, Section III-A)
+        a holder misalignment common to the session (1.5 deg std), a groove seating / neutral-axis
+        scale error per AA (3 % std), and per placement 1 deg of orientation and 2 % of curvature
+        scatter.
+    ``"beam"`` (a cantilever of free length 120 mm with known tip deflections, ref. [10])
+        nominal curvatures from Euler-Bernoulli theory (:func:`needleshape.calibration.beam_curvature`)
+        while the effective clamp point (1 mm std) and each AA's position (0.5 mm std) are off, the
+        deflection is read to 0.02 mm, and a 1 deg orientation bias. Gratings near the tip see
+        little curvature in this set-up, so their matrices are the least accurate.
 
     Parameters
     ----------
@@ -568,51 +565,48 @@ def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repea
     Returns
     -------
     Needle
-        A copy with the fitted calibration, and the method recorded in ``assumptions``.
+        A copy with the fitted calibration; the method is recorded in ``assumptions``.
     """
+    from .calibration import beam_curvature, fit_calibration_matrices
+
     if method not in ("jig", "beam"):
         raise NeedleShapeError(f"calibration method must be 'jig' or 'beam', got {method!r}")
     ref = default_reference_wavelengths(needle)
     n_aa = needle.n_aa
-    new = np.empty_like(needle.calibration)
-    for a in range(n_aa):
-        if method == "jig":
-            nominal = np.linspace(0.0, 2.9412, 12)
-            bias_angle = math.radians(rng.normal(0.0, 1.5))
-            bias_scale = 1.0 + rng.normal(0.0, 0.03)
-        else:
-            nominal = np.linspace(0.0, 3.0, 7)
-            bias_angle = math.radians(rng.normal(0.0, 1.0))
-            # a cantilever of free length l clamped near the base: at the AA (d from the free tip)
-            # k = 3 delta d / l^3; the AA position and the effective clamp point are uncertain
-            free_l = max(120.0, float(needle.aa_from_tip_mm.max()) + 20.0)
-            d_nom = max(float(needle.aa_from_tip_mm[a]), 1.0)
-            l_true = free_l + rng.normal(0.0, 1.0)
-            d_true = d_nom + rng.normal(0.0, 0.5)
-            bias_scale = (d_true / l_true**3) / (d_nom / free_l**3)
-        shifts, targets = [], []
-        for plane in (0, 1):
-            for k in nominal:
-                for _ in range(repeats):
-                    if method == "jig":
-                        ang = bias_angle + math.radians(rng.normal(0.0, 1.0))
-                        k_true = k * bias_scale * (1.0 + rng.normal(0.0, 0.02))
-                    else:
-                        ang = bias_angle
-                        k_true = k * bias_scale * (1.0 + rng.normal(0.0, 0.02 / 5.0))  # 0.02 mm of ~5 mm
-                    # the curvature vector the needle really has, turned by the placement angle
-                    vec = np.array([math.cos(ang), math.sin(ang)]) if plane == 0 else \
-                        np.array([-math.sin(ang), math.cos(ang)])
-                    kap = np.zeros((n_aa, 2))
-                    kap[a] = k_true * vec * 1e-3
-                    w = fbg.wavelengths_for_curvatures(needle, kap, ref)
-                    w = w + rng.normal(0.0, noise_pm * 1e-3, size=w.shape)
-                    comp = fbg.compensate_temperature(w - ref, needle.central_core_channel)
-                    shifts.append(comp[:, a])
-                    targets.append(np.array([k, 0.0]) if plane == 0 else np.array([0.0, k]))
-        new[a] = _fit_calibration(np.array(shifts), np.array(targets))
+    d_tip = needle.aa_from_tip_mm
+    if method == "jig":
+        levels = np.linspace(0.0, 2.9412, 12)  # groove curvatures, 1/m
+        bias = math.radians(rng.normal(0.0, 1.5))
+        scale = 1.0 + rng.normal(0.0, 0.03, size=n_aa)
+    else:
+        free_l = max(120.0, float(d_tip.max()) + 20.0)
+        levels = np.linspace(0.0, 20.0, 7)  # tip deflections, mm
+        bias = math.radians(rng.normal(0.0, 1.0))
+        l_true = free_l + rng.normal(0.0, 1.0)
+        d_true = d_tip + rng.normal(0.0, 0.5, size=n_aa)
+    shifts, targets = [], []
+    for plane in (0, 1):  # 0: bending about body x (yz plane, omega_1), 1: about body y (omega_2)
+        axis = np.eye(2)[plane]
+        for level in levels:
+            for _ in range(repeats):
+                if method == "jig":
+                    ang = bias + math.radians(rng.normal(0.0, 1.0))
+                    k_true = level * scale * (1.0 + rng.normal(0.0, 0.02, size=n_aa))
+                    k_nom = np.full(n_aa, level)
+                else:
+                    ang = bias
+                    k_nom = 1e3 * beam_curvature(level, free_l, free_l - d_tip)
+                    k_true = 1e3 * beam_curvature(level + rng.normal(0.0, 0.02), l_true, l_true - d_true)
+                c, s_ = math.cos(ang), math.sin(ang)
+                direction = np.array([c, s_]) if plane == 0 else np.array([-s_, c])
+                w = fbg.wavelengths_for_curvatures(needle, 1e-3 * k_true[:, None] * direction, ref)
+                w = w + rng.normal(0.0, noise_pm * 1e-3, size=w.shape)
+                shifts.append(fbg.compensate_temperature(w - ref, needle.central_core_channel))
+                targets.append(k_nom[:, None] * axis)
+    fit = fit_calibration_matrices(np.array(shifts), np.array(targets), n_channels=needle.n_channels,
+                                   central_core_channel=needle.central_core_channel)
     note = f"calibration simulated by the {method} method (needleshape.simulate.miscalibrate)"
-    out = needle.with_calibration(new)
+    out = needle.with_calibration(fit.calibration)
     return replace(out, assumptions=tuple(needle.assumptions) + (note,), serial=f"{needle.serial}-{method}")
 
 
@@ -643,3 +637,117 @@ def truth_3d(sim: RodSimulation, *, spacing_mm: float = 1.0) -> np.ndarray:
     s = np.arange(0.0, sim.depth_mm, spacing_mm)
     s = np.append(s, sim.depth_mm) if sim.depth_mm - s[-1] > 1e-9 else s
     return np.column_stack([np.interp(s, sim.s_mm, sim.positions_mm[:, i]) for i in range(3)])
+
+
+# ---------------------------------------------------------------------------------------- trials
+@dataclass(frozen=True, eq=False)
+class Trial:
+    """One simulated insertion with everything a reader and an evaluator need.
+
+    Attributes
+    ----------
+    index : int
+        1-based trial number.
+    tissue : Tissue
+    insertion : Insertion
+    rod : RodSimulation
+        The true needle.
+    curvature_true : ndarray, shape (n_aa, 2)
+        Curvature each AA's gratings see (grating-averaged), 1/mm.
+    wavelengths_nm : ndarray, shape (n_samples, n_channels, n_aa)
+        The interrogator's samples.
+    time_s : ndarray, shape (n_samples,)
+    truth_yz : ndarray, shape (M, 2)
+        Image-like in-plane truth (z, y) with pixel noise.
+    truth_xyz : ndarray, shape (M3, 3)
+        Exact 3D truth at uniform arclength.
+    """
+
+    index: int
+    tissue: Tissue
+    insertion: Insertion
+    rod: RodSimulation
+    curvature_true: np.ndarray
+    wavelengths_nm: np.ndarray
+    time_s: np.ndarray
+    truth_yz: np.ndarray
+    truth_xyz: np.ndarray
+
+
+def simulate_trials(needle, tissue: Tissue, depth_mm: float, n_trials: int, rng: np.random.Generator, *,
+                    reference_nm: np.ndarray | None = None, n_samples: int = 200, noise_pm: float = 1.0,
+                    grating_length_mm: float = 5.0, image_noise_mm: float = 0.05,
+                    on_trial=None, first_index: int = 1) -> list[Trial]:
+    """``n_trials`` insertions of the (physical) ``needle`` into ``tissue`` at ``depth_mm``.
+
+    Parameters
+    ----------
+    needle : Needle
+        The physical needle: its calibration is the exact inverse of its strain map.
+    tissue : Tissue
+    depth_mm : float
+    n_trials : int
+    rng : numpy.random.Generator
+    reference_nm : ndarray, shape (n_channels, n_aa), optional
+        Unstrained wavelengths (default :func:`default_reference_wavelengths`).
+    n_samples, noise_pm, grating_length_mm, image_noise_mm
+        See :func:`fbg_samples`, :func:`grating_curvatures`, :func:`image_truth`.
+    on_trial : callable, optional
+        Called with each finished :class:`Trial` (progress reporting).
+    first_index : int
+        Number of the first trial.
+
+    Returns
+    -------
+    list of Trial
+    """
+    if n_trials < 1:
+        raise NeedleShapeError(f"simulation: need at least one trial, got {n_trials}")
+    ref = default_reference_wavelengths(needle) if reference_nm is None else np.asarray(reference_nm, float)
+    out = []
+    for i in range(n_trials):
+        ins = sample_insertion(tissue, rng)
+        rod = simulate_insertion(needle, tissue, depth_mm, ins)
+        kappa = grating_curvatures(rod, needle, grating_length_mm=grating_length_mm)
+        w, t = fbg_samples(needle, kappa, rng, reference_nm=ref, n_samples=n_samples, noise_pm=noise_pm)
+        trial = Trial(first_index + i, tissue, ins, rod, kappa, w, t,
+                      image_truth(rod, rng, noise_mm=image_noise_mm), truth_3d(rod))
+        out.append(trial)
+        if on_trial is not None:
+            on_trial(trial)
+    return out
+
+
+def trial_row(trial: Trial) -> dict:
+    """A flat, CSV-ready description of a trial (parameters and true tip)."""
+    row = {"trial": trial.index, "tissue": trial.tissue.name, "depth_mm": trial.rod.depth_mm,
+           "theta0_deg": math.degrees(trial.insertion.theta0_rad),
+           "bevel_angle_deg": math.degrees(trial.insertion.bevel_angle_rad)}
+    for layer, sc in zip(trial.tissue.layers, np.broadcast_to(trial.insertion.load_scale, len(trial.tissue.layers))):
+        row[f"load_scale_{layer.name}"] = float(sc)
+    row.update({f"tip_{c}_mm": float(v) for c, v in zip("xyz", trial.rod.tip_mm)})
+    for a, (w1, w2) in enumerate(trial.curvature_true, start=1):
+        row[f"AA{a}_w1_per_mm"] = float(w1)
+        row[f"AA{a}_w2_per_mm"] = float(w2)
+    return row
+
+
+def write_trial(folder: str | os.PathLike, trial: Trial) -> Path:
+    """Write one trial into ``folder`` (which must exist).
+
+    Files: ``fbg.txt`` (interrogator log), ``truth_yz.csv`` (image-like truth), ``truth_xyz.csv``
+    (exact 3D truth), ``shape_true.csv`` (``s_mm,x_mm,y_mm,z_mm``), ``curvature_true.csv``
+    (``s_mm,w1_per_mm,w2_per_mm,w3_per_mm``).
+    """
+    from ._io import atomic_write_text
+    from .evaluate import write_shape, write_truth
+
+    folder = Path(folder)
+    fbg.write_interrogator_log(folder / "fbg.txt", trial.wavelengths_nm, time_s=trial.time_s)
+    write_truth(folder / "truth_yz.csv", trial.truth_yz)
+    write_truth(folder / "truth_xyz.csv", trial.truth_xyz)
+    write_shape(folder / "shape_true.csv", trial.rod.s_mm, trial.rod.positions_mm)
+    lines = ["s_mm,w1_per_mm,w2_per_mm,w3_per_mm"] + [
+        f"{s:.6f},{a:.9e},{b:.9e},{c:.9e}" for s, (a, b, c) in zip(trial.rod.s_mm, trial.rod.curvature)]
+    atomic_write_text(folder / "curvature_true.csv", "\n".join(lines) + "\n")
+    return folder
