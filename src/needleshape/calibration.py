@@ -534,7 +534,9 @@ def fit_calibration_matrices(shifts_nm: np.ndarray, curvature_1_per_m: np.ndarra
         idx = np.flatnonzero(ok[:, a])
         sw = np.sqrt(w[idx])[:, None]
         kk = k[idx, a, :] * sw
-        sk = np.linalg.svd(kk, compute_uv=False) if idx.size else np.zeros(2)
+        if idx.size == 0:
+            raise CalibrationError(f"AA{a + 1}: no usable calibration rows (every row was left out; see the warnings)")
+        sk = np.linalg.svd(kk, compute_uv=False)
         if sk.size < 2 or sk[1] <= 1e-6 * max(sk[0], 1e-300):
             raise CalibrationError(
                 f"AA{a + 1}: the {idx.size} usable calibration rows bend the needle about one axis only; "
