@@ -214,9 +214,10 @@ def _hermite(theta, h, ya, yb, da, db):
 def _expm_so3(v, out):
     # Rodrigues: exp(hat(v)), with a series for tiny angles so that R stays exactly orthonormal
     th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-    if th2 < 1e-12:
-        a = 1.0 - th2 / 6.0
-        bb = 0.5 - th2 / 24.0
+    if th2 < 1e-4:
+        # Taylor series, exact to rounding for |theta| < 1e-2 (the next terms are < 1e-22)
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0))
+        bb = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0)))
     else:
         th = math.sqrt(th2)
         a = math.sin(th) / th
@@ -286,15 +287,24 @@ def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
     return kc
 
 
+@njit(cache=True)
+def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
+    """u, then curvature, frames and positions: one compiled call for the whole rod."""
+    w00 = np.empty(3)
+    _w0(phi, kc, 1, 0, w00)
+    u0 = np.empty(3)
+    for j in range(3):
+        u0[j] = w_init[j] - w00[j]
+    u, du = integrate_u(u0, kc, phi, h, n_steps, b)
+    return shape_kernel(u, du, kc, phi, h, n_steps, r0)
+
+
 def solve_on_grid(w_init: np.ndarray, kappa_c: np.ndarray, grid: Grid, stiffness: np.ndarray,
                   theta0_rad: float = 0.0) -> RodSolution:
     """Solve the rod on a prepared :class:`Grid` (the fast path used by the estimator)."""
-    kc = np.ascontiguousarray(kappa_c, dtype=float)
-    w_init = np.asarray(w_init, dtype=float)
-    w00 = np.einsum("i,ij->j", kc, grid.phi[:, 1, 0])
-    b = np.ascontiguousarray(stiffness, dtype=float)
-    u, du = integrate_u(w_init - w00, kc, grid.phi, grid.h, grid.n_steps, b)
-    w, w0n, frames, pos = shape_kernel(u, du, kc, grid.phi, grid.h, grid.n_steps, rot_x(theta0_rad))
+    w, w0n, frames, pos = solve_kernel(np.asarray(w_init, dtype=float), np.asarray(kappa_c, dtype=float),
+                                       grid.phi, grid.h, grid.n_steps, np.asarray(stiffness, dtype=float),
+                                       rot_x(theta0_rad))
     return RodSolution(grid.s_mm, w, w0n, frames, pos)
 
 

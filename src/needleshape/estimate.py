@@ -1,0 +1,565 @@
+"""Shape estimation: fit eta = [omega_init, kappa_c] to the FBG curvatures (eq. 9).
+
+The residual of AA j is sqrt(weight_j) * (omega_{1,2}(s_j) - omega^m_{j,1,2}); the cost is half the
+sum of squares. The Jacobian is exact for the discrete model: the variational equations of (6) are
+integrated with the same Runge-Kutta stages as u itself. Two solvers give the same minimum:
+
+- ``"numba"`` (default): a bounded Levenberg-Marquardt in compiled code, ~10 us per iteration;
+- ``"scipy"``: :func:`scipy.optimize.least_squares` (trust-region reflective) with the same
+  residuals and Jacobian, the reference path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from . import rod
+from .errors import DepthError, EstimationError
+
+#: Default bounds: |omega_init| <= 0.1 1/mm (radius 10 mm), 0 <= kappa_c <= 0.1 1/mm.
+W_BOUND = 0.1
+KC_BOUNDS = (0.0, 0.1)
+#: Integration step inside the fit (mm); see :func:`estimate_shape`.
+FIT_DS_MM = 2.0
+#: Weight of the prior rows added when fewer curvatures than free parameters are measured.
+PRIOR_WEIGHT = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class ShapeResult:
+    """Everything a caller may want of one shape estimate.
+
+    Attributes
+    ----------
+    method : str
+        ``"lie-group"``, ``"interpolation"`` or ``"constant-curvature"``.
+    depth_mm : float
+        Insertion depth L.
+    s_mm : ndarray, shape (N+1,)
+        Arclength from the insertion point (0) to the tip (L).
+    positions_mm : ndarray, shape (N+1, 3)
+        Needle centreline in the insertion frame.
+    frames : ndarray, shape (N+1, 3, 3)
+        Body frames R(s).
+    curvature : ndarray, shape (N+1, 3)
+        omega(s), 1/mm.
+    w_init : ndarray, shape (3,)
+        Fitted omega(0), 1/mm (NaN for the baselines).
+    kappa_c : ndarray, shape (n_params,)
+        Intrinsic-curvature parameters, 1/mm (empty for the baselines).
+    eta : ndarray
+        [w_init, kappa_c], the optimisation vector.
+    residuals : ndarray, shape (2 m,)
+        Weighted residuals at the used AAs, ordered (AA, component), 1/mm.
+    cost : float
+        0.5 * sum(residuals**2).
+    iterations : int
+    converged : bool
+    aa_used : ndarray of int
+        0-based indices of the AAs in the fit (inserted, no lost peak, weight > 0).
+    aa_s_mm : ndarray, shape (m,)
+        Their arclengths.
+    measured : ndarray, shape (m, 2)
+        The curvatures fitted, 1/mm.
+    theta0_rad : float
+    message : str
+    """
+
+    method: str
+    depth_mm: float
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    frames: np.ndarray
+    curvature: np.ndarray
+    w_init: np.ndarray
+    kappa_c: np.ndarray
+    eta: np.ndarray
+    residuals: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    aa_used: np.ndarray
+    aa_s_mm: np.ndarray
+    measured: np.ndarray
+    theta0_rad: float = 0.0
+    message: str = ""
+    intrinsic_curvature: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Tip position [x, y, z] in mm."""
+        return self.positions_mm[-1]
+
+    def params(self) -> dict:
+        """JSON-ready summary (the CLI's ``--params-json``)."""
+        return {
+            "method": self.method,
+            "depth_mm": self.depth_mm,
+            "theta0_deg": math.degrees(self.theta0_rad),
+            "kappa_c_per_mm": self.kappa_c.tolist(),
+            "w_init_per_mm": self.w_init.tolist(),
+            "cost": self.cost,
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "aa_used": [int(i) + 1 for i in self.aa_used],
+            "tip_mm": self.tip_mm.tolist(),
+            "message": self.message,
+        }
+
+
+# ---------------------------------------------------------------------- kernels
+@njit(cache=True, inline="always")
+def _f_aug(u, sens, w0, phi, which, k, b, fu, fs):
+    # u' = -B^{-1} (w x B u); d/d eta_j: -B^{-1} (dw_j x B u + w x B du_j), dw_j = du_j (+ phi_i for kc_i)
+    wa = u[0] + w0[0]
+    wb = u[1] + w0[1]
+    wc = u[2] + w0[2]
+    bu0, bu1, bu2 = b[0] * u[0], b[1] * u[1], b[2] * u[2]
+    i0, i1, i2 = 1.0 / b[0], 1.0 / b[1], 1.0 / b[2]
+    fu[0] = -(wb * bu2 - wc * bu1) * i0
+    fu[1] = -(wc * bu0 - wa * bu2) * i1
+    fu[2] = -(wa * bu1 - wb * bu0) * i2
+    n = sens.shape[1]
+    for c in range(n):
+        d0, d1, d2 = sens[0, c], sens[1, c], sens[2, c]
+        e0, e1, e2 = d0, d1, d2
+        if c >= 3:
+            e0 += phi[c - 3, which, k, 0]
+            e1 += phi[c - 3, which, k, 1]
+            e2 += phi[c - 3, which, k, 2]
+        bd0, bd1, bd2 = b[0] * d0, b[1] * d1, b[2] * d2
+        fs[0, c] = -((e1 * bu2 - e2 * bu1) + (wb * bd2 - wc * bd1)) * i0
+        fs[1, c] = -((e2 * bu0 - e0 * bu2) + (wc * bd0 - wa * bd2)) * i1
+        fs[2, c] = -((e0 * bu1 - e1 * bu0) + (wa * bd1 - wb * bd0)) * i2
+
+
+@njit(cache=True)
+def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac):
+    """Weighted residuals (2m,) and their exact Jacobian (2m, 3+P) into ``r`` and ``jac``.
+
+    Sensors must be sorted by ``sens_step``; integration stops after the deepest sensor's step.
+    """
+    p = eta.size - 3
+    n = eta.size
+    kc = eta[3:]
+    u = np.empty(3)
+    sens = np.zeros((3, n))
+    w0 = np.empty(3)
+    for j in range(3):
+        w0[j] = 0.0
+        for i in range(p):
+            w0[j] += kc[i] * phi[i, 1, 0, j]
+        u[j] = eta[j] - w0[j]
+        sens[j, j] = 1.0
+        for i in range(p):
+            sens[j, 3 + i] = -phi[i, 1, 0, j]
+    m = sens_step.size
+    last = sens_step[m - 1] if m > 0 else -1
+    k1 = np.empty(3)
+    k2 = np.empty(3)
+    k3 = np.empty(3)
+    k4 = np.empty(3)
+    s1 = np.empty((3, n))
+    s2 = np.empty((3, n))
+    s3 = np.empty((3, n))
+    s4 = np.empty((3, n))
+    ut = np.empty(3)
+    st = np.empty((3, n))
+    un = np.empty(3)
+    sn = np.empty((3, n))
+    w0m = np.empty(3)
+    w0b = np.empty(3)
+    rod._w0(phi, kc, 1, 0, w0)
+    _f_aug(u, sens, w0, phi, 1, 0, b, k1, s1)
+    jsens = 0
+    for k in range(last + 1):
+        rod._w0(phi, kc, 0, k, w0m)
+        rod._w0(phi, kc, 1, k + 1, w0b)
+        for j in range(3):
+            ut[j] = u[j] + 0.5 * h * k1[j]
+            for c in range(n):
+                st[j, c] = sens[j, c] + 0.5 * h * s1[j, c]
+        _f_aug(ut, st, w0m, phi, 0, k, b, k2, s2)
+        for j in range(3):
+            ut[j] = u[j] + 0.5 * h * k2[j]
+            for c in range(n):
+                st[j, c] = sens[j, c] + 0.5 * h * s2[j, c]
+        _f_aug(ut, st, w0m, phi, 0, k, b, k3, s3)
+        for j in range(3):
+            ut[j] = u[j] + h * k3[j]
+            for c in range(n):
+                st[j, c] = sens[j, c] + h * s3[j, c]
+        _f_aug(ut, st, w0b, phi, 1, k + 1, b, k4, s4)
+        for j in range(3):
+            un[j] = u[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            for c in range(n):
+                sn[j, c] = sens[j, c] + h / 6.0 * (s1[j, c] + 2.0 * s2[j, c] + 2.0 * s3[j, c] + s4[j, c])
+        # derivative at the step's end: the next step's first stage
+        _f_aug(un, sn, w0b, phi, 1, k + 1, b, k2, s2)
+        while jsens < m and sens_step[jsens] == k:
+            th = sens_theta[jsens]
+            for comp in range(2):
+                val = rod._hermite(th, h, u[comp], un[comp], k1[comp], k2[comp])
+                for i in range(p):
+                    val += kc[i] * phi_sens[i, jsens, comp]
+                r[2 * jsens + comp] = sqrtw[jsens] * (val - meas[jsens, comp])
+                for c in range(n):
+                    d = rod._hermite(th, h, sens[comp, c], sn[comp, c], s1[comp, c], s2[comp, c])
+                    if c >= 3:
+                        d += phi_sens[c - 3, jsens, comp]
+                    jac[2 * jsens + comp, c] = sqrtw[jsens] * d
+            jsens += 1
+        for j in range(3):
+            u[j] = un[j]
+            k1[j] = k2[j]
+            for c in range(n):
+                sens[j, c] = sn[j, c]
+                s1[j, c] = s2[j, c]
+
+
+@njit(cache=True)
+def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
+        max_iter, xtol, ftol):
+    """Bounded Levenberg-Marquardt; returns x, r, cost, iterations, status (1 converged, 0 not)."""
+    n = x0.size
+    m2 = 2 * sens_step.size
+    nf = free.size
+    x = x0.copy()
+    xp = x0.copy()  # prior centre
+    r = np.empty(m2)
+    jac = np.empty((m2, n))
+    residual_jacobian(x, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac)
+    cost = 0.5 * np.dot(r, r)
+    lam = 1e-3
+    rn = np.empty(m2)
+    jn = np.empty((m2, n))
+    it = 0
+    status = 0
+    while it < max_iter:
+        it += 1
+        a = np.zeros((nf, nf))
+        g = np.zeros(nf)
+        for i in range(nf):
+            ci = free[i]
+            for q in range(m2):
+                g[i] += jac[q, ci] * r[q]
+            for j in range(nf):
+                cj = free[j]
+                acc = 0.0
+                for q in range(m2):
+                    acc += jac[q, ci] * jac[q, cj]
+                a[i, j] = acc
+            a[i, i] += prior_w * prior_w
+            g[i] += prior_w * prior_w * (x[ci] - xp[ci])
+        accepted = False
+        while lam < 1e12:
+            am = a.copy()
+            for i in range(nf):
+                am[i, i] += lam * a[i, i] + 1e-30
+            step = np.linalg.solve(am, -g)
+            sn2 = 0.0
+            xs2 = 0.0
+            for i in range(nf):
+                sn2 += step[i] ** 2
+                xs2 += x[free[i]] ** 2
+            if math.sqrt(sn2) <= xtol * (math.sqrt(xs2) + xtol):
+                # the next step would not move x: converged (evaluating it would only see round-off)
+                status = 1
+                accepted = True
+                break
+            xn = x.copy()
+            for i in range(nf):
+                ci = free[i]
+                v = x[ci] + step[i]
+                xn[ci] = min(max(v, lo[ci]), hi[ci])
+            residual_jacobian(xn, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, rn, jn)
+            costn = 0.5 * np.dot(rn, rn)
+            pr = 0.0
+            pr0 = 0.0
+            for i in range(nf):
+                ci = free[i]
+                pr += (xn[ci] - xp[ci]) ** 2
+                pr0 += (x[ci] - xp[ci]) ** 2
+            costn_tot = costn + 0.5 * prior_w * prior_w * pr
+            cost_tot = cost + 0.5 * prior_w * prior_w * pr0
+            if costn_tot <= cost_tot:
+                dx = 0.0
+                xs = 0.0
+                for i in range(n):
+                    dx += (xn[i] - x[i]) ** 2
+                    xs += x[i] ** 2
+                decrease = cost_tot - costn_tot
+                x[:] = xn
+                r[:] = rn
+                jac[:, :] = jn
+                cost = costn
+                lam = max(lam / 10.0, 1e-12)
+                accepted = True
+                if math.sqrt(dx) <= xtol * (math.sqrt(xs) + xtol) or decrease <= ftol * cost_tot or costn <= 1e-36:
+                    status = 1
+                break
+            lam *= 10.0
+        if not accepted:
+            status = 0  # no descent found even with a tiny step
+            break
+        if status == 1:
+            break
+    return x, r, cost, it, status
+
+
+# ---------------------------------------------------------------------- problem set-up
+@dataclass(frozen=True, eq=False)
+class _Setup:
+    """Everything of a fit that depends on the depth but not on the sample (cached by streams)."""
+
+    depth_mm: float
+    grid: rod.Grid  # the fit's grid
+    shape_grid: rod.Grid  # the output's grid
+    n_params: int
+    order: np.ndarray  # inserted, usable AAs (weight > 0) sorted by arclength
+    aa_s: np.ndarray
+    step: np.ndarray
+    theta: np.ndarray
+    phi_sens: np.ndarray  # (n_params, m, 3)
+    sqrtw: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    free: np.ndarray
+    stiffness: np.ndarray
+    r0: np.ndarray
+    theta0_rad: float
+
+
+def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, intrinsic, weights, bounds,
+           kappa_c, theta0_deg: float) -> _Setup:
+    if not (isinstance(depth_mm, (int, float, np.floating)) and math.isfinite(depth_mm) and depth_mm > 0):
+        raise DepthError(f"insertion depth must be > 0 mm, got {depth_mm}")
+    if depth_mm > needle.length_mm:
+        raise DepthError(f"insertion depth {depth_mm} mm exceeds the needle length {needle.length_mm} mm")
+    inserted = needle.inserted(depth_mm)
+    if not inserted.any():
+        raise DepthError(
+            f"no active area is inside the tissue at depth {depth_mm} mm "
+            f"(AAs at {needle.aa_from_tip_mm.tolist()} mm from the tip)")
+    if weights is None:
+        weights = needle.weights
+    else:
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape != (needle.n_aa,) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
+            raise EstimationError(f"weights must be {needle.n_aa} non-negative numbers, got {weights.tolist()}")
+    w = np.ones(needle.n_aa) if weights is None else weights
+    usable = inserted & (w > 0)
+    if not usable.any():
+        raise EstimationError(f"every inserted AA has weight 0 at depth {depth_mm} mm")
+    if not (math.isfinite(ds_mm) and ds_mm > 0):
+        raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
+    intrinsic = rod.SingleLayer(depth_mm) if intrinsic is None else intrinsic
+    fit_ds = ds_mm if fit_ds_mm is None else min(fit_ds_mm, depth_mm / 2)
+    shape_grid = rod.make_grid(depth_mm, ds_mm, intrinsic)
+    grid = shape_grid if fit_ds == ds_mm else rod.make_grid(depth_mm, fit_ds, intrinsic)
+    idx = np.flatnonzero(usable)
+    s = needle.aa_s_mm(depth_mm)[idx]
+    order = np.argsort(s, kind="stable")
+    idx, s = idx[order], s[order]
+    step = np.minimum((s / grid.h).astype(np.int64), grid.n_steps - 1)
+    theta = s / grid.h - step
+    phi_sens = np.ascontiguousarray(np.asarray(intrinsic.basis(s), float))
+    p = intrinsic.n_params
+    if bounds is None:
+        lo = np.r_[np.full(3, -W_BOUND), np.full(p, KC_BOUNDS[0])]
+        hi = np.r_[np.full(3, W_BOUND), np.full(p, KC_BOUNDS[1])]
+    else:
+        try:
+            lo, hi = (np.broadcast_to(np.asarray(v, float), (3 + p,)).copy() for v in bounds)
+        except (ValueError, TypeError):
+            raise EstimationError(f"bounds must be (lower, upper), each a number or {3 + p} numbers") from None
+        if np.any(lo > hi):
+            raise EstimationError("lower bounds exceed upper bounds")
+    free = np.arange(3 + p)
+    if kappa_c is not None:
+        kc = np.atleast_1d(np.asarray(kappa_c, float))
+        if kc.shape != (p,) or not np.all(np.isfinite(kc)):
+            raise EstimationError(f"kappa_c must be {p} finite value(s), got {kc.tolist()}")
+        lo[3:] = hi[3:] = kc
+        free = np.arange(3)
+    theta0_rad = math.radians(theta0_deg)
+    return _Setup(float(depth_mm), grid, shape_grid, p, idx, s, step, theta, phi_sens, np.sqrt(w[idx]),
+                  lo, hi, free, np.ascontiguousarray(needle.stiffness), rod.rot_x(theta0_rad), theta0_rad)
+
+
+def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xtol: float, ftol: float) -> ShapeResult:
+    kappa = np.asarray(curvatures, dtype=float)
+    if kappa.shape != (needle.n_aa, 2):
+        raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
+    meas = kappa[setup.order]
+    good = np.isfinite(meas).all(axis=1)
+    step, theta, phi_sens, sqrtw, aa, aa_s = setup.step, setup.theta, setup.phi_sens, setup.sqrtw, setup.order, setup.aa_s
+    note = ""
+    if not good.all():
+        if not good.any():
+            raise EstimationError(f"no usable active area at depth {setup.depth_mm} mm: every inserted AA has a lost peak")
+        note = f"AA {', '.join(str(i + 1) for i in aa[~good])} left out (lost peak)"
+        meas, step, theta, sqrtw, aa, aa_s = meas[good], step[good], theta[good], sqrtw[good], aa[good], aa_s[good]
+        phi_sens = np.ascontiguousarray(phi_sens[:, good])
+    meas = np.ascontiguousarray(meas)
+    lo, hi, free = setup.lo, setup.hi, setup.free
+    if x0 is None:
+        mean = meas.mean(axis=0)
+        x = np.r_[mean[0], mean[1], 0.0, np.full(setup.n_params, abs(mean[0]) + 1e-4)]
+    else:
+        x = np.array(x0, dtype=float)
+        if x.shape != (3 + setup.n_params,) or not np.all(np.isfinite(x)):
+            raise EstimationError(f"x0 must be {3 + setup.n_params} finite numbers")
+    x = np.minimum(np.maximum(x, lo), hi)
+    prior = PRIOR_WEIGHT if 2 * aa.size < free.size else 0.0
+    if prior:
+        note = "; ".join(filter(None, [note, f"only {aa.size} AA(s) for {free.size} parameters: weak prior towards the start"]))
+    grid = setup.grid
+    if solver == "numba":
+        x, r, cost, it, status = _lm(x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness,
+                                     step, theta, phi_sens, meas, sqrtw, max_iter, xtol, ftol)
+        ok = status == 1
+    elif solver == "scipy":
+        x, r, cost, it, ok = _scipy_solve(x, free, lo, hi, prior, grid, setup.stiffness, step, theta, phi_sens,
+                                          meas, sqrtw, max_iter, xtol, ftol)
+    else:
+        raise EstimationError(f"unknown solver {solver!r} (numba or scipy)")
+    sg = setup.shape_grid
+    w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), sg.phi, sg.h, sg.n_steps, setup.stiffness, setup.r0)
+    msg = "converged" if ok else "did not converge"
+    if note:
+        msg += f"; {note}"
+    return ShapeResult("lie-group", setup.depth_mm, sg.s_mm, pos, frames, w, x[:3].copy(), x[3:].copy(), x, r,
+                       float(cost), int(it), bool(ok), aa, aa_s, meas, setup.theta0_rad, msg, w0n)
+
+
+def estimate_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
+                   fit_ds_mm: float | None = FIT_DS_MM, intrinsic: rod.Intrinsic | None = None, weights=None,
+                   x0=None, kappa_c=None, bounds=None, solver: str = "numba", max_iter: int = 100,
+                   xtol: float = 1e-8, ftol: float = 1e-10) -> ShapeResult:
+    """Fit eta = [omega_init, kappa_c] to the measured curvatures (eq. 9) and return the shape.
+
+    Parameters
+    ----------
+    needle : Needle
+    curvatures : array_like, shape (n_aa, 2)
+        Measured (omega_1, omega_2) per AA in 1/mm (NaN rows: lost peaks, left out).
+    depth_mm : float
+        Insertion depth L; AAs with distance from the tip >= L are outside the tissue and unused.
+    theta0_deg : float
+        Initial rotation angle, R(0) = Rot_x(theta0).
+    ds_mm : float
+        Integration step of the returned shape.
+    fit_ds_mm : float or None
+        Integration step inside the fit (None: ``ds_mm``). The fit only needs omega at the AAs,
+        which fourth-order Runge-Kutta gets to ~1e-10 relative at 2 mm (the default; the tests
+        compare it with 0.25 mm), four times faster than at 0.5 mm.
+    intrinsic : Intrinsic, optional
+        Intrinsic curvature basis; default the single layer of eq. (2).
+    weights : array_like, shape (n_aa,), optional
+        Per-AA weights of the squared residuals; default the needle's, else equal.
+    x0 : array_like, shape (3 + n_params,), optional
+        Starting eta (e.g. the previous sample's ``result.eta``: a warm start).
+    kappa_c : array_like, optional
+        Fix kappa_c at these values and fit omega_init only (the paper's layered-tissue procedure).
+    bounds : (lower, upper), optional
+        Bounds on eta; default |omega_init| <= 0.1 1/mm, 0 <= kappa_c <= 0.1 1/mm.
+    solver : {"numba", "scipy"}
+    max_iter, xtol, ftol : optimiser controls (relative step and cost decrease tolerances).
+
+    Returns
+    -------
+    ShapeResult
+
+    Raises
+    ------
+    DepthError
+        Depth <= 0, beyond the needle, or no AA inserted.
+    EstimationError
+        Wrong shapes, no usable AA, bad bounds or solver.
+    """
+    setup = _setup(needle, depth_mm, ds_mm=ds_mm, fit_ds_mm=fit_ds_mm, intrinsic=intrinsic, weights=weights,
+                   bounds=bounds, kappa_c=kappa_c, theta0_deg=theta0_deg)
+    return _solve(setup, needle, curvatures, x0, solver, max_iter, xtol, ftol)
+
+
+def _scipy_solve(x, free, lo, hi, prior, grid, b, step, theta, phi_sens, meas, sqrtw, max_iter, xtol, ftol):
+    from scipy.optimize import least_squares
+
+    m2 = 2 * step.size
+    full = x.copy()
+    start = x[free].copy()
+    var = free[lo[free] < hi[free]]
+
+    def both(z):
+        full[free] = z
+        r = np.empty(m2)
+        jac = np.empty((m2, full.size))
+        residual_jacobian(full, grid.phi, grid.h, grid.n_steps, b, step, theta, phi_sens, meas, sqrtw, r, jac)
+        jf = jac[:, free]
+        if prior:
+            r = np.r_[r, prior * (z - start)]
+            jf = np.vstack([jf, prior * np.eye(free.size)])
+        return r, jf
+
+    if var.size != free.size:
+        raise EstimationError("a free parameter has equal lower and upper bounds")
+    res = least_squares(lambda z: both(z)[0], start, jac=lambda z: both(z)[1], bounds=(lo[free], hi[free]),
+                        method="trf", xtol=xtol, ftol=ftol, gtol=1e-15, max_nfev=max_iter, x_scale="jac")
+    full[free] = res.x
+    r = both(res.x)[0][:m2]
+    return full.copy(), r, 0.5 * float(r @ r), int(res.nfev), res.status > 0
+
+
+class ShapeEstimator:
+    """Shape per sample for a stream: caches what each depth needs and warm-starts each fit.
+
+    Parameters
+    ----------
+    needle : Needle
+    ds_mm, fit_ds_mm, theta0_deg, weights, kappa_c : as :func:`estimate_shape`.
+    intrinsic_for_depth : callable, optional
+        ``depth_mm -> Intrinsic``; default the single layer of eq. (2).
+    """
+
+    def __init__(self, needle, *, ds_mm: float = 0.5, fit_ds_mm: float | None = FIT_DS_MM, theta0_deg: float = 0.0,
+                 intrinsic_for_depth: Callable[[float], rod.Intrinsic] | None = None,
+                 kappa_c=None, weights=None, cache_size: int = 64) -> None:
+        self.needle = needle
+        self._kw = dict(ds_mm=ds_mm, fit_ds_mm=fit_ds_mm, weights=weights, bounds=None, kappa_c=kappa_c,
+                        theta0_deg=theta0_deg)
+        self.intrinsic_for_depth = intrinsic_for_depth or rod.SingleLayer
+        self._setups: OrderedDict[float, _Setup] = OrderedDict()
+        self._cache_size = cache_size
+        self.previous: ShapeResult | None = None
+
+    def _setup_for(self, depth_mm: float) -> _Setup:
+        key = round(float(depth_mm), 6)
+        hit = self._setups.get(key)
+        if hit is None:
+            hit = _setup(self.needle, depth_mm, intrinsic=self.intrinsic_for_depth(depth_mm), **self._kw)
+            self._setups[key] = hit
+            if len(self._setups) > self._cache_size:
+                self._setups.popitem(last=False)
+        else:
+            self._setups.move_to_end(key)
+        return hit
+
+    def update(self, curvatures, depth_mm: float) -> ShapeResult:
+        """Estimate the shape of one sample, starting from the previous sample's eta."""
+        setup = self._setup_for(depth_mm)
+        prev = self.previous
+        x0 = prev.eta if prev is not None and prev.eta.size == 3 + setup.n_params else None
+        result = _solve(setup, self.needle, curvatures, x0, "numba", 100, 1e-8, 1e-10)
+        self.previous = result
+        return result
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a reference capture)."""
+        self.previous = None
