@@ -1,0 +1,234 @@
+"""``needleshape evaluate``, ``needleshape simulate`` and ``needleshape demo``.
+
+Examples::
+
+    needleshape simulate --tissue soft-hard --depth 90 --trials 10 --out sim/
+    needleshape evaluate model= m/*.csv interpolation= i/*.csv --truth sim/trial_*/truth_yz.csv --report rep/
+    needleshape demo                      # the paper's experiments on simulated data -> ./needleshape-demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .._io import atomic_write_text, check_output_path
+from ..errors import InputFileError, NeedleShapeError
+
+
+def register(subparsers) -> None:
+    ev = subparsers.add_parser(
+        "evaluate", help="compare shapes with ground truth: tip error, RMSE (eq. 10), tables",
+        description="Compare needle shapes (CSV s_mm,x_mm,y_mm,z_mm) with ground truth (CSV z_mm,y_mm or "
+                    "x_mm,y_mm,z_mm) and print mean ± std per method, like Tables III and IV of Kim et al. "
+                    "A shape given as LABEL=PATH belongs to method LABEL, and the argument LABEL= labels the "
+                    "paths after it (model= m/*.csv interpolation= i/*.csv); otherwise the method is the "
+                    "file name without a trailing trial number (model_03.csv -> model).")
+    ev.add_argument("shapes", nargs="+", metavar="SHAPE", help="shape CSV files; LABEL=PATH, or LABEL= before a group of paths")
+    ev.add_argument("--truth", nargs="+", required=True, type=Path, metavar="TRUTH",
+                    help="ground truth CSVs: one for all shapes, one per shape, or one per shape of each method")
+    ev.add_argument("--match", choices=("z", "arclength", "closest"), default="z",
+                    help="how truth points meet the shape (default z, as eq. 10)")
+    ev.add_argument("--register", action="store_true",
+                    help="rigidly align each shape to its truth first (off by default: it hides errors)")
+    ev.add_argument("--sample", type=int, default=None, help="sample of multi-sample shape files (default last)")
+    ev.add_argument("--report", type=Path, default=None, metavar="DIR",
+                    help="write summary.md, summary.csv and errors.csv into DIR")
+    ev.add_argument("--digits", type=int, default=4, help="decimals in the tables (default 4)")
+    ev.set_defaults(handler=_evaluate)
+
+    sim = subparsers.add_parser(
+        "simulate", help="simulated insertions: Kirchhoff rod in tissue, FBG logs, ground truth",
+        description="Simulate needle insertions with a Kirchhoff rod in tissue (no intrinsic-curvature model) "
+                    "and write interrogator logs, a needle file with a realistically erroneous calibration, "
+                    "and the ground truth.")
+    sim.add_argument("--needle", type=Path, default=None, help="needle file (default: the paper's needle)")
+    sim.add_argument("--tissue", default="soft", metavar="soft|hard|soft-hard|FILE",
+                     help="built-in tissue or a tissue JSON file (default soft)")
+    sim.add_argument("--depth", type=float, default=90.0, metavar="MM", help="insertion depth (default 90)")
+    sim.add_argument("--trials", type=int, default=10, metavar="N", help="number of insertions (default 10)")
+    sim.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sim.add_argument("--calibration", choices=("jig", "beam", "exact"), default="jig",
+                     help="how the written needle file was calibrated (default jig; exact = no error)")
+    sim.add_argument("--samples", type=int, default=200, help="interrogator samples per trial (default 200)")
+    sim.add_argument("--noise-pm", type=float, default=1.0, help="interrogator noise, pm (default 1)")
+    sim.add_argument("--grating-mm", type=float, default=5.0, help="grating length, mm (default 5)")
+    sim.add_argument("--image-noise-mm", type=float, default=0.05,
+                     help="noise of the image-like truth, mm (default 0.05)")
+    sim.set_defaults(handler=_simulate)
+
+    demo = subparsers.add_parser(
+        "demo", help="the paper's experiments on simulated data: Tables II-V and Figs. 7, 9-12",
+        description="Reproduce the experiment design of Kim et al. on simulated insertions: the paper's needle, "
+                    "soft, hard and soft-hard tissue at 90 mm, soft and hard at 60 and 120 mm, jig and beam "
+                    "calibrations, the model against the interpolation baseline.")
+    demo.add_argument("--out", type=Path, default=Path("needleshape-demo"), metavar="DIR",
+                      help="output folder (default ./needleshape-demo)")
+    demo.add_argument("--trials", type=int, default=10, metavar="N", help="insertions per scenario (default 10)")
+    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    demo.add_argument("--no-figures", action="store_true", help="tables only")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(handler=_demo)
+
+
+# ------------------------------------------------------------------------------------------- evaluate
+_TRAILING_NUMBER = re.compile(r"[_\-. ]*\d+$")
+
+
+def _label_for(path: Path) -> str:
+    stem = _TRAILING_NUMBER.sub("", path.stem)
+    return stem or path.parent.name or "shape"
+
+
+def _parse_shapes(items: list[str]) -> list[tuple[str, Path]]:
+    """``LABEL=PATH`` (one shape), ``LABEL=`` (a label for the paths that follow), or ``PATH``."""
+    out = []
+    group = None
+    for item in items:
+        label, sep, rest = item.partition("=")
+        if sep and label and not Path(item).exists():
+            if rest:
+                out.append((label, Path(rest)))
+            else:
+                group = label
+        else:
+            p = Path(item)
+            out.append((group or _label_for(p), p))
+    if not out:
+        raise InputFileError("no shape files given (only labels)")
+    return out
+
+
+def _pair(shapes: list[tuple[str, Path]], truths: list[Path]) -> list[Path]:
+    if len(truths) == 1:
+        return [truths[0]] * len(shapes)
+    if len(truths) == len(shapes):
+        return list(truths)
+    groups: dict[str, int] = {}
+    out = []
+    for label, _ in shapes:
+        i = groups.get(label, 0)
+        groups[label] = i + 1
+        out.append(truths[i] if i < len(truths) else None)
+    if any(v != len(truths) for v in groups.values()):
+        counts = ", ".join(f"{k}: {v}" for k, v in groups.items())
+        raise InputFileError(f"--truth: {len(truths)} truth files do not pair with the shapes ({counts}); give one, "
+                             "one per shape, or one per shape of each method")
+    return out
+
+
+def _evaluate(args) -> int:
+    from .. import evaluate as ev
+
+    shapes = _parse_shapes(args.shapes)
+    truths = _pair(shapes, list(args.truth))
+    errors, labels = [], []
+    cache: dict[Path, ev.Truth] = {}
+    for (label, path), tpath in zip(shapes, truths):
+        s, pos = ev.read_shape(path, args.sample)
+        if tpath not in cache:
+            cache[tpath] = ev.read_truth(tpath)
+        errors.append(ev.compare(pos, cache[tpath], s_mm=s, match=args.match, register=args.register,
+                                 method=label))
+        labels.append(str(path))
+    summ = ev.summarize(errors)
+    in_plane = all(e.in_plane for e in errors)
+    metrics = ["tip_error_mm", "rmse_mm", "tip_distance_mm", "rmse_3d_mm", "max_error_mm"]
+    md = ev.summary_markdown(summ, metrics, digits=args.digits,
+                             title=f"{len(errors)} shape(s) against {'in-plane' if in_plane else '3D'} truth, "
+                                   f"matched by {args.match}")
+    notes = ["RMSE is eq. (10) (y at the truth's z); tip error is the lateral error at the truth's tip; "
+             "matched errors are distances in the truth's space (yz plane or 3D)."]
+    if args.register:
+        angles = [e.registration.angle_deg for e in errors]
+        notes.append(f"REGISTERED: each shape was rigidly aligned to its truth first (rotation "
+                     f"{min(angles):.3f}-{max(angles):.3f} deg); registration hides errors.")
+    text = md + "\n" + "\n".join(notes) + "\n"
+    if args.report is not None:
+        inputs = [p for _, p in shapes] + list(args.truth)
+        args.report.mkdir(parents=True, exist_ok=True)
+        for name, content in (("summary.md", text), ("summary.csv", ev.summary_csv(summ)),
+                              ("errors.csv", ev.errors_csv(errors, labels))):
+            atomic_write_text(check_output_path(args.report / name, inputs), content)
+    print(text, end="")
+    if args.report is not None:
+        print(f"report: {args.report}/summary.md, summary.csv, errors.csv")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- simulate
+def _simulate(args) -> int:
+    from dataclasses import replace
+
+    from .. import simulate as sm
+    from ..needle import Needle, example_needle
+
+    if args.trials < 1:
+        raise NeedleShapeError(f"--trials must be >= 1, got {args.trials}")
+    if not (args.depth > 0 and math.isfinite(args.depth)):
+        raise NeedleShapeError(f"--depth must be a positive number of mm, got {args.depth}")
+    if args.samples < 1 or args.noise_pm < 0 or args.grating_mm < 0 or args.image_noise_mm < 0:
+        raise NeedleShapeError("--samples must be >= 1 and the noise and grating options >= 0")
+    needle = Needle.from_file(args.needle) if args.needle is not None else example_needle()
+    tissue = sm.load_tissue(args.tissue)
+    ref = sm.default_reference_wavelengths(needle)
+    physical = replace(needle, reference_wavelengths_nm=ref)
+    rng = np.random.default_rng(args.seed)
+    # everything is computed before the first file is written
+    trials = sm.simulate_trials(physical, tissue, args.depth, args.trials, rng, reference_nm=ref,
+                                n_samples=args.samples, noise_pm=args.noise_pm,
+                                grating_length_mm=args.grating_mm, image_noise_mm=args.image_noise_mm)
+    file_needle = physical if args.calibration == "exact" else sm.miscalibrate(physical, rng, args.calibration)
+    inputs = [args.needle, args.tissue if Path(args.tissue).is_file() else None]
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("needle.json", "needle_true.json", "tissue.json", "trials.csv", "simulation.json"):
+        check_output_path(out / name, inputs)
+    file_needle.save(out / "needle.json", inputs=tuple(p for p in inputs if p))
+    physical.save(out / "needle_true.json", inputs=tuple(p for p in inputs if p))
+    atomic_write_text(out / "tissue.json", json.dumps(tissue.to_dict(), indent=2) + "\n")
+    width = max(2, len(str(args.trials)))
+    for trial in trials:
+        folder = out / f"trial_{trial.index:0{width}d}"
+        folder.mkdir(exist_ok=True)
+        sm.write_trial(folder, trial)
+    rows = [sm.trial_row(t) for t in trials]
+    header = list(rows[0])
+    lines = [",".join(header)] + [",".join(f"{r[k]:.9g}" if isinstance(r[k], float) else str(r[k]) for k in header)
+                                  for r in rows]
+    atomic_write_text(out / "trials.csv", "\n".join(lines) + "\n")
+    meta = {"needle": str(args.needle) if args.needle else "example (the paper's needle)", "tissue": tissue.name,
+            "depth_mm": args.depth, "trials": args.trials, "seed": args.seed, "calibration": args.calibration,
+            "samples": args.samples, "noise_pm": args.noise_pm, "grating_mm": args.grating_mm,
+            "image_noise_mm": args.image_noise_mm,
+            "files": {"needle.json": "needle file to use (calibration with the simulated error, reference wavelengths)",
+                      "needle_true.json": "the physical needle (exact calibration)",
+                      "trial_*/fbg.txt": "interrogator log (channel-major)",
+                      "trial_*/truth_yz.csv": "image-like in-plane ground truth (z_mm,y_mm, with noise)",
+                      "trial_*/truth_xyz.csv": "exact 3D ground truth",
+                      "trial_*/shape_true.csv": "true centreline s_mm,x_mm,y_mm,z_mm",
+                      "trial_*/curvature_true.csv": "true curvature along the needle"}}
+    atomic_write_text(out / "simulation.json", json.dumps(meta, indent=2) + "\n")
+    tips = np.array([t.rod.tip_mm for t in trials])
+    print(f"simulated {args.trials} insertion(s) into {tissue.name} at {args.depth:g} mm: tip y "
+          f"{tips[:, 1].mean():.3f} ± {tips[:, 1].std():.3f} mm, x {tips[:, 0].mean():.3f} ± {tips[:, 0].std():.3f} mm")
+    print(f"wrote {out}/ (needle.json with {args.calibration} calibration, trial_*/fbg.txt, truth_*.csv, trials.csv)")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- demo
+def _demo(args) -> int:
+    from .. import demo
+
+    if args.trials < 2:
+        raise NeedleShapeError(f"--trials must be >= 2 (statistics need two), got {args.trials}")
+    demo.run_demo(args.out, n_trials=args.trials, seed=args.seed, figures=not args.no_figures,
+                  progress=None if args.quiet else sys.stderr)
+    return 0
