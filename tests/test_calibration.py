@@ -215,12 +215,12 @@ def test_angle_convention_parsing():
 
 # ====================================================================== beam theory
 def test_beam_curvature_formula():
-    l, d = 100.0, 5.0
-    assert cal.beam_curvature(d, l, 0.0) == pytest.approx(3 * d / l**2)
-    assert cal.beam_curvature(d, l, l) == pytest.approx(0.0)
-    assert cal.beam_curvature(d, l, 40.0) == pytest.approx(3 * d * 60.0 / l**3)
-    assert np.isnan(cal.beam_curvature(d, l, -1.0)) and np.isnan(cal.beam_curvature(d, l, l + 1))
-    assert cal.beam_curvature(-d, l, 40.0) < 0
+    free, d = 100.0, 5.0
+    assert cal.beam_curvature(d, free, 0.0) == pytest.approx(3 * d / free**2)
+    assert cal.beam_curvature(d, free, free) == pytest.approx(0.0)
+    assert cal.beam_curvature(d, free, 40.0) == pytest.approx(3 * d * 60.0 / free**3)
+    assert np.isnan(cal.beam_curvature(d, free, -1.0)) and np.isnan(cal.beam_curvature(d, free, free + 1))
+    assert cal.beam_curvature(-d, free, 40.0) < 0
 
 
 def test_beam_example_recovers_truth():
@@ -257,7 +257,8 @@ def test_beam_signs_follow_conventions():
 def test_beam_example_is_reproducible(tmp_path):
     shipped = cal.beam_example_path().parent
     cal.make_beam_example(tmp_path)
-    names = sorted(p.relative_to(shipped).as_posix() for p in shipped.rglob("*") if p.is_file() and p.suffix in (".txt", ".csv", ".json"))
+    names = sorted(p.relative_to(shipped).as_posix() for p in shipped.rglob("*")
+                   if p.is_file() and p.suffix in (".txt", ".csv", ".json"))
     assert names == sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
     for name in names:
         assert _digest(shipped / name) == _digest(tmp_path / name), name
@@ -435,7 +436,8 @@ def test_cli_beam_example(tmp_path, capsys):
     assert code == 0, err
     d = json.loads(out.read_text())
     assert "Calibration Matrices" in d and sum(d["weights"].values()) == pytest.approx(1.0)
-    code, stdout, err = _run(capsys, "beam", cal.beam_example_path(), "--needle", example_needle_path(), "-o", tmp_path / "own.json")
+    code, stdout, err = _run(capsys, "beam", cal.beam_example_path(), "--needle", example_needle_path(),
+                             "-o", tmp_path / "own.json")
     assert code == 0 and json.loads((tmp_path / "own.json").read_text())["format"] == "needleshape-needle"
 
 
@@ -481,3 +483,15 @@ def test_cli_plot(tmp_path, capsys):
     assert code == 0, err
     png = tmp_path / "calibration_jig_shifts.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_validation_decodes_like_fbg_curvatures(tmp_path):
+    needle = example_needle()
+    man = _write_jig(tmp_path, needle, _plan(), noise=0.003)
+    m = cal.load_measurements(cal.read_manifest(man), needle, ("validation",))[0]
+    rep = cal.validate(man, needle, measurements=[m])
+    per_sample = np.stack([fbg.curvatures(needle, s, m.reference_nm) for s in m.wavelengths_nm]) * 1e3
+    for g in rep.groups:
+        assert np.allclose(g.measured_mean_1_per_m, per_sample[:, g.aa - 1].mean(axis=0))
+        err = np.linalg.norm(per_sample[:, g.aa - 1] - m.target_1_per_m[g.aa - 1], axis=1)
+        assert g.vector_error_mean == pytest.approx(err.mean()) and g.vector_error_std == pytest.approx(err.std(ddof=1))

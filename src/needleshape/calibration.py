@@ -29,14 +29,15 @@ import json
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
 from . import fbg
-from ._io import atomic_write_text, check_output_path
+from ._io import atomic_write_bytes, atomic_write_text
 from .errors import CalibrationError, InputFileError, NeedleShapeError, RecordingError
 from .needle import FORMAT_NAME, Needle
 
@@ -293,9 +294,10 @@ def beam_curvature(deflection_mm: float | np.ndarray, free_length_mm: float | np
         Curvature magnitude in **1/mm** (signed like d); NaN where x lies outside [0, l]
         (inside the clamp, or past the tip).
     """
-    d, l, x = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (deflection_mm, free_length_mm, distance_from_clamp_mm)))
-    out = 3.0 * d * (l - x) / l**3
-    return np.where((x >= 0) & (x <= l), out, np.nan)
+    d, free, x = np.broadcast_arrays(
+        *(np.asarray(v, dtype=float) for v in (deflection_mm, free_length_mm, distance_from_clamp_mm)))
+    out = 3.0 * d * (free - x) / free**3
+    return np.where((x >= 0) & (x <= free), out, np.nan)
 
 
 @dataclass(frozen=True, eq=False)
@@ -732,17 +734,13 @@ def _stats(x: np.ndarray) -> tuple[float, float]:
 
 
 def _decode_samples(needle: Needle, m: Measurement) -> np.ndarray:
-    """Curvature (1/m) of every sample of a measurement, shape (n_samples, n_aa, 2)."""
-    ref = m.reference_nm
-    if np.any(fbg.lost_peaks(ref)):
-        # an AA with a lost reference peak cannot be decoded; keep the others
-        bad = np.any(fbg.lost_peaks(ref), axis=0)
-        ref = np.where(bad[None, :], 1550.0, ref)
-    else:
-        bad = np.zeros(needle.n_aa, dtype=bool)
-    out = np.stack([fbg.curvatures(needle, s, ref) for s in m.wavelengths_nm]) * 1e3
-    out[:, bad, :] = np.nan
-    return out
+    """Curvature (1/m) of every sample of a measurement, shape (n_samples, n_aa, 2).
+
+    The same computation as :func:`needleshape.fbg.curvatures` (in 1/m), for all samples at once;
+    an AA with a lost peak in a sample (or in the reference) is NaN in that sample.
+    """
+    comp = fbg.compensate_temperature(m.wavelengths_nm - m.reference_nm[None], needle.central_core_channel)
+    return np.einsum("aij,sja->sai", needle.calibration, comp)
 
 
 def validate(manifest: Manifest | str | os.PathLike, needle: Needle, *,
@@ -959,7 +957,6 @@ def plot_shifts(measurements: Sequence[Measurement], needle: Needle, path: str |
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
-    from ._io import atomic_write_bytes
     return atomic_write_bytes(path, buf.getvalue())
 
 
