@@ -1,0 +1,236 @@
+"""Per-sample processing of a live FBG stream: reference capture, peaks -> curvatures -> shape.
+
+:class:`ShapePipeline` is synchronous and deterministic: given the same frames, depths and
+reference-capture requests it produces the same shapes, which is what lets
+:func:`needleshape.live.recording.replay` reproduce a live session offline. The asyncio
+orchestration (connections, reconnects, staleness, publishing) lives in :mod:`.session`.
+
+Each sample:
+
+1. its peaks are placed on the (channel, AA) gratings by nearest reference wavelength
+   (:func:`needleshape.interrogators.assign_peaks`); a missing peak is NaN at its grating;
+2. while a reference capture is running, the sample is averaged into the reference instead
+   (:func:`needleshape.fbg.average`, which ignores lost peaks) and no shape is made;
+3. curvatures per AA (:func:`needleshape.fbg.curvatures`: shift against the reference,
+   temperature compensation, calibration); an AA with a lost peak is NaN and left out of the fit;
+4. the shape (:class:`needleshape.estimate.ShapeEstimator`, warm-started from the previous sample).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import fbg
+from ..errors import NeedleShapeError
+from ..estimate import ShapeEstimator
+from ..interrogators.frame import PeakFrame, assign_peaks, frame_to_grid
+
+#: Flag bits of a shape (stored as an integer mask in recordings).
+FLAGS = {
+    "lost_peaks": 1,          # at least one grating had no peak: its AA was left out
+    "depth_stale": 2,         # the depth source is silent: the last depth is held
+    "reconnected": 4,         # first shape after the interrogator link came back
+    "not_converged": 8,       # the fit stopped before its tolerances
+    "estimation_failed": 16,  # no shape (e.g. no AA inside the tissue); the message says why
+}
+
+
+def flags_to_mask(flags) -> int:
+    return sum(FLAGS[f] for f in flags)
+
+
+def mask_to_flags(mask: int) -> tuple[str, ...]:
+    return tuple(name for name, bit in FLAGS.items() if int(mask) & bit)
+
+
+@dataclass(frozen=True)
+class DepthReading:
+    """Insertion depth for a sample: ``depth_mm``, optional ``theta0_deg`` and whether it is held."""
+
+    depth_mm: float
+    theta0_deg: float | None = None
+    stale: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class LiveShape:
+    """The result of one sample.
+
+    Attributes
+    ----------
+    index : int
+        Sample number since the session started (0-based, every received frame counts).
+    timestamp_s : float
+        Instrument time stamp, s.
+    receipt_s, computed_s : float
+        ``time.perf_counter()`` when the frame was read and when the shape was ready, s.
+    depth_mm, theta0_deg : float
+        Depth and initial rotation used.
+    wavelengths_nm : ndarray, shape (n_channels, n_aa)
+        The sample's peaks on their gratings (NaN: lost).
+    curvatures : ndarray, shape (n_aa, 2)
+        Measured (omega_1, omega_2) per AA, 1/mm (NaN: lost or no reference).
+    flags : tuple of str
+        Names from :data:`FLAGS`.
+    result : ShapeResult or None
+        The fit (positions, frames, eta, ...); None when it failed (see ``message``).
+    message : str
+    """
+
+    index: int
+    timestamp_s: float
+    receipt_s: float
+    computed_s: float
+    depth_mm: float
+    theta0_deg: float
+    wavelengths_nm: np.ndarray
+    curvatures: np.ndarray
+    flags: tuple[str, ...]
+    result: object | None
+    message: str = ""
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        return self.result.tip_mm if self.result is not None else np.full(3, np.nan)
+
+    @property
+    def eta(self) -> np.ndarray:
+        return self.result.eta if self.result is not None else np.full(0, np.nan)
+
+    @property
+    def latency_s(self) -> float:
+        """Receipt of the frame to shape ready, s."""
+        return self.computed_s - self.receipt_s
+
+
+@dataclass
+class _Capture:
+    n: int
+    samples: list = field(default_factory=list)
+
+
+class ShapePipeline:
+    """Frames in, shapes out.
+
+    Parameters
+    ----------
+    needle : Needle
+        Calibrated needle.
+    reference_nm : ndarray, shape (n_channels, n_aa), optional
+        Unstrained wavelengths. If None, the needle's are used; if it has none, the first
+        ``reference_samples`` samples are averaged (the needle must then be straight and unloaded).
+    reference_samples : int
+        Samples averaged by a reference capture.
+    window_nm : float, optional
+        How far a peak may be from its grating's reference; default 0.45 x the smallest spacing
+        of the gratings on one channel (capped at 4 nm).
+    ds_mm, theta0_deg, kappa_c : as :class:`~needleshape.estimate.ShapeEstimator`.
+    """
+
+    def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
+                 ds_mm: float = 0.5, theta0_deg: float = 0.0, kappa_c=None) -> None:
+        if reference_samples < 1:
+            raise NeedleShapeError(f"reference_samples must be >= 1, got {reference_samples}")
+        self.needle = needle
+        self.reference_samples = int(reference_samples)
+        self.window_nm_setting = window_nm
+        self.ds_mm = ds_mm
+        self.theta0_deg = float(theta0_deg)
+        self.kappa_c = kappa_c
+        self._new_estimator(self.theta0_deg)
+        self.reference_nm: np.ndarray | None = None
+        self.window_nm = 4.0
+        self._capture: _Capture | None = None
+        self.samples = 0
+        ref = reference_nm if reference_nm is not None else needle.reference_wavelengths_nm
+        if ref is not None:
+            self.set_reference(np.asarray(ref, dtype=float))
+        else:
+            self.capture_reference()
+
+    def _new_estimator(self, theta0_deg: float) -> None:
+        # theta0 is part of what the estimator precomputes per depth: a new one for a new theta0
+        # (a rotation event), keeping the warm start
+        previous = getattr(getattr(self, "estimator", None), "previous", None)
+        self.estimator = ShapeEstimator(self.needle, ds_mm=self.ds_mm, theta0_deg=theta0_deg, kappa_c=self.kappa_c)
+        self.estimator.previous = previous
+        self._estimator_theta0 = theta0_deg
+
+    # -- reference -------------------------------------------------------------------------------------
+    @property
+    def capturing(self) -> bool:
+        return self._capture is not None
+
+    def capture_reference(self, n_samples: int | None = None) -> None:
+        """Start averaging the next ``n_samples`` samples into a new reference."""
+        self._capture = _Capture(int(n_samples or self.reference_samples))
+
+    def set_reference(self, reference_nm: np.ndarray) -> None:
+        ref = np.asarray(reference_nm, dtype=float).reshape(self.needle.n_channels, self.needle.n_aa)
+        if np.any(fbg.lost_peaks(ref)):
+            raise NeedleShapeError("reference wavelengths have lost peaks (NaN or 0 nm)")
+        self.reference_nm = ref
+        if self.window_nm_setting is not None:
+            self.window_nm = float(self.window_nm_setting)
+        elif ref.shape[1] > 1:
+            spacing = np.min(np.abs(np.diff(np.sort(ref, axis=1), axis=1)))
+            self.window_nm = float(min(4.0, 0.45 * spacing))
+        self.estimator.reset()
+        self._capture = None
+
+    def _grid(self, frame: PeakFrame) -> np.ndarray:
+        if self.reference_nm is not None:
+            return assign_peaks(frame, self.reference_nm, self.window_nm)
+        return frame_to_grid(frame, self.needle.n_channels, self.needle.n_aa)
+
+    # -- warm-up -----------------------------------------------------------------------------------------
+    def warm_up(self, depth_mm: float) -> None:
+        """Run one throw-away fit so that compiled code is ready before the stream starts."""
+        try:
+            ShapeEstimator(self.needle, ds_mm=self.ds_mm, kappa_c=self.kappa_c).update(
+                np.zeros((self.needle.n_aa, 2)), depth_mm)
+        except NeedleShapeError:
+            ShapeEstimator(self.needle, ds_mm=self.ds_mm, kappa_c=self.kappa_c).update(
+                np.zeros((self.needle.n_aa, 2)), float(self.needle.length_mm))
+
+    # -- one sample --------------------------------------------------------------------------------------
+    def process(self, frame: PeakFrame, depth: DepthReading, *, reconnected: bool = False) -> LiveShape | None:
+        """Process one frame; returns its shape, or None while the sample went into a reference capture."""
+        index = self.samples
+        self.samples += 1
+        grid = self._grid(frame)
+        if self._capture is not None:
+            self._capture.samples.append(grid)
+            if len(self._capture.samples) >= self._capture.n:
+                ref = fbg.average(np.array(self._capture.samples))
+                if np.all(np.isfinite(ref)):
+                    self.set_reference(ref)
+                else:  # a grating never seen: keep averaging until it is
+                    self._capture.n += 1
+            return None
+        flags = []
+        lost = ~np.isfinite(grid)
+        if lost.any():
+            flags.append("lost_peaks")
+        if depth.stale:
+            flags.append("depth_stale")
+        if reconnected:
+            flags.append("reconnected")
+        theta0 = self.theta0_deg if depth.theta0_deg is None else float(depth.theta0_deg)
+        if theta0 != self._estimator_theta0:
+            self._new_estimator(theta0)
+        curv = fbg.curvatures(self.needle, np.where(lost, np.nan, grid), self.reference_nm)
+        result, message = None, ""
+        try:
+            result = self.estimator.update(curv, depth.depth_mm)
+            message = result.message
+            if not result.converged:
+                flags.append("not_converged")
+        except NeedleShapeError as exc:
+            flags.append("estimation_failed")
+            message = str(exc)
+        return LiveShape(index, frame.timestamp_s, frame.receipt_s, time.perf_counter(), float(depth.depth_mm), theta0,
+                         grid, curv, tuple(flags), result, message)

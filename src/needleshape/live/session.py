@@ -1,0 +1,262 @@
+"""A live session: interrogator -> :class:`ShapePipeline` -> recording and publishing, with faults.
+
+- The interrogator link is reopened with exponential backoff (0.1 s doubling to 2 s) whenever
+  it drops or sends a frame whose framing is lost; clients are told (status ``connected``), and
+  the first shape after a reconnection is flagged ``reconnected``.
+- No frame for ``stale_after_s`` (0.5 s) -> status ``stale``.
+- Every received frame is recorded, with the depth used, before it is processed; every shape
+  after. A frame that breaks the processing is counted (``processing_errors``), never fatal.
+- The processing runs in the event loop right where the frame is read: the shape costs well under
+  the 1 ms between samples, and while it is computed later frames wait in the socket buffer
+  rather than in a queue of our own (nothing is dropped; a backlog shows as latency).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..interrogators.frame import PeakFrame
+from .pipeline import DepthReading, LiveShape, ShapePipeline
+
+log = logging.getLogger(__name__)
+
+
+class LiveSession:
+    """Run a pipeline on an interrogator stream.
+
+    Parameters
+    ----------
+    client_factory : callable() -> client
+        Makes a fresh (unconnected) interrogator client with an async ``stream()`` and ``close()``.
+    pipeline : ShapePipeline
+    depth_source : FixedDepth, ScheduleDepth or StreamDepth
+    recorder : Recorder, optional
+    server : ShapeServer, optional
+    zmq : ZmqPublisher, optional
+    stale_after_s : float
+        Silence of the interrogator after which the output is marked stale, s.
+    on_shape : callable(LiveShape), optional
+        Called after each shape is published (tests, benchmarks).
+    describe : str
+        How the interrogator is named in status messages.
+    """
+
+    def __init__(self, client_factory: Callable, pipeline: ShapePipeline, depth_source, *, recorder=None, server=None,
+                 zmq=None, stale_after_s: float = 0.5, on_shape: Callable[[LiveShape], None] | None = None,
+                 describe: str = "") -> None:
+        self.client_factory = client_factory
+        self.pipeline = pipeline
+        self.depth_source = depth_source
+        self.recorder = recorder
+        self.server = server
+        self.zmq = zmq
+        self.stale_after_s = float(stale_after_s)
+        self.on_shape = on_shape
+        self.describe = describe
+        if server is not None and server.on_command is None:
+            server.on_command = self.command
+        self.connected = False
+        self.stale = True
+        self.samples = 0
+        self.shapes = 0
+        self.reconnects = 0
+        self.processing_errors = 0
+        self.connection_errors: list[str] = []
+        self.latencies_s: list[float] = []      # receipt -> published, per shape
+        self.last_shape: LiveShape | None = None
+        self._bad_frames_done = 0
+        self._client = None
+        self._last_frame = -np.inf
+        self._t0 = time.perf_counter()
+        self._pending_capture: int | None = None
+        self._reconnected = False
+        self._had_connection = False
+        self._stop = asyncio.Event()
+        self._reference_seen = pipeline.reference_nm
+
+    # -- control ---------------------------------------------------------------------------------------
+    def command(self, command: dict) -> None:
+        """Handle a client command (``{"command": "capture_reference", "n_samples": 200}``)."""
+        if command.get("command") == "capture_reference":
+            n = command.get("n_samples")
+            try:
+                n = int(n) if n is not None else self.pipeline.reference_samples
+            except (TypeError, ValueError):
+                return
+            self._pending_capture = max(1, n)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    @property
+    def bad_frames(self) -> int:
+        return self._bad_frames_done + (getattr(self._client, "bad_frames", 0) if self._client else 0)
+
+    def status(self) -> dict:
+        depth = self.depth_source.read(time.perf_counter() - self._t0)
+        return {"connected": self.connected, "stale": self.stale,
+                "reference": "capturing" if self.pipeline.capturing else "ready",
+                "depth_source": self.depth_source.describe(), "depth_stale": bool(depth is None or depth.stale),
+                "samples": self.samples, "shapes": self.shapes, "bad_frames": self.bad_frames,
+                "processing_errors": self.processing_errors, "reconnects": self.reconnects,
+                "interrogator": self.describe}
+
+    def _publish_status(self) -> None:
+        status = self.status()
+        if self.server is not None:
+            self.server.publish_status(status)
+        if self.zmq is not None:
+            self.zmq.publish({"type": "status", **status})
+
+    def _event(self, kind: str, **detail) -> None:
+        log.info("%s %s", kind, detail)
+        if self.recorder is not None:
+            self.recorder.add_event(kind, self.pipeline.samples, **detail)
+
+    # -- per frame -------------------------------------------------------------------------------------
+    def handle_frame(self, frame: PeakFrame) -> LiveShape | None:
+        """Record and process one frame, publish its shape."""
+        self._last_frame = time.perf_counter()
+        self.samples += 1
+        if self.stale:
+            self.stale = False
+            self._publish_status()
+        if self._pending_capture is not None:
+            self._event("capture_reference", n_samples=self._pending_capture)
+            self.pipeline.capture_reference(self._pending_capture)
+            self._pending_capture = None
+            self._publish_status()
+        depth = self.depth_source.read(self._last_frame - self._t0)
+        reconnected = self._reconnected
+        if self.recorder is not None:
+            self.recorder.add_sample(frame, depth, time.time(), reconnected)
+        try:
+            if depth is None:
+                if self.pipeline.capturing:
+                    self.pipeline.process(frame, DepthReading(float(self.pipeline.needle.length_mm)))
+                else:
+                    self.pipeline.samples += 1  # no depth yet: recorded, but no shape
+                shape = None
+            else:
+                shape = self.pipeline.process(frame, depth, reconnected=reconnected)
+        except Exception as exc:  # a frame must never take the session down
+            self.processing_errors += 1
+            if self.processing_errors <= 3 or self.processing_errors % 1000 == 0:
+                log.warning("sample %d not processed (%d so far): %s", self.samples - 1, self.processing_errors, exc)
+            return None
+        if self.pipeline.reference_nm is not self._reference_seen:
+            self._reference_seen = self.pipeline.reference_nm
+            if self.recorder is not None:
+                self.recorder.add_reference(self.pipeline.samples - 1, self.pipeline.reference_nm)
+            self._event("reference_ready")
+            self._publish_status()
+        if shape is None:
+            return None
+        self._reconnected = False
+        if self.recorder is not None:
+            self.recorder.add_shape(shape)
+        if self.server is not None:
+            self.server.publish(shape)
+        if self.zmq is not None:
+            from .server import shape_message
+            self.zmq.publish(shape_message(shape))
+        self.latencies_s.append(time.perf_counter() - shape.receipt_s)
+        self.shapes += 1
+        self.last_shape = shape
+        if self.on_shape is not None:
+            self.on_shape(shape)
+        return shape
+
+    # -- tasks -----------------------------------------------------------------------------------------
+    async def _interrogator(self) -> None:
+        backoff = 0.1
+        while not self._stop.is_set():
+            client = self.client_factory()
+            self._client = client
+            try:
+                async for frame in client.stream():
+                    if not self.connected:
+                        self.connected = True
+                        backoff = 0.1
+                        if self._had_connection:
+                            self.reconnects += 1
+                            self._reconnected = True
+                        self._had_connection = True
+                        self._event("connected", interrogator=self.describe)
+                        self._publish_status()
+                    self.handle_frame(frame)
+                    if self._stop.is_set():
+                        break
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # refused, reset, timed out, out-of-step frames: reconnect
+                self.connection_errors.append(f"{type(exc).__name__}: {exc}")
+            finally:
+                self._bad_frames_done += getattr(client, "bad_frames", 0)
+                self._client = None
+                try:
+                    await client.close()
+                except Exception:
+                    pass
+            if self.connected:
+                self.connected = False
+                self._event("disconnected", reason=self.connection_errors[-1] if self.connection_errors else "closed")
+                self._publish_status()
+            if self._stop.is_set():
+                break
+            await asyncio.sleep(backoff)
+            backoff = min(2.0, backoff * 2)
+
+    async def _watchdog(self) -> None:
+        last_flush = time.perf_counter()
+        last_status = 0.0
+        while True:
+            await asyncio.sleep(0.05)
+            now = time.perf_counter()
+            if not self.stale and now - self._last_frame > self.stale_after_s:
+                self.stale = True
+                self._event("stale", silent_s=round(now - self._last_frame, 3))
+                self._publish_status()
+            if now - last_status >= 0.25:
+                last_status = now
+                self._publish_status()
+            if self.recorder is not None and now - last_flush >= 0.25:
+                last_flush = now
+                self.recorder.flush()
+
+    async def run(self, duration_s: float | None = None) -> None:
+        """Run until :meth:`stop`, cancellation, or ``duration_s`` seconds."""
+        self._t0 = time.perf_counter()
+        if self.server is not None:
+            await self.server.start()
+        tasks = [asyncio.create_task(self._interrogator()), asyncio.create_task(self._watchdog()),
+                 asyncio.create_task(self.depth_source.run())]
+        self._publish_status()
+        try:
+            if duration_s is None:
+                await self._stop.wait()
+            else:
+                try:
+                    await asyncio.wait_for(self._stop.wait(), duration_s)
+                except asyncio.TimeoutError:
+                    pass
+        finally:
+            self._stop.set()
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                try:
+                    await task
+                except (asyncio.CancelledError, Exception):
+                    pass
+            if self.server is not None:
+                await self.server.stop()
+            if self.zmq is not None:
+                self.zmq.close()
+            if self.recorder is not None:
+                self.recorder.close()
