@@ -51,7 +51,6 @@ __all__ = [
     "NeedleExtraction",
     "PlaneFrame",
     "GroundTruth",
-    "parse_board",
     "board_object_points",
     "find_board",
     "calibrate_camera",
@@ -112,24 +111,6 @@ def _uint8(image: np.ndarray) -> np.ndarray:
     lo, hi = float(np.min(image)), float(np.max(image))
     scale = 255.0 / (hi - lo) if hi > lo else 1.0
     return np.clip((image.astype(np.float64) - lo) * scale, 0, 255).astype(np.uint8)
-
-
-def parse_board(text: str) -> tuple[int, int]:
-    """Parse ``"COLSxROWS"`` (inner corners of a checkerboard, e.g. ``"9x6"``).
-
-    Raises
-    ------
-    InputFileError
-        If the text is not two integers >= 2 separated by ``x``.
-    """
-    parts = text.lower().split("x")
-    try:
-        cols, rows = (int(p) for p in parts)
-    except ValueError:
-        raise InputFileError(f"--board {text!r}: expected COLSxROWS inner corners, e.g. 9x6") from None
-    if cols < 2 or rows < 2:
-        raise InputFileError(f"--board {text!r}: a checkerboard needs at least 2x2 inner corners")
-    return cols, rows
 
 
 def board_object_points(board: tuple[int, int], square_mm: float) -> np.ndarray:
@@ -561,6 +542,15 @@ def _end_position(response: np.ndarray, end: np.ndarray, direction: np.ndarray, 
     return float(taus[i - 1] + f * (taus[i] - taus[i - 1]))
 
 
+def _check_origin(origin_px: Sequence[float], shape: tuple[int, ...], source: str) -> None:
+    h, w = shape[:2]
+    u0, v0 = (float(x) for x in origin_px)
+    if not (math.isfinite(u0) and math.isfinite(v0)):
+        raise InputFileError(f"{source}: origin ({u0:g}, {v0:g}) px is not a finite position")
+    if not (0.0 <= u0 <= w - 1 and 0.0 <= v0 <= h - 1):
+        raise InputFileError(f"{source}: origin ({u0:g}, {v0:g}) px lies outside the {w}x{h} px image")
+
+
 def extract_needle(
     image: np.ndarray,
     *,
@@ -572,6 +562,7 @@ def extract_needle(
     min_area_px: int = 40,
     max_gap_px: float = 20.0,
     min_length_px: float = 20.0,
+    min_path_fraction: float = 0.6,
     source: str = "image",
 ) -> NeedleExtraction:
     """Find the needle (a dark, thin, elongated region) and its sub-pixel centerline.
@@ -603,6 +594,9 @@ def extract_needle(
         (occlusion, glare); farther pieces are separate objects and refused.
     min_length_px : float
         Shortest needle accepted.
+    min_path_fraction : float
+        Least share of the skeleton's pixels on its longest path; below it the region is a
+        network or blob (e.g. the grid caught by too low a threshold), not a needle.
     source : str
         Name of the image for messages.
 
@@ -616,11 +610,8 @@ def extract_needle(
         If there is no needle, more than one separate dark region, or the origin is outside.
     """
     grey = _grey(image, source)
-    h, w = grey.shape
     if origin_px is not None:
-        u0, v0 = (float(x) for x in origin_px)
-        if not (0.0 <= u0 <= w - 1 and 0.0 <= v0 <= h - 1) or not (math.isfinite(u0) and math.isfinite(v0)):
-            raise InputFileError(f"{source}: origin ({u0:g}, {v0:g}) px lies outside the {w}x{h} px image")
+        _check_origin(origin_px, grey.shape, source)
     # dark-structure response: closing minus image, i.e. how much darker a pixel is than the
     # background around it; removes illumination gradients and the phantom's slow texture
     response = cv2.morphologyEx(grey, cv2.MORPH_BLACKHAT, _disk(int(background_radius_px)))
@@ -681,6 +672,14 @@ def extract_needle(
     path = _longest_path(graph, np.arange(len(rc)))
     path_uv = rc[path][:, ::-1].astype(np.float64)
     length = float(np.sum(np.hypot(*np.diff(path_uv, axis=0).T)))
+    # a needle's skeleton is one path with short spurs; a network (the phantom's grid caught by a
+    # low threshold) or a blob's skeleton is not
+    on_path = len(path) / len(rc)
+    if on_path < min_path_fraction:
+        raise InputFileError(
+            f"{source}: no needle found (the dark region above threshold {threshold:.1f} is a network, "
+            f"its longest path holds {100 * on_path:.0f}% of its skeleton); set the threshold"
+        )
     dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
     width = float(2.0 * np.median(dist[rc[path, 0], rc[path, 1]]))
     if length < max(min_length_px, 3.0 * width):
@@ -975,6 +974,7 @@ def needle_ground_truth(
     if not step_mm > 0:
         raise InputFileError(f"--step-mm {step_mm}: must be positive")
     grey = _grey(image, source)
+    _check_origin(origin_px, grey.shape, source)
     if camera is not None:
         camera.check_image(grey, source)
         grey = undistort_image(grey, camera)

@@ -1,0 +1,176 @@
+"""``needleshape camera-calibrate`` and ``needleshape extract-needle``: ground truth from images.
+
+Examples::
+
+    needleshape camera-calibrate board_*.png --board 9x6 --square 5 -o camera.json
+    needleshape extract-needle needle.png --camera camera.json --px-per-mm 5.5 \\
+        --origin-px 40 140 --axis-deg 0 -o truth.csv --debug debug/
+    needleshape extract-needle needle.png --camera camera.json --board 11x7 --square 8 \\
+        --board-image grid.png --origin-px 40 140 --axis-deg 0 -o truth.csv
+
+Both need the imaging extra (``pip install needleshape[imaging]``); it is imported only when a
+command runs, so the rest of the CLI works without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .._io import atomic_write_bytes, atomic_write_text, check_output_path
+from ..errors import NeedleShapeError
+
+
+def _imaging():
+    try:
+        from .. import imaging
+    except ImportError as exc:
+        raise NeedleShapeError(str(exc)) from None
+    return imaging
+
+
+def _board(text: str) -> tuple[int, int]:
+    parts = text.lower().split("x")
+    try:
+        cols, rows = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected COLSxROWS inner corners, e.g. 9x6") from None
+    if cols < 2 or rows < 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: a checkerboard needs at least 2x2 inner corners")
+    return cols, rows
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not a number") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive number")
+    return value
+
+
+def register(subparsers) -> None:
+    cal = subparsers.add_parser(
+        "camera-calibrate", help="calibrate a camera by Zhang's method from checkerboard images",
+        description="Calibrate a camera (intrinsics and lens distortion) by Zhang's method from "
+                    "images of a planar checkerboard; prints the reprojection error.")
+    cal.add_argument("images", nargs="+", type=Path, metavar="IMAGE", help="checkerboard views")
+    cal.add_argument("--board", type=_board, required=True, metavar="COLSxROWS",
+                     help="inner corners per row and column, e.g. 9x6")
+    cal.add_argument("--square", type=_positive, required=True, metavar="MM", help="square size, mm")
+    cal.add_argument("--fit-k3", action="store_true",
+                     help="also fit the sixth-order radial term (needs many well-spread views)")
+    cal.add_argument("-o", "--output", type=Path, required=True, metavar="CAMERA.json",
+                     help="camera calibration file to write")
+    cal.set_defaults(handler=_camera_calibrate)
+
+    ext = subparsers.add_parser(
+        "extract-needle", help="needle centerline (ground truth z_mm,y_mm) from a camera image",
+        description="Extract the needle's centerline from a top-view image (undistorted with a "
+                    "camera calibration), from the insertion point to the tip, and write it in the "
+                    "insertion frame: z along the insertion axis, +y towards image up.")
+    ext.add_argument("image", type=Path, metavar="IMAGE", help="needle image")
+    ext.add_argument("--camera", type=Path, default=None, metavar="CAMERA.json",
+                     help="camera calibration (from camera-calibrate) to undistort with")
+    scale = ext.add_mutually_exclusive_group(required=True)
+    scale.add_argument("--px-per-mm", type=_positive, default=None, metavar="X",
+                       help="image scale in the needle plane (the paper: 5.5 px/mm)")
+    scale.add_argument("--board", type=_board, default=None, metavar="COLSxROWS",
+                       help="a checkerboard lying in the needle plane gives the scale (homography)")
+    ext.add_argument("--square", type=_positive, default=None, metavar="MM",
+                     help="square size of --board, mm")
+    ext.add_argument("--board-image", type=Path, default=None, metavar="IMG",
+                     help="image of the --board from the same camera pose (default: IMAGE itself)")
+    ext.add_argument("--origin-px", type=float, nargs=2, required=True, metavar=("U", "V"),
+                     help="insertion point in the (undistorted) image: column, row (px)")
+    ext.add_argument("--axis-deg", type=float, required=True, metavar="A",
+                     help="insertion direction in the image, degrees counter-clockwise from +u "
+                          "(0 = right, 90 = up)")
+    ext.add_argument("--flip-y", action="store_true", help="+y towards image down")
+    ext.add_argument("--threshold", type=float, default=None, metavar="T",
+                     help="threshold on the darkness above local background, grey levels "
+                          "(default: Otsu)")
+    ext.add_argument("--min-area-px", type=int, default=40, metavar="N",
+                     help="dark regions smaller than this are noise (default 40)")
+    ext.add_argument("--max-gap-px", type=float, default=20.0, metavar="D",
+                     help="bridge gaps in the needle up to this long (default 20)")
+    ext.add_argument("--step-mm", type=_positive, default=0.5, metavar="S",
+                     help="spacing of the output points along the needle (default 0.5 mm)")
+    ext.add_argument("-o", "--output", type=Path, required=True, metavar="TRUTH.csv",
+                     help="ground-truth CSV to write (z_mm,y_mm)")
+    ext.add_argument("--debug", type=Path, default=None, metavar="DIR",
+                     help="write intermediate images (mask, skeleton, overlay, ...) as PNG here")
+    ext.set_defaults(handler=_extract_needle)
+
+
+def _png(imaging, image) -> bytes:
+    ok, buf = imaging.cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover - PNG encoding of uint8 arrays does not fail
+        raise NeedleShapeError("could not encode a debug image as PNG")
+    return buf.tobytes()
+
+
+def _camera_calibrate(args) -> int:
+    imaging = _imaging()
+    out = check_output_path(args.output, args.images)
+    images = [imaging.read_image(p) for p in args.images]
+    camera = imaging.calibrate_camera(
+        images, args.board, args.square, names=[str(p) for p in args.images], fix_k3=not args.fit_k3
+    )
+    camera.save(out)
+    k, d = camera.camera_matrix, camera.dist_coeffs
+    print(f"calibrated from {len(camera.views)} of {len(images)} images: "
+          f"RMS reprojection error {camera.rms_px:.3f} px")
+    print(f"fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
+          f"k1 {d[0]:.5f} k2 {d[1]:.5f} p1 {d[2]:.5f} p2 {d[3]:.5f}" + (f" k3 {d[4]:.5f}" if d.size > 4 else ""))
+    worst = max(zip(camera.view_rms_px, camera.views))
+    print(f"worst view: {worst[1]} ({worst[0]:.3f} px)")
+    if camera.rejected:
+        print(f"needleshape camera-calibrate: warning: no board found in {', '.join(camera.rejected)}",
+              file=sys.stderr)
+    print(f"wrote {out}")
+    return 0
+
+
+def _extract_needle(args) -> int:
+    imaging = _imaging()
+    out = check_output_path(args.output, [args.image, args.camera, args.board_image])
+    if args.board is not None and args.square is None:
+        raise NeedleShapeError("--board needs --square MM")
+    if args.board is None and (args.square is not None or args.board_image is not None):
+        raise NeedleShapeError("--square and --board-image go with --board")
+    camera = imaging.CameraCalibration.load(args.camera) if args.camera is not None else None
+    image = imaging.read_image(args.image)
+    board_image = imaging.read_image(args.board_image) if args.board_image is not None else None
+    truth = imaging.needle_ground_truth(
+        image,
+        origin_px=args.origin_px,
+        axis_deg=args.axis_deg,
+        px_per_mm=args.px_per_mm,
+        board=args.board,
+        square_mm=args.square,
+        board_image=board_image,
+        camera=camera,
+        flip_y=args.flip_y,
+        step_mm=args.step_mm,
+        threshold=args.threshold,
+        min_area_px=args.min_area_px,
+        max_gap_px=args.max_gap_px,
+        source=str(args.image),
+    )
+    if args.debug is not None:
+        args.debug.mkdir(parents=True, exist_ok=True)
+        for name, picture in imaging.debug_images(truth).items():
+            atomic_write_bytes(args.debug / f"{name}.png", _png(imaging, picture))
+    atomic_write_text(out, truth.to_csv())
+    ext = truth.extraction
+    tip = truth.tip_mm
+    print(f"wrote {len(truth.z_mm)} points to {out}: tip at z {tip[0]:.2f} mm, y {tip[1]:.2f} mm; "
+          f"needle {ext.width_px:.1f} px wide, threshold {ext.threshold:.1f}, "
+          f"{truth.frame.mm_per_px():.4f} mm/px")
+    if truth.origin_offset_mm > 1.0:
+        print(f"needleshape extract-needle: warning: the insertion point is {truth.origin_offset_mm:.2f} mm "
+              f"from the needle's centerline", file=sys.stderr)
+    return 0

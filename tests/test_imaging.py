@@ -1,0 +1,508 @@
+"""Tests of needleshape.imaging on images rendered here with a known camera, lens and needle.
+
+The renderer traces every (supersampled) pixel of a camera with radial lens distortion back to
+the scene plane and evaluates the scene there analytically: a checkerboard for calibration views,
+or a phantom (bright, textured, with a 10 mm grid) holding a dark needle of known centerline.
+Blur and noise follow. Sizes are small (480x360) so the module runs in seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+pytest.importorskip("skimage")
+
+from needleshape import imaging  # noqa: E402
+from needleshape.errors import InputFileError  # noqa: E402
+
+# --------------------------------------------------------------------------------------------
+# renderer
+# --------------------------------------------------------------------------------------------
+SIZE = (480, 360)  # width, height px
+K_TRUE = np.array([[520.0, 0.0, 246.0], [0.0, 520.0, 176.0], [0.0, 0.0, 1.0]])
+DIST_TRUE = np.array([-0.28, 0.09, 0.0, 0.0, 0.0])  # strong barrel distortion
+BOARD = (9, 6)
+SQUARE_MM = 5.0
+NEEDLE_DIAMETER_MM = 0.9
+
+
+def _undistort_normalized(xd: np.ndarray, yd: np.ndarray, k1: float, k2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Invert r_d = r (1 + k1 r^2 + k2 r^4) by Newton's method (radial model only)."""
+    rd = np.hypot(xd, yd)
+    r = rd.copy()
+    for _ in range(20):
+        f = r * (1 + k1 * r**2 + k2 * r**4) - rd
+        df = 1 + 3 * k1 * r**2 + 5 * k2 * r**4
+        r = r - f / df
+    scale = np.where(rd > 0, r / np.maximum(rd, 1e-300), 1.0)
+    return xd * scale, yd * scale
+
+
+BOARD_CENTRE_MM = np.array([(BOARD[0] - 1) * SQUARE_MM / 2, (BOARD[1] - 1) * SQUARE_MM / 2, 0.0])
+
+
+def _pose(rx_deg: float, ry_deg: float, centre: tuple[float, float, float], pivot=BOARD_CENTRE_MM) -> tuple[np.ndarray, np.ndarray]:
+    """Plane pose (Rodrigues vector, translation) putting plane point ``pivot`` at camera ``centre``."""
+    rot = cv2.Rodrigues(np.radians([rx_deg, 0.0, 0.0]))[0] @ cv2.Rodrigues(np.radians([0.0, ry_deg, 0.0]))[0]
+    return cv2.Rodrigues(rot)[0].ravel(), np.asarray(centre, dtype=float) - rot @ np.asarray(pivot, dtype=float)
+
+
+def project(points_mm: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, k=K_TRUE, dist=DIST_TRUE) -> np.ndarray:
+    """Plane points (n, 2) mm -> recorded (distorted) pixels (n, 2) with the true camera."""
+    obj = np.column_stack([points_mm, np.zeros(len(points_mm))])
+    return cv2.projectPoints(obj, rvec, tvec, k, dist)[0].reshape(-1, 2)
+
+
+def render(scene, rvec, tvec, *, ss: int = 3, blur_px: float = 0.7, noise: float = 2.0, seed: int = 0) -> np.ndarray:
+    """Render ``scene(X, Y) -> grey`` (plane coordinates in mm) through the true camera."""
+    w, h = SIZE
+    jj, ii = np.meshgrid(np.arange(w * ss), np.arange(h * ss))
+    u = (jj + 0.5) / ss - 0.5  # OpenCV: integer coordinates are pixel centres
+    v = (ii + 0.5) / ss - 0.5
+    xd = (u - K_TRUE[0, 2]) / K_TRUE[0, 0]
+    yd = (v - K_TRUE[1, 2]) / K_TRUE[1, 1]
+    x, y = _undistort_normalized(xd, yd, DIST_TRUE[0], DIST_TRUE[1])
+    rot = cv2.Rodrigues(np.asarray(rvec, dtype=float))[0]
+    d = np.stack([x, y, np.ones_like(x)], axis=-1)
+    lam = (rot[:, 2] @ tvec) / (d @ rot[:, 2])  # ray (x, y, 1) meets the plane Z_world = 0
+    pw = (lam[..., None] * d - tvec) @ rot  # R^T (P_c - t)
+    img = scene(pw[..., 0], pw[..., 1]).astype(np.float32)
+    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)  # box average of the subpixels
+    if blur_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_px)
+    img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def checkerboard_scene(board=BOARD, square_mm=SQUARE_MM):
+    """A checkerboard (``board`` inner corners, first corner at the plane origin) on white paper."""
+    cols, rows = board
+    s = square_mm
+
+    def scene(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        inside = (X >= -s) & (X < cols * s) & (Y >= -s) & (Y < rows * s)
+        black = (np.floor(X / s) + np.floor(Y / s)) % 2 == 0
+        paper = (X >= -2.5 * s) & (X < (cols + 1.5) * s) & (Y >= -2.5 * s) & (Y < (rows + 1.5) * s)
+        out = np.full(X.shape, 110.0)
+        out[paper] = 235.0
+        out[inside & black] = 25.0
+        return out
+
+    return scene
+
+
+@dataclass(frozen=True)
+class NeedleTruth:
+    """A needle in the plane: straight up to the insertion point, then an arc."""
+
+    origin_mm: tuple[float, float]  # insertion point, plane coordinates
+    axis_deg: float  # insertion direction in the plane (X right, Y down): (cos A, -sin A)
+    length_mm: float  # inserted length
+    curvature_per_mm: float  # > 0 bends towards -y of the insertion frame
+    behind_mm: float = 40.0  # visible length before the insertion point
+
+    def needle_frame(self, n: int = 4001) -> np.ndarray:
+        """Dense centerline (z, y) in the insertion frame, from behind the origin to the tip."""
+        s = np.linspace(-self.behind_mm, self.length_mm, n)
+        k = self.curvature_per_mm
+        arc = s > 0
+        z = np.where(arc, np.sin(k * s) / k, s)
+        y = np.where(arc, -(1 - np.cos(k * s)) / k, 0.0)
+        return np.column_stack([z, y])
+
+    def to_plane(self, zy: np.ndarray) -> np.ndarray:
+        a = math.radians(self.axis_deg)
+        along = np.array([math.cos(a), -math.sin(a)])
+        up = np.array([-math.sin(a), -math.cos(a)])
+        return np.asarray(self.origin_mm) + zy[:, :1] * along + zy[:, 1:] * up
+
+    def inserted(self, step_mm: float = 0.05) -> np.ndarray:
+        zy = self.needle_frame()
+        return zy[zy[:, 0] >= 0]
+
+
+def phantom_scene(truth: NeedleTruth | None, *, second_blob: bool = False, gap_z_mm: tuple[float, float] | None = None,
+                  spur: bool = False):
+    """Bright textured phantom with a thin 10 mm grid and (optionally) the dark needle.
+
+    ``gap_z_mm`` hides the needle over that range of z (glare); ``spur`` adds a short dark scratch
+    touching the needle; ``second_blob`` a dark blob well away from it.
+    """
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(7)
+    waves = [(rng.uniform(0.05, 0.4), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi), rng.uniform(2, 5)) for _ in range(6)]
+
+    def darken(out: np.ndarray, X: np.ndarray, Y: np.ndarray, line: np.ndarray, radius: float, keep=None) -> None:
+        pts = np.column_stack([X.ravel(), Y.ravel()])
+        lo, hi = line.min(axis=0) - 2 * radius, line.max(axis=0) + 2 * radius
+        near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+        dist, idx = cKDTree(line).query(pts[near], distance_upper_bound=2 * radius)
+        hit = dist <= radius
+        # flat end face: nothing beyond the plane normal to the tangent at the end
+        tan = (line[-1] - line[-2]) / np.hypot(*(line[-1] - line[-2]))
+        hit &= (pts[near] - line[-1]) @ tan <= 0
+        if keep is not None:
+            hit &= keep(np.minimum(idx, len(line) - 1))
+        out.ravel()[near[hit]] = 45.0
+
+    def scene(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        out = np.full(X.shape, 195.0)
+        for k, ang, ph, amp in waves:  # slow texture of the phantom
+            out += amp * np.sin(k * (X * np.cos(ang) + Y * np.sin(ang)) + ph)
+        grid = (np.abs((X + 5.0) % 10.0 - 5.0) < 0.1) | (np.abs((Y + 5.0) % 10.0 - 5.0) < 0.1)
+        out[grid] -= 45.0  # 0.2 mm printed grid lines, fainter and thinner than the needle
+        if truth is None:
+            return out
+        zy = truth.needle_frame()
+        keep = None
+        if gap_z_mm is not None:
+            keep = lambda i: (zy[i, 0] < gap_z_mm[0]) | (zy[i, 0] > gap_z_mm[1])  # noqa: E731
+        darken(out, X, Y, truth.to_plane(zy), NEEDLE_DIAMETER_MM / 2, keep)
+        if spur:  # a 3 mm scratch leaving the needle at 50 degrees, at z = 30 mm
+            base = zy[np.argmin(np.abs(zy[:, 0] - 30.0))]
+            t = np.linspace(0.0, 3.0, 200)[:, None]
+            line = base + t * np.array([math.cos(math.radians(50)), math.sin(math.radians(50))])
+            darken(out, X, Y, truth.to_plane(line), 0.35)
+        if second_blob:
+            c = truth.to_plane(np.array([[30.0, 18.0]]))[0]
+            out[np.hypot(X - c[0], Y - c[1]) < 2.0] = 45.0
+        return out
+
+    return scene
+
+
+# --------------------------------------------------------------------------------------------
+# scenes of the tests
+# --------------------------------------------------------------------------------------------
+Z_FRONTAL_MM = 94.5  # 520 px / 94.5 mm = 5.5 px/mm, the paper's 55 px per 10 mm grid
+FRONTAL = (np.zeros(3), np.array([(40 - 246) * Z_FRONTAL_MM / 520, (140 - 176) * Z_FRONTAL_MM / 520, Z_FRONTAL_MM]))
+TRUTH = NeedleTruth(origin_mm=(0.0, 0.0), axis_deg=4.0, length_mm=75.0, curvature_per_mm=0.003)
+
+# a tilted view of the needle plane, with an 11x7 board (8 mm squares) lying in that plane
+PLANE_BOARD, PLANE_SQUARE_MM = (11, 7), 8.0
+TILTED = _pose(15.0, -8.0, (0.0, 0.0, 115.0), pivot=np.array([40.0, 24.0, 0.0]))
+TRUTH_TILTED = NeedleTruth(origin_mm=(4.0, 20.0), axis_deg=-3.0, length_mm=70.0, curvature_per_mm=0.004)
+
+CALIBRATION_POSES = [  # (rx, ry) degrees and board centre in the camera frame (mm)
+    (0, 0, (0, 0, 85)), (30, 0, (0, 0, 85)), (-25, 10, (0, 0, 85)), (10, 25, (-18, -12, 85)),
+    (-10, -25, (18, -12, 85)), (20, 20, (15, 10, 88)), (-20, -20, (-18, 12, 85)),
+]
+
+
+def user_inputs(truth: NeedleTruth, pose, camera) -> tuple[np.ndarray, float]:
+    """Insertion point and axis as a user reads them off the (undistorted) image."""
+    px = project(truth.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *pose)
+    if camera is not None:
+        px = imaging.undistort_points(px, camera)
+    d = px[1] - px[0]
+    return px[0], math.degrees(math.atan2(-d[1], d[0]))
+
+
+def centerline_errors(z_mm: np.ndarray, y_mm: np.ndarray, truth: NeedleTruth) -> tuple[float, float]:
+    """RMS distance (mm) of the points from the true inserted centerline, and the tip error (mm)."""
+    from scipy.spatial import cKDTree
+
+    dense = truth.inserted()
+    d, _ = cKDTree(dense).query(np.column_stack([z_mm, y_mm]))
+    tip = float(np.hypot(z_mm[-1] - dense[-1, 0], y_mm[-1] - dense[-1, 1]))
+    return float(np.sqrt(np.mean(d**2))), tip
+
+
+@pytest.fixture(scope="module")
+def board_views() -> list[np.ndarray]:
+    return [render(checkerboard_scene(), *_pose(rx, ry, c), ss=2, seed=i) for i, (rx, ry, c) in enumerate(CALIBRATION_POSES)]
+
+
+@pytest.fixture(scope="module")
+def camera(board_views) -> imaging.CameraCalibration:
+    return imaging.calibrate_camera(board_views, BOARD, SQUARE_MM)
+
+
+@pytest.fixture(scope="module")
+def frontal_image() -> np.ndarray:
+    return render(phantom_scene(TRUTH), *FRONTAL, seed=11)
+
+
+# --------------------------------------------------------------------------------------------
+# camera calibration
+# --------------------------------------------------------------------------------------------
+def test_board_corners_match_the_rendered_truth(board_views):
+    from scipy.spatial import cKDTree
+
+    obj = imaging.board_object_points(BOARD, SQUARE_MM)[:, :2]
+    rx, ry, c = CALIBRATION_POSES[1]
+    true_px = project(obj, *_pose(rx, ry, c))
+    found = imaging.find_board(board_views[1], BOARD)
+    assert found.shape == (BOARD[0] * BOARD[1], 2)
+    d, _ = cKDTree(true_px).query(found)
+    assert d.max() < 0.5
+
+
+def test_calibration_recovers_the_lens(camera):
+    assert len(camera.views) == len(CALIBRATION_POSES) and camera.rejected == ()
+    assert camera.rms_px < 0.2
+    assert camera.view_rms_px.shape == (len(CALIBRATION_POSES),)
+    np.testing.assert_allclose(np.diag(camera.camera_matrix)[:2], np.diag(K_TRUE)[:2], rtol=0.01)
+    np.testing.assert_allclose(camera.camera_matrix[:2, 2], K_TRUE[:2, 2], atol=4.0)
+    assert camera.dist_coeffs[0] == pytest.approx(DIST_TRUE[0], abs=0.02)
+    # the distortion itself: where every recorded pixel lands in the undistorted image. The two
+    # undistorted images may differ by a homography (a slightly different camera matrix and a
+    # rotation of the camera, which the extrinsics absorb); what is left is distortion error.
+    u, v = np.meshgrid(np.linspace(0, SIZE[0] - 1, 25), np.linspace(0, SIZE[1] - 1, 19))
+    grid = np.column_stack([u.ravel(), v.ravel()])
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    ideal = cv2.undistortPoints(grid.reshape(-1, 1, 2), K_TRUE, DIST_TRUE, P=K_TRUE, criteria=crit).reshape(-1, 2)
+    found = imaging.undistort_points(grid, camera)
+    h, _ = cv2.findHomography(found, ideal, 0)
+    found = cv2.perspectiveTransform(found.reshape(-1, 1, 2), h).reshape(-1, 2)
+    distortion_px = np.hypot(*(ideal - grid).T)
+    error_px = np.hypot(*(found - ideal).T)
+    central = np.all(np.abs(grid - [SIZE[0] / 2, SIZE[1] / 2]) < [0.4 * SIZE[0], 0.4 * SIZE[1]], axis=1)
+    print(f"\nlens: up to {distortion_px.max():.1f} px of distortion; calibrated model off by "
+          f"{np.sqrt(np.mean(error_px**2)):.3f} px RMS, {error_px[central].max():.3f} px max in the central 80%, "
+          f"{error_px.max():.3f} px max in the corners")
+    assert distortion_px.max() > 30.0  # the lens matters ...
+    assert np.sqrt(np.mean(error_px**2)) < 0.15  # ... and the calibration removes it
+    assert error_px[central].max() < 0.2 and error_px.max() < 1.0  # the corners are extrapolated
+
+
+def test_calibration_needs_three_boards(board_views, frontal_image):
+    with pytest.raises(InputFileError, match="found in 2 of 3 images; at least 3"):
+        imaging.calibrate_camera([board_views[0], frontal_image, board_views[1]], BOARD, SQUARE_MM)
+    with pytest.raises(InputFileError, match="differs|px, the first view"):
+        imaging.calibrate_camera([board_views[0], board_views[1][:-2]], BOARD, SQUARE_MM)
+
+
+def test_calibration_lists_images_without_a_board(board_views, frontal_image):
+    cam = imaging.calibrate_camera(board_views[:4] + [frontal_image], BOARD, SQUARE_MM, names=list("abcde"))
+    assert cam.views == ("a", "b", "c", "d") and cam.rejected == ("e",)
+
+
+def test_camera_file_round_trip(camera, tmp_path):
+    path = camera.save(tmp_path / "camera.json")
+    back = imaging.CameraCalibration.load(path)
+    np.testing.assert_array_equal(back.camera_matrix, camera.camera_matrix)
+    np.testing.assert_array_equal(back.dist_coeffs, camera.dist_coeffs)
+    assert back.image_size == camera.image_size and back.views == camera.views
+    assert back.rms_px == camera.rms_px and back.board == BOARD and back.square_mm == SQUARE_MM
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "needleshape-camera", "camera_matrix": [[1, 0], [0, 1]], "dist_coeffs": [0, 0, 0, 0], "image_size": [4, 4]}')
+    with pytest.raises(InputFileError, match="bad.json: bad camera calibration: camera_matrix"):
+        imaging.CameraCalibration.load(bad)
+    bad.write_text("{")
+    with pytest.raises(InputFileError, match="bad.json: not JSON"):
+        imaging.CameraCalibration.load(bad)
+
+
+def test_undistort_image_and_points_agree(camera, board_views):
+    view = board_views[3]
+    corners = imaging.find_board(view, BOARD)
+    flat = imaging.find_board(imaging.undistort_image(view, camera), BOARD)
+    moved = imaging.undistort_points(corners, camera)
+    assert np.max(np.hypot(*(moved - corners).T)) > 5.0
+    assert np.max(np.hypot(*(flat - moved).T)) < 0.3
+    with pytest.raises(InputFileError, match="calibrated at 480x360"):
+        imaging.undistort_image(view[:300], camera)
+
+
+# --------------------------------------------------------------------------------------------
+# pixels -> mm
+# --------------------------------------------------------------------------------------------
+def test_scale_frame_axes_follow_the_image():
+    up = imaging.plane_frame_from_scale(2.0, (100.0, 100.0), 90.0)  # needle going up the image
+    zy = up.to_needle_frame(np.array([[100.0, 100.0], [100.0, 90.0], [110.0, 100.0], [90.0, 100.0]]))
+    np.testing.assert_allclose(zy, [[0, 0], [5, 0], [0, -5], [0, 5]], atol=1e-12)
+    right = imaging.plane_frame_from_scale(2.0, (0.0, 0.0), 0.0)
+    np.testing.assert_allclose(right.to_needle_frame(np.array([[4.0, -6.0]])), [[2.0, 3.0]])
+    flipped = imaging.plane_frame_from_scale(2.0, (0.0, 0.0), 0.0, flip_y=True)
+    np.testing.assert_allclose(flipped.to_needle_frame(np.array([[4.0, -6.0]])), [[2.0, -3.0]])
+    assert right.mm_per_px() == pytest.approx(0.5)
+
+
+def test_board_frame_is_metric_and_ignores_the_board_orientation():
+    # a board seen straight on at 4 px/mm with its corner order reversed: same frame as the scale
+    board, sq = (5, 4), 10.0
+    obj = imaging.board_object_points(board, sq)[:, :2]
+    corners = (obj * 4.0 + [50.0, 30.0])[::-1]
+    frame = imaging.plane_frame_from_board(corners, board, sq, (60.0, 70.0), 30.0)
+    ref = imaging.plane_frame_from_scale(4.0, (60.0, 70.0), 30.0)
+    pts = np.array([[60.0, 70.0], [120.0, 40.0], [75.0, 150.0]])
+    np.testing.assert_allclose(frame.to_needle_frame(pts), ref.to_needle_frame(pts), atol=1e-9)
+
+
+def test_bad_frame_inputs_are_refused():
+    with pytest.raises(InputFileError, match="px-per-mm"):
+        imaging.plane_frame_from_scale(0.0, (1, 1), 0.0)
+    with pytest.raises(InputFileError, match="corners given"):
+        imaging.plane_frame_from_board(np.zeros((5, 2)), (3, 3), 5.0, (1, 1), 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# needle extraction and accuracy
+# --------------------------------------------------------------------------------------------
+def test_extraction_orders_the_needle_and_finds_its_width(frontal_image):
+    origin, axis = user_inputs(TRUTH, FRONTAL, None)
+    ext = imaging.extract_needle(frontal_image, origin_px=origin, axis_deg=axis)
+    line = ext.centerline_px
+    assert line[0, 0] < 2.0 and line[-1, 0] > 400  # from the left border to the tip
+    assert np.all(np.hypot(*np.diff(line, axis=0).T) < 1.5)  # dense, no jumps
+    assert ext.width_px == pytest.approx(NEEDLE_DIAMETER_MM * 5.5, abs=1.5)
+    assert ext.mask.dtype == bool and ext.mask[int(round(line[200, 1])), int(round(line[200, 0]))]
+    # reversed axis: the same line, the other way round
+    rev = imaging.extract_needle(frontal_image, origin_px=origin, axis_deg=axis + 180.0)
+    np.testing.assert_allclose(rev.centerline_px[0], line[-1], atol=1e-6)
+
+
+def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, camera):
+    origin, axis = user_inputs(TRUTH, FRONTAL, camera)
+    px_per_mm = camera.camera_matrix[0, 0] / Z_FRONTAL_MM  # what the undistorted grid shows
+    gt = imaging.needle_ground_truth(frontal_image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera)
+    rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
+    print(f"\nfrontal view, calibrated camera: centerline RMS {rms:.3f} mm, tip error {tip:.3f} mm")
+    assert rms < 0.2 and tip < 0.2
+    assert gt.z_mm[0] == pytest.approx(0.0, abs=1e-9) and gt.origin_offset_mm < 0.1
+    assert np.all(np.diff(gt.z_mm) > 0)
+    np.testing.assert_allclose(np.hypot(np.diff(gt.z_mm), np.diff(gt.y_mm))[:-1], 0.5, rtol=0.02)
+    assert gt.y_mm[-1] < -5.0  # bends towards -y (image down): the curve, not only the axis
+    # the same image without undistortion is off by more than the bound: the calibration matters
+    origin_raw, axis_raw = user_inputs(TRUTH, FRONTAL, None)
+    raw = imaging.needle_ground_truth(frontal_image, origin_px=origin_raw, axis_deg=axis_raw, px_per_mm=px_per_mm)
+    assert centerline_errors(raw.z_mm, raw.y_mm, TRUTH)[0] > 0.3
+    flipped = imaging.needle_ground_truth(
+        frontal_image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera, flip_y=True
+    )
+    np.testing.assert_allclose(flipped.y_mm, -gt.y_mm)
+    assert gt.to_csv().splitlines()[0] == "z_mm,y_mm" and len(gt.to_csv().splitlines()) == len(gt.z_mm) + 1
+
+
+def test_ground_truth_from_a_board_in_the_tilted_needle_plane(camera):
+    image = render(phantom_scene(TRUTH_TILTED), *TILTED, seed=5)
+    board_image = render(checkerboard_scene(PLANE_BOARD, PLANE_SQUARE_MM), *TILTED, ss=2, seed=6)
+    origin, axis = user_inputs(TRUTH_TILTED, TILTED, camera)
+    gt = imaging.needle_ground_truth(
+        image, origin_px=origin, axis_deg=axis, board=PLANE_BOARD, square_mm=PLANE_SQUARE_MM,
+        board_image=board_image, camera=camera,
+    )
+    rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH_TILTED)
+    print(f"\ntilted view, board homography: centerline RMS {rms:.3f} mm, tip error {tip:.3f} mm")
+    assert rms < 0.2 and tip < 0.2
+    # a uniform scale cannot describe a tilted plane: the homography is what makes it accurate
+    scale = 1.0 / gt.frame.mm_per_px()
+    flat = imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=scale, camera=camera)
+    print("uniform scale instead:", centerline_errors(flat.z_mm, flat.y_mm, TRUTH_TILTED))
+    assert centerline_errors(flat.z_mm, flat.y_mm, TRUTH_TILTED)[1] > 0.5
+    with pytest.raises(InputFileError, match="no 11x7 checkerboard found"):
+        imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, board=PLANE_BOARD, square_mm=8.0)
+
+
+def test_gaps_are_bridged_and_spurs_ignored(camera):
+    image = render(phantom_scene(TRUTH, gap_z_mm=(38.0, 39.5), spur=True), *FRONTAL, seed=12)
+    origin, axis = user_inputs(TRUTH, FRONTAL, camera)
+    px_per_mm = camera.camera_matrix[0, 0] / Z_FRONTAL_MM
+    gt = imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera)
+    mask = gt.extraction.mask
+    assert cv2.connectedComponents(mask.astype(np.uint8))[0] - 1 == 2  # two pieces, one needle
+    rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
+    assert rms < 0.2 and tip < 0.2
+    with pytest.raises(InputFileError, match="2 separate dark regions"):
+        imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera, max_gap_px=3.0)
+
+
+def test_no_needle_fails_clearly():
+    image = render(phantom_scene(None), *FRONTAL, seed=13)
+    with pytest.raises(InputFileError, match="^phantom.png: no needle found"):
+        imaging.extract_needle(image, origin_px=(40, 140), source="phantom.png")
+    blank = np.random.default_rng(0).normal(200, 2, (120, 160))
+    with pytest.raises(InputFileError, match="no needle found"):
+        imaging.extract_needle(blank)
+
+
+def test_two_separate_blobs_fail_clearly():
+    image = render(phantom_scene(TRUTH, second_blob=True), *FRONTAL, seed=14)
+    with pytest.raises(InputFileError, match="found 2 separate dark regions"):
+        imaging.extract_needle(image, origin_px=(40, 140), axis_deg=4.0)
+
+
+@pytest.mark.parametrize("origin", [(-1.0, 100.0), (100.0, 360.0), (480.0, 10.0), (-30.0, -30.0)])
+def test_origin_outside_the_image_fails_clearly(frontal_image, origin):
+    with pytest.raises(InputFileError, match="^needle.png: origin .* px lies outside the 480x360 px image"):
+        imaging.needle_ground_truth(frontal_image, origin_px=origin, axis_deg=0.0, px_per_mm=5.5, source="needle.png")
+    with pytest.raises(InputFileError, match="lies outside"):
+        imaging.extract_needle(frontal_image, origin_px=origin)
+    with pytest.raises(InputFileError, match="not a finite position"):
+        imaging.extract_needle(frontal_image, origin_px=(float("nan"), 5.0))
+
+
+def test_bad_images_are_refused(tmp_path):
+    with pytest.raises(InputFileError, match="not found"):
+        imaging.read_image(tmp_path / "missing.png")
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"not an image")
+    with pytest.raises(InputFileError, match="junk.png: not an image"):
+        imaging.read_image(junk)
+    with pytest.raises(InputFileError, match="2D image"):
+        imaging.extract_needle(np.zeros(10))
+
+
+# --------------------------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------------------------
+def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys):
+    from needleshape.cli import main
+
+    paths = []
+    for i, view in enumerate(board_views):
+        paths.append(tmp_path / f"board{i}.png")
+        cv2.imwrite(str(paths[-1]), view)
+    camera_json = tmp_path / "camera.json"
+    assert main(["camera-calibrate", *map(str, paths), "--board", "9x6", "--square", "5", "-o", str(camera_json)]) == 0
+    assert "RMS reprojection error" in capsys.readouterr().out
+    cam = imaging.CameraCalibration.load(camera_json)
+    assert cam.rms_px < 0.2 and len(cam.views) == len(paths)
+
+    needle_png = tmp_path / "needle.png"
+    cv2.imwrite(str(needle_png), frontal_image)
+    origin, axis = user_inputs(TRUTH, FRONTAL, cam)
+    out, debug = tmp_path / "truth.csv", tmp_path / "debug"
+    args = ["extract-needle", str(needle_png), "--camera", str(camera_json),
+            "--px-per-mm", str(cam.camera_matrix[0, 0] / Z_FRONTAL_MM), "--origin-px", str(origin[0]), str(origin[1]),
+            "--axis-deg", str(axis), "-o", str(out), "--debug", str(debug)]
+    assert main(args) == 0
+    assert "points to" in capsys.readouterr().out
+    assert out.read_text().splitlines()[0] == "z_mm,y_mm"
+    zy = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert centerline_errors(zy[:, 0], zy[:, 1], TRUTH)[0] < 0.2
+    for name in ("mask", "skeleton", "overlay", "response", "image"):
+        picture = cv2.imread(str(debug / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        assert picture is not None and picture.shape[:2] == (SIZE[1], SIZE[0])
+
+
+def test_cli_errors_are_one_line_and_keep_outputs(tmp_path, capsys):
+    from needleshape.cli import main
+
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((120, 160), 200, np.uint8))
+    out = tmp_path / "truth.csv"
+    out.write_text("keep me\n")
+    code = main(["extract-needle", str(blank), "--px-per-mm", "5.5", "--origin-px", "10", "10", "--axis-deg", "0", "-o", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "blank.png: no needle found" in err
+    assert out.read_text() == "keep me\n"
+    code = main(["extract-needle", str(blank), "--px-per-mm", "5.5", "--origin-px", "500", "10", "--axis-deg", "0", "-o", str(out)])
+    assert code == 2 and "outside the 160x120 px image" in capsys.readouterr().err
+    code = main(["extract-needle", str(blank), "--board", "9x6", "--origin-px", "5", "5", "--axis-deg", "0", "-o", str(out)])
+    assert code == 2 and "--board needs --square" in capsys.readouterr().err
+    code = main(["extract-needle", str(blank), "--px-per-mm", "5.5", "--origin-px", "5", "5", "--axis-deg", "0", "-o", str(blank)])
+    assert code == 2 and "refusing to overwrite an input" in capsys.readouterr().err
+    code = main(["camera-calibrate", str(blank), "--board", "9x6", "--square", "5", "-o", str(tmp_path / "c.json")])
+    assert code == 2 and "found in 0 of 1 images" in capsys.readouterr().err
+    assert not (tmp_path / "c.json").exists()
+    with pytest.raises(SystemExit) as info:
+        main(["camera-calibrate", str(blank), "--board", "9by6", "--square", "5", "-o", "c.json"])
+    assert info.value.code == 2
