@@ -139,6 +139,61 @@ def _check_sample(needle, arr: np.ndarray, what: str) -> np.ndarray:
     return a.reshape(needle.n_channels, needle.n_aa)
 
 
+class CurvatureDecoder:
+    """Wavelengths -> curvatures for one needle and reference, as one precomputed linear map.
+
+    Temperature compensation and the per-AA calibration matrices are folded into one block matrix
+    K of shape (2 n_aa, n_channels n_aa), so that a sample costs one small matrix product (the
+    live pipeline's hot path); :func:`curvatures` uses the same map.
+
+    Parameters
+    ----------
+    needle : Needle
+    reference_nm : ndarray, shape (n_channels, n_aa), optional
+        Unstrained wavelengths; defaults to the needle's reference wavelengths.
+    """
+
+    def __init__(self, needle, reference_nm: np.ndarray | None = None) -> None:
+        if not needle.calibrated:
+            raise RecordingError(f"{needle.source}: the needle has no calibration matrices; calibrate it first")
+        if reference_nm is None:
+            if needle.reference_wavelengths_nm is None:
+                raise RecordingError(f"{needle.source}: no reference wavelengths (give a reference recording)")
+            reference_nm = needle.reference_wavelengths_nm
+        ref = _check_sample(needle, reference_nm, "reference")
+        if np.any(lost_peaks(ref)):
+            bad = [f"CH{c + 1}_AA{a + 1}" for c, a in zip(*np.nonzero(lost_peaks(ref)))]
+            raise RecordingError(f"reference: lost peaks (0 nm / NaN) at {', '.join(bad)}")
+        self.needle = needle
+        self.reference_nm = ref
+        n_c, n_a = needle.n_channels, needle.n_aa
+        # P: compensation as a linear map on one AA's channels, (n_cal, n_channels)
+        p = compensate_temperature(np.eye(n_c)[:, :, None], needle.central_core_channel)[:, :, 0].T
+        k = np.zeros((n_a, 2, n_c, n_a))
+        for a in range(n_a):
+            k[a, :, :, a] = needle.calibration[a] @ p * 1e-3  # 1/m -> 1/mm
+        self.matrix = k.reshape(2 * n_a, n_c * n_a)
+        self._ref_flat = ref.reshape(-1)
+        self._lo, self._hi = PLAUSIBLE_NM
+
+    def __call__(self, wavelengths_nm: np.ndarray) -> np.ndarray:
+        """Curvatures (n_aa, 2) in 1/mm of one sample (n_channels, n_aa); NaN rows for lost peaks."""
+        needle = self.needle
+        w = np.asarray(wavelengths_nm, dtype=float).reshape(-1)
+        if w.size != self._ref_flat.size:
+            raise RecordingError(
+                f"sample: {w.size} wavelengths, expected {self._ref_flat.size} "
+                f"({needle.n_channels} channels x {needle.n_aa} AAs)")
+        bad = ~((w >= self._lo) & (w <= self._hi))  # also catches NaN
+        d = w - self._ref_flat
+        if bad.any():
+            d = np.where(bad, 0.0, d)
+            out = (self.matrix @ d).reshape(needle.n_aa, 2)
+            out[bad.reshape(needle.n_channels, needle.n_aa).any(axis=0)] = np.nan
+            return out
+        return (self.matrix @ d).reshape(needle.n_aa, 2)
+
+
 def curvatures(needle, wavelengths_nm: np.ndarray, reference_nm: np.ndarray | None = None) -> np.ndarray:
     """Curvature (omega_1, omega_2) at each AA from one (averaged) sample.
 
@@ -155,19 +210,7 @@ def curvatures(needle, wavelengths_nm: np.ndarray, reference_nm: np.ndarray | No
     ndarray, shape (n_aa, 2)
         Curvature in **1/mm**; a row is NaN where any peak of that AA is lost.
     """
-    if not needle.calibrated:
-        raise RecordingError(f"{needle.source}: the needle has no calibration matrices; calibrate it first")
-    if reference_nm is None:
-        if needle.reference_wavelengths_nm is None:
-            raise RecordingError(f"{needle.source}: no reference wavelengths (give a reference recording)")
-        reference_nm = needle.reference_wavelengths_nm
-    w = _clean(_check_sample(needle, wavelengths_nm, "sample"))
-    ref = _check_sample(needle, reference_nm, "reference")
-    if np.any(lost_peaks(ref)):
-        raise RecordingError("reference: lost peaks (0 nm / NaN) in the reference wavelengths")
-    comp = compensate_temperature(w - ref, needle.central_core_channel)  # (n_cal, n_aa)
-    kappa_per_m = np.einsum("aij,ja->ai", needle.calibration, comp)
-    return kappa_per_m * 1e-3
+    return CurvatureDecoder(needle, reference_nm)(wavelengths_nm)
 
 
 def wavelengths_for_curvatures(needle, curvature_per_mm: np.ndarray, reference_nm: np.ndarray,

@@ -1,0 +1,126 @@
+"""``needleshape sense``: FBG recording -> needle shape CSV."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+
+import numpy as np
+
+from .. import fbg
+from .._io import atomic_write_text, check_output_path
+from ..baselines import METHODS
+from ..errors import DepthError, NeedleShapeError
+from ..needle import Needle, example_needle_path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sense", help="needle shape from an FBG recording",
+        description="Estimate the inserted needle's shape from FBG wavelengths (eqs. 1-9 of Kim et al.).")
+    p.add_argument("needle", metavar="NEEDLE", help="needle file (the lab's JSON or needleshape's own)")
+    p.add_argument("fbg", metavar="FBG", help="recording: interrogator log or CSV with CH{c}_AA{a} columns")
+    p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's reference wavelengths)")
+    p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: the recording's depth_mm column")
+    p.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle theta0 (deg), R(0) = Rot_x(theta0)")
+    p.add_argument("--method", choices=sorted(METHODS), default="lie-group")
+    p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
+    p.add_argument("--each", action="store_true", help="one shape per sample instead of the average of all samples")
+    p.add_argument("-o", "--output", metavar="SHAPE.csv", help="write the shape here (default: stdout)")
+    p.add_argument("--params-json", metavar="FILE", help="write kappa_c, w_init, cost, AAs used as JSON")
+    p.set_defaults(handler=run)
+
+
+def _model_kwargs(args, needle, depth_mm: float) -> dict:
+    """Keyword arguments of the model beyond the single layer (tissue, rotations)."""
+    return {}
+
+
+def run(args: argparse.Namespace) -> int:
+    needle = Needle.from_file(args.needle)
+    inputs = [args.needle, args.fbg, args.reference]
+    out = check_output_path(args.output, inputs) if args.output else None
+    pjson = check_output_path(args.params_json, inputs) if args.params_json else None
+    rec = fbg.read_recording(args.fbg, needle.n_channels, needle.n_aa)
+    if args.reference:
+        ref_rec = fbg.read_recording(args.reference, needle.n_channels, needle.n_aa)
+        reference = ref_rec.mean()
+        if np.isnan(reference).any():
+            bad = [f"CH{c + 1}_AA{a + 1}" for c, a in zip(*np.nonzero(np.isnan(reference)))]
+            raise NeedleShapeError(f"{args.reference}: peaks lost in every sample at {', '.join(bad)}")
+    else:
+        if needle.reference_wavelengths_nm is None:
+            raise NeedleShapeError(f"{args.needle}: the needle file has no reference wavelengths; give --reference REF")
+        reference = needle.reference_wavelengths_nm
+    decode = fbg.CurvatureDecoder(needle, reference)
+
+    if args.each:
+        samples = list(rec.wavelengths_nm)
+        depths = _depths(args, rec, len(samples))
+    else:
+        samples = [rec.mean()]
+        depths = _depths(args, rec, 1)
+    method = METHODS[args.method]
+    results = []
+    previous = None
+    for i, (sample, depth) in enumerate(zip(samples, depths)):
+        kappa = decode(sample)
+        kw = dict(theta0_deg=args.theta0, ds_mm=args.ds, **_model_kwargs(args, needle, depth))
+        if args.method == "lie-group" and previous is not None:
+            n_params = kw["intrinsic"].n_params if kw.get("intrinsic") is not None else 1
+            if previous.eta.size == 3 + n_params:
+                kw["x0"] = previous.eta  # warm start from the previous sample
+        try:
+            res = method(needle, kappa, depth, **kw)
+        except (TypeError, ValueError) as exc:
+            raise NeedleShapeError(f"sample {i + 1}: {exc}") from None
+        except NeedleShapeError as exc:
+            raise type(exc)(f"{args.fbg}: sample {i + 1}: {exc}" if args.each else f"{args.fbg}: {exc}") from None
+        if args.method == "lie-group" and not res.converged:
+            print(f"needleshape sense: warning: sample {i + 1}: the fit {res.message}", file=sys.stderr)
+        previous = res
+        results.append(res)
+    for note in needle.assumptions:
+        print(f"needleshape sense: note: {note}", file=sys.stderr)
+
+    text = _shape_csv(results, each=args.each)
+    if pjson is not None:
+        payload = [r.params() for r in results] if args.each else results[0].params()
+        atomic_write_text(pjson, json.dumps(payload, indent=2) + "\n")
+    if out is not None:
+        atomic_write_text(out, text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _depths(args, rec: fbg.Recording, n: int) -> list[float]:
+    if args.depth is not None:
+        return [args.depth] * n
+    if rec.depth_mm is None:
+        raise DepthError(f"{args.fbg}: no --depth given and the recording has no depth_mm column")
+    if n == 1:
+        if np.ptp(rec.depth_mm) > 1e-9:
+            raise DepthError(f"{args.fbg}: the depth changes during the recording ({rec.depth_mm.min()}-{rec.depth_mm.max()} mm); use --each or --depth")
+        return [float(rec.depth_mm[0])]
+    return [float(d) for d in rec.depth_mm]
+
+
+def _shape_csv(results, each: bool) -> str:
+    buf = io.StringIO()
+    buf.write(("sample," if each else "") + "s_mm,x_mm,y_mm,z_mm\n")
+    for i, r in enumerate(results):
+        table = np.column_stack([r.s_mm, r.positions_mm])
+        for row in table:
+            buf.write((f"{i + 1}," if each else "") + ",".join(f"{v:.6f}" for v in row) + "\n")
+    return buf.getvalue()
+
+
+def default_example() -> tuple[str, str, str]:
+    """The bundled needle and recordings (for the README's example)."""
+    from importlib import resources
+
+    base = resources.files("needleshape") / "data"
+    return str(example_needle_path()), str(base / "example_insertion.txt"), str(base / "example_reference.txt")
