@@ -495,3 +495,25 @@ def test_validation_decodes_like_fbg_curvatures(tmp_path):
         assert np.allclose(g.measured_mean_1_per_m, per_sample[:, g.aa - 1].mean(axis=0))
         err = np.linalg.norm(per_sample[:, g.aa - 1] - m.target_1_per_m[g.aa - 1], axis=1)
         assert g.vector_error_mean == pytest.approx(err.mean()) and g.vector_error_std == pytest.approx(err.std(ddof=1))
+
+
+def test_multicore_needle_with_central_core(tmp_path):
+    # 4 channels, channel 1 the central core: 3 compensated channels but only 2 bending directions
+    d = example_needle().to_dict()
+    rng = np.random.default_rng(3)
+    d.update(n_channels=4, central_core_channel=1)
+    for aa in d["active_areas"]:
+        aa["calibration_1_per_m_per_nm"] = rng.normal(0, 2, (2, 3)).tolist()
+    mcf = Needle.from_dict(d)
+    man = _write_jig(tmp_path, mcf, _plan())
+    res = cal.calibrate(man, mcf)
+    # exact on the directions bending excites: every validation curvature decoded without error
+    rep = cal.validate(man, res.needle)
+    assert all(g.vector_error_mean < 1e-6 for g in rep.groups)
+    assert res.needle.calibration.shape == (3, 2, 3) and np.all(np.isfinite(res.fit.condition_number))
+    # minimum norm: C's rows lie in the span of the shifts the calibration rows produced
+    for a in range(3):
+        shifts = np.stack([m.shift_nm[:, a] for m in res.measurements])
+        span = np.linalg.pinv(shifts) @ shifts
+        assert np.linalg.matrix_rank(shifts, tol=1e-9) == 2
+        assert np.allclose(res.needle.calibration[a] @ span, res.needle.calibration[a], atol=1e-8)

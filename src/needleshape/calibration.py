@@ -57,6 +57,8 @@ DEFAULT_ANGLE_CONVENTION = "-w2,+w1"
 _AXES = {"+w1": (1.0, 0.0), "-w1": (-1.0, 0.0), "+w2": (0.0, 1.0), "-w2": (0.0, -1.0)}
 _ROLES = ("reference", "calibration", "validation")
 _PLANES = ("xz", "yz")
+#: Singular values of the shift design matrix below this fraction of the largest are treated as 0.
+_RANK_TOL = 1e-9
 
 
 # ====================================================================== angle convention
@@ -462,8 +464,8 @@ class MatrixFit:
     residual_rms_1_per_m : ndarray, shape (n_aa,)
         Root mean square of the residual vector norm over the rows used (unweighted).
     condition_number : ndarray, shape (n_aa,)
-        Condition number of the (weighted) shift design matrix, restricted to the directions
-        temperature compensation leaves (the common mode is removed by construction).
+        Condition number of the (weighted) shift design matrix over the directions the data
+        determine (the common mode, removed by compensation, is never one of them).
     n_rows_used : ndarray of int, shape (n_aa,)
     """
 
@@ -489,8 +491,9 @@ def fit_calibration_matrices(shifts_nm: np.ndarray, curvature_1_per_m: np.ndarra
     """Fit kappa = C dlambda per AA by weighted least squares.
 
     The shifts are temperature-compensated, so they lie in a subspace of dimension r (2 for three
-    channels with the common mode removed). C is solved in that subspace and is therefore the
-    minimum-norm solution: its rows are orthogonal to the removed common mode, as the lab's are.
+    channels with the common mode removed). C is solved in that subspace as the minimum-norm
+    solution: its rows are orthogonal to the removed common mode, as the lab's are, and, with more
+    channels than bending directions (a multicore fibre), to shift directions no row excites.
 
     Parameters
     ----------
@@ -545,15 +548,18 @@ def fit_calibration_matrices(shifts_nm: np.ndarray, curvature_1_per_m: np.ndarra
                 "C's other row is undetermined (add rows at a perpendicular angle or plane)")
         z = (d[idx, :, a] @ q) * sw
         sz = np.linalg.svd(z, compute_uv=False)
-        if sz.size < r or sz[r - 1] <= 1e-9 * sz[0]:
+        # Bending excites two directions of shift space; more channels (a multicore fibre) add
+        # directions that only noise reaches. Two are needed; the rest is solved minimum-norm.
+        rank = int(np.sum(sz > _RANK_TOL * sz[0])) if sz.size and sz[0] > 0 else 0
+        if rank < 2:
             raise CalibrationError(
                 f"AA{a + 1}: the shifts of the {idx.size} usable rows ({', '.join(names[i] for i in idx[:3])}"
-                f"{', ...' if idx.size > 3 else ''}) span fewer than {r} independent directions; C is undetermined")
-        b, *_ = np.linalg.lstsq(z, kk, rcond=None)  # (r, 2)
+                f"{', ...' if idx.size > 3 else ''}) span {rank} direction(s), 2 are needed; C is undetermined")
+        b, *_ = np.linalg.lstsq(z, kk, rcond=_RANK_TOL)  # (r, 2), minimum norm
         cal[a] = (q @ b).T
         res[idx, a, :] = d[idx, :, a] @ cal[a].T - k[idx, a, :]
         rms[a] = float(np.sqrt(np.mean(np.sum(res[idx, a, :] ** 2, axis=1))))
-        cond[a] = float(sz[0] / sz[r - 1])
+        cond[a] = float(sz[0] / sz[rank - 1])
     return MatrixFit(cal, res, rms, cond, used)
 
 
@@ -976,7 +982,9 @@ def _true_beam_needle(needle: Needle) -> Needle:
     t = np.radians(8.0)
     rot = 1.1 * np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
     cal = np.einsum("ij,ajk->aik", rot, needle.calibration) @ (q @ q.T)
-    return replace(needle.with_calibration(cal), serial=f"{needle.serial}-beam-truth", source="<beam example truth>")
+    # only what the data depend on: the file must not change when the base needle's notes do
+    return replace(needle.with_calibration(cal), serial=f"{needle.serial}-beam-truth", source="<beam example truth>",
+                   assumptions=("synthetic: the base needle's matrices rotated by 8 deg and scaled by 1.1",), extra={})
 
 
 def make_beam_example(folder: str | os.PathLike, needle: Needle | None = None, *, seed: int = 0,
