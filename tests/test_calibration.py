@@ -517,3 +517,22 @@ def test_multicore_needle_with_central_core(tmp_path):
         span = np.linalg.pinv(shifts) @ shifts
         assert np.linalg.matrix_rank(shifts, tol=1e-9) == 2
         assert np.allclose(res.needle.calibration[a] @ span, res.needle.calibration[a], atol=1e-8)
+
+
+def test_set_column_pairs_references(tmp_path):
+    needle = example_needle()
+    man = _write_jig(tmp_path, needle, _plan())
+    # a second, different reference at 0 deg (another set), right after set A's own one
+    other = fbg.read_recording(tmp_path / "r00.txt", 3, 3).wavelengths_nm + np.array([0.2, -0.1, -0.1])[None, :, None]
+    fbg.write_interrogator_log(tmp_path / "refB.txt", other)
+    lines = man.read_text().splitlines()
+    lines.insert(2, "refB.txt,reference,0,0,10")
+    plain = tmp_path / "plain.csv"
+    plain.write_text("\n".join(lines) + "\n")
+    with_set = tmp_path / "sets.csv"
+    with_set.write_text("\n".join([lines[0] + ",set"] + [ln + (",B" if ln.startswith("refB") else ",A") for ln in lines[1:]]) + "\n")
+    exact = _truth(needle)
+    assert not np.allclose(cal.calibrate(plain, needle).needle.calibration, exact, atol=1e-3)  # paired with refB
+    res = cal.calibrate(with_set, needle)
+    assert np.allclose(res.needle.calibration, exact, atol=1e-8)
+    assert {m.reference_row.path.name for m in res.measurements if m.row.angle_deg == 0} == {"r00.txt"}

@@ -663,7 +663,8 @@ class ValidationGroup:
 
     Errors over every sample of every recording of the group (1/m, degrees): magnitude error
     ``|kappa| - k``, direction error (signed angle from the nominal direction to the measured
-    vector) and vector error ``|kappa - kappa_nominal|``.
+    vector, positive from omega_1 towards omega_2; NaN for a nominal curvature of 0) and vector
+    error ``|kappa - kappa_nominal|``.
     """
 
     aa: int
