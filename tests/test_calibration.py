@@ -452,6 +452,10 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1  # a missing recording or the wrong method: one line either way
     code, _, err = _run(capsys, "jig", man, "--needle", example_needle_path(), "-o", tmp_path / "no" / "x.json")
     assert code == 2 and err.count("\n") == 1
+    (tmp_path / "r02.txt").write_text((tmp_path / "r01.txt").read_text())
+    code, _, err = _run(capsys, "jig", man, "--needle", example_needle_path(), "-o", out,
+                        "--report", tmp_path / "rep.md", "--csv", tmp_path / "no" / "t.csv")
+    assert code == 2 and "output folder" in err and not out.exists() and not (tmp_path / "rep.md").exists()
 
 
 def test_cli_wrong_method_and_bad_options(tmp_path, capsys):
@@ -530,7 +534,8 @@ def test_set_column_pairs_references(tmp_path):
     plain = tmp_path / "plain.csv"
     plain.write_text("\n".join(lines) + "\n")
     with_set = tmp_path / "sets.csv"
-    with_set.write_text("\n".join([lines[0] + ",set"] + [ln + (",B" if ln.startswith("refB") else ",A") for ln in lines[1:]]) + "\n")
+    tagged = [lines[0] + ",set"] + [ln + (",B" if ln.startswith("refB") else ",A") for ln in lines[1:]]
+    with_set.write_text("\n".join(tagged) + "\n")
     exact = _truth(needle)
     assert not np.allclose(cal.calibrate(plain, needle).needle.calibration, exact, atol=1e-3)  # paired with refB
     res = cal.calibrate(with_set, needle)

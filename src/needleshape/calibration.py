@@ -529,7 +529,6 @@ def fit_calibration_matrices(shifts_nm: np.ndarray, curvature_1_per_m: np.ndarra
     q = _compensated_basis(n_channels, central_core_channel)
     if q.shape[0] != n_cal:
         raise CalibrationError(f"shifts have {n_cal} compensated channels, the needle layout gives {q.shape[0]}")
-    r = q.shape[1]
     cal = np.zeros((n_aa, 2, n_cal))
     res = np.full((n_rows, n_aa, 2), np.nan)
     rms = np.zeros(n_aa)

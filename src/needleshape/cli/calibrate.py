@@ -78,6 +78,9 @@ def _outputs(args, *paths) -> None:
         if p is None:
             continue
         check_output_path(p, inputs)
+        parent = p.parent if str(p.parent) else Path(".")
+        if not parent.is_dir():
+            raise NeedleShapeError(f"{p}: output folder {parent} does not exist")
         if p.resolve() in seen:
             raise NeedleShapeError(f"{p}: given as two different outputs")
         seen.add(p.resolve())
