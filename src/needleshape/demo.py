@@ -1,0 +1,711 @@
+"""The paper's experiments, end to end, on simulated insertions (``needleshape demo``).
+
+Kim et al. insert their needle (3 AAs at 70, 26 and 11 mm from the tip, calibration C1-C3) ten
+times each into soft, hard and soft-hard phantoms at L = 90 mm, and into single layers at 60 and
+120 mm, and compare the Lie-group model and the interpolation method with camera images. This
+module runs the same design with :mod:`needleshape.simulate` standing in for the phantoms: a
+Kirchhoff rod loaded by the tissue (no intrinsic curvature anywhere), read through the FBG forward
+model into interpolator logs, with needle files calibrated by a simulated jig and a simulated
+beam-theory experiment. Every trial goes through the same files and readers as real data:
+
+    log -> fbg.read_recording -> fbg.average -> fbg.curvatures -> estimate_shape / baselines
+        -> evaluate.compare with the image-like truth (z, y) and the exact 3D truth.
+
+As in the paper (Section IV), the initial rotation angle theta0 is fitted to the image truth for
+each trial (and, to be fair, for each method); the simulation also knows the true theta0, so the
+demo reports the errors with it too. Numbers are computed on every run, never stored.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from . import evaluate as ev
+from . import fbg
+from . import simulate as sm
+from ._io import atomic_write_bytes, atomic_write_text
+from .errors import NeedleShapeError
+from .needle import example_needle
+
+__all__ = ["Scenario", "SCENARIOS", "CALIBRATIONS", "TrialResult", "DemoResult", "run_demo", "fit_theta0"]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A tissue and an insertion depth (mm)."""
+
+    tissue: str
+    depth_mm: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.tissue}-{self.depth_mm:g}mm"
+
+    @property
+    def title(self) -> str:
+        return f"{self.tissue}, L = {self.depth_mm:g} mm"
+
+
+#: The paper's design: three tissues at 90 mm (Tables II-V), single layers at 60 and 120 mm (Fig. 10).
+SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("soft", 90.0), Scenario("hard", 90.0), Scenario("soft-hard", 90.0),
+    Scenario("soft", 60.0), Scenario("soft", 120.0), Scenario("hard", 60.0), Scenario("hard", 120.0),
+)
+CALIBRATIONS = ("jig", "beam")
+METHODS = ("model", "interpolation", "constant curvature")
+
+
+@dataclass(frozen=True, eq=False)
+class TrialResult:
+    """One method on one trial with one calibration.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    trial : needleshape.simulate.Trial
+    calibration : str
+    method : str
+        ``model``, ``interpolation`` or ``constant curvature``.
+    shape : ShapeResult
+        With the fitted theta0.
+    measured : ndarray, shape (n_aa, 2)
+        Curvatures read from the log with this calibration (1/mm).
+    theta0_deg : float
+        theta0 fitted to the image truth.
+    errors : ShapeErrors
+        Against the image-like truth (z, y), theta0 fitted (the paper's protocol).
+    errors_3d : ShapeErrors
+        Against the exact 3D truth, with the true theta0 (the FBG data alone).
+    errors_true_theta0 : ShapeErrors
+        Against the image-like truth with the simulation's true theta0.
+    shape_true_theta0 : ShapeResult
+        The shape with the true theta0.
+    """
+
+    scenario: Scenario
+    trial: sm.Trial
+    calibration: str
+    method: str
+    shape: object
+    measured: np.ndarray
+    theta0_deg: float
+    errors: ev.ShapeErrors
+    errors_3d: ev.ShapeErrors
+    errors_true_theta0: ev.ShapeErrors
+    shape_true_theta0: object = None
+
+    @property
+    def label(self) -> str:
+        return f"{self.method} ({self.calibration})"
+
+
+@dataclass(frozen=True, eq=False)
+class DemoResult:
+    """What :func:`run_demo` produced.
+
+    Attributes
+    ----------
+    out_dir : Path
+    results : list of TrialResult
+    tables : dict
+        Table name -> markdown.
+    files : list of Path
+        Every file written.
+    notes : list of str
+        How the run was done (fallbacks, protocol).
+    seconds : float
+    """
+
+    out_dir: Path
+    results: list
+    tables: dict
+    files: list
+    notes: list
+    seconds: float
+    kc_exponent: dict = field(default_factory=dict)
+
+    def select(self, scenario: Scenario | None = None, calibration: str | None = None,
+               method: str | None = None) -> list[TrialResult]:
+        return [r for r in self.results if (scenario is None or r.scenario == scenario)
+                and (calibration is None or r.calibration == calibration) and (method is None or r.method == method)]
+
+
+# ------------------------------------------------------------------------------------------- helpers
+class _Progress:
+    """A plain progress bar on a text stream (redrawn in place on a terminal)."""
+
+    def __init__(self, total: int, stream: TextIO | None, width: int = 30):
+        self.total, self.stream, self.width, self.done = total, stream, width, 0
+        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+
+    def step(self, what: str) -> None:
+        self.done += 1
+        if self.stream is None:
+            return
+        filled = int(self.width * self.done / self.total)
+        line = (f"[{'#' * filled}{'.' * (self.width - filled)}] {self.done}/{self.total} trials "
+                f"{time.perf_counter() - self.t0:5.1f} s  {what}")
+        if self.tty:
+            self.stream.write("\r" + line.ljust(90))
+            if self.done == self.total:
+                self.stream.write("\n")
+        elif self.done == self.total or self.done % 10 == 0:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def _rot_x(theta_rad: float) -> np.ndarray:
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def fit_theta0(positions_mm: np.ndarray, truth_yz: np.ndarray, *, bound_deg: float = 10.0) -> float:
+    """theta0 (deg) that best fits a shape computed with theta0 = 0 to in-plane truth (eq. 10).
+
+    R(0) = Rot_x(theta0) multiplies the whole solution of eqs. (6)-(8) from the left, so changing
+    theta0 rotates the shape rigidly about the x axis through the insertion point.
+    """
+    truth = ev.Truth(truth_yz)
+
+    def rmse(th_deg: float) -> float:
+        p = positions_mm @ _rot_x(math.radians(th_deg)).T
+        return ev.compare(p, truth).rmse_mm
+
+    res = minimize_scalar(rmse, bounds=(-bound_deg, bound_deg), method="bounded", options={"xatol": 1e-4})
+    return float(res.x)
+
+
+def _tissue_api():
+    """The layered-tissue module, if it has landed (kc scaling, eq. 3); else None."""
+    try:
+        from . import tissue  # noqa: F401
+    except ImportError:
+        return None
+    return tissue
+
+
+def _estimators(needle, scenario: Scenario, kc_layers: dict | None, notes: list[str]):
+    """Callables (curvatures, theta0_deg) -> ShapeResult for each method."""
+    from . import baselines
+    from .estimate import estimate_shape
+
+    depth = scenario.depth_mm
+    tissue = sm.tissue_preset(scenario.tissue)
+    model = lambda k, th: estimate_shape(needle, k, depth, theta0_deg=th)  # noqa: E731
+    if len(tissue.layers) > 1:
+        layered = _layered_model(needle, scenario, tissue, kc_layers, notes)
+        if layered is not None:
+            model = layered
+    return {
+        "model": model,
+        "interpolation": lambda k, th: baselines.interpolation_shape(needle, k, depth, theta0_deg=th),
+        "constant curvature": lambda k, th: baselines.constant_curvature_shape(needle, k, depth, theta0_deg=th),
+    }
+
+
+def _layered_model(needle, scenario, tissue, kc_layers, notes):
+    """The paper's double-layer procedure via needleshape.tissue, or None (single-layer fallback)."""
+    api = _tissue_api()
+    if api is None or kc_layers is None:
+        msg = (f"{scenario.title}: needleshape.tissue is not available, so the model fits a single layer "
+               "(kappa_c and omega_init) instead of eq. (3) with the layers' kappa_c")
+        if msg not in notes:
+            notes.append(msg)
+        return None
+    return _layered_with_api(api, needle, scenario, tissue, kc_layers, notes)
+
+
+def _layered_with_api(api, needle, scenario, tissue, kc_layers, notes):
+    from .estimate import estimate_shape
+
+    boundaries = tissue.boundaries_mm
+    names = [layer.name for layer in tissue.layers]
+    kc_90 = np.array([kc_layers[n] for n in names])
+    fn = getattr(api, "estimate_layered", None)
+    if fn is None:
+        msg = (f"{scenario.title}: needleshape.tissue has no estimate_layered(); the model fits a single layer")
+        if msg not in notes:
+            notes.append(msg)
+        return None
+    note = (f"{scenario.title}: model = eq. (3) with kappa_c of {', '.join(names)} from the single-layer "
+            f"trials at 90 mm (Table II means), scaled kc_i L_i / L by needleshape.tissue; omega_init fitted")
+    if note not in notes:
+        notes.append(note)
+    return lambda k, th: fn(needle, k, scenario.depth_mm, boundaries_mm=boundaries, kappa_c_ref=kc_90,
+                            reference_depth_mm=90.0, theta0_deg=th)
+
+
+def _write_fig(path: Path, fig) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+# ------------------------------------------------------------------------------------------- run
+def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, seed: int = 0, figures: bool = True,
+             progress: TextIO | None = sys.stderr, scenarios: Sequence[Scenario] = SCENARIOS,
+             stdout: TextIO | None = sys.stdout) -> DemoResult:
+    """Run the paper's experiment design on simulated data and write tables and figures.
+
+    Parameters
+    ----------
+    out_dir : path
+        Output folder (created). Layout: ``tables/`` (markdown + CSV), ``figures/`` (PNG),
+        ``data/`` (needle files, per-trial logs, truths and shapes), ``results.csv``, ``README.md``.
+    n_trials : int
+        Insertions per scenario (the paper: 10).
+    seed : int
+        Seed of everything random.
+    figures : bool
+        Write figures (needs matplotlib; without it the tables are still written).
+    progress : text stream or None
+        Where the progress bar goes.
+    scenarios : sequence of Scenario
+        Default :data:`SCENARIOS`; soft-hard needs soft and hard at 90 mm first for its kappa_c.
+    stdout : text stream or None
+        Where the tables and the closing file list are printed.
+
+    Returns
+    -------
+    DemoResult
+    """
+    t_start = time.perf_counter()
+    if n_trials < 2:
+        raise NeedleShapeError(f"demo: need at least 2 trials per scenario, got {n_trials}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for sub in ("tables", "figures", "data"):
+        (out / sub).mkdir(exist_ok=True)
+    files: list[Path] = []
+    notes: list[str] = [
+        "theta0 is fitted per trial and method to the image-like truth (the paper's protocol, Section IV); "
+        "'true theta0' tables use the simulation's value instead",
+        "truth: image-like (z, y) at 1 mm with 0.05 mm noise (eq. 10 RMSE, tip error); exact 3D truth for the 3D table",
+        "each method gets its own best theta0 (the paper does not say how its interpolation baseline was placed)",
+        "no rigid registration",
+    ]
+    base = example_needle()
+    ref = sm.default_reference_wavelengths(base)
+    physical = replace(base, reference_wavelengths_nm=ref)
+    needles = {c: sm.miscalibrate(physical, np.random.default_rng([seed, 100 + i]), c)
+               for i, c in enumerate(CALIBRATIONS)}
+    files.append(physical.save(out / "data" / "needle_true.json"))
+    for c, n in needles.items():
+        files.append(n.save(out / "data" / f"needle_{c}.json"))
+
+    bar = _Progress(n_trials * len(scenarios), progress)
+    results: list[TrialResult] = []
+    kc_layers: dict | None = None
+    for si, sc in enumerate(scenarios):
+        if sc.tissue == "soft-hard":
+            kc_layers = _kc_means(results, ("soft", "hard"))
+        tissue = sm.tissue_preset(sc.tissue)
+        rng = np.random.default_rng([seed, si])
+        estimators = {c: _estimators(needles[c], sc, kc_layers.get(c) if kc_layers else None, notes)
+                      for c in CALIBRATIONS}
+
+        def on_trial(trial, sc=sc, estimators=estimators):
+            folder = out / "data" / sc.name / f"trial_{trial.index:02d}"
+            folder.mkdir(parents=True, exist_ok=True)
+            sm.write_trial(folder, trial)
+            files.extend(sorted(folder.iterdir()))
+            # read back what was written: the demo uses the same path as real data
+            rec = fbg.read_recording(folder / "fbg.txt", physical.n_channels, physical.n_aa)
+            sample = rec.mean()
+            truth_yz, truth_3d = ev.Truth(trial.truth_yz, "image"), ev.Truth(trial.truth_xyz, "3d")
+            true_th = math.degrees(trial.insertion.theta0_rad)
+            for c in CALIBRATIONS:
+                k = fbg.curvatures(needles[c], sample, ref)
+                for m, fn in estimators[c].items():
+                    th = fit_theta0(fn(k, 0.0).positions_mm, trial.truth_yz)
+                    shape = fn(k, th)
+                    known = fn(k, true_th)
+                    label = f"{m} ({c})"
+                    results.append(TrialResult(
+                        sc, trial, c, m, shape, k, th,
+                        ev.compare(shape.positions_mm, truth_yz, s_mm=shape.s_mm, method=label),
+                        ev.compare(known.positions_mm, truth_3d, s_mm=known.s_mm, method=label),
+                        ev.compare(known.positions_mm, truth_yz, s_mm=known.s_mm, method=label), known))
+                    if m in ("model", "interpolation"):
+                        tag = m.split()[0]
+                        files.append(ev.write_shape(folder / f"shape_{tag}_{c}.csv", shape.s_mm, shape.positions_mm))
+            bar.step(sc.title)
+
+        sm.simulate_trials(physical, tissue, sc.depth_mm, n_trials, rng, reference_nm=ref, on_trial=on_trial)
+
+    tables, csvs, kc_exp = _tables(results, scenarios, n_trials)
+    for name, md in tables.items():
+        files.append(atomic_write_text(out / "tables" / f"{name}.md", md))
+    for name, text in csvs.items():
+        files.append(atomic_write_text(out / "tables" / f"{name}.csv", text))
+    files.append(atomic_write_text(out / "results.csv", _results_csv(results)))
+
+    fig_note = None
+    if figures:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            fig_note = "figures skipped: matplotlib is not installed (pip install needleshape[plot])"
+        else:
+            files.extend(_figures(results, out / "figures", scenarios))
+    else:
+        fig_note = "figures skipped (--no-figures)"
+    if fig_note:
+        notes.append(fig_note)
+
+    seconds = time.perf_counter() - t_start
+    body = "\n".join(tables.values())
+    readme = ("# needleshape demo: the experiments of Kim et al. on simulated insertions\n\n"
+              f"{n_trials} trials per scenario, seed {seed}, {seconds:.1f} s.\n\n## Notes\n\n"
+              + "".join(f"- {n}\n" for n in notes) + "\n## Tables\n\n" + body
+              + "\n## Files\n\n- `tables/`: the tables above, markdown and CSV\n- `figures/`: Figs. 7, 9, 10, 11, 12 "
+                "analogs (PNG)\n- `data/`: needle files (true, jig, beam) and per trial `fbg.txt` (interrogator log), "
+                "`truth_yz.csv`, `truth_xyz.csv`, `shape_true.csv`, `curvature_true.csv`, `shape_*.csv`\n"
+                "- `results.csv`: every trial, calibration and method\n")
+    files.append(atomic_write_text(out / "README.md", readme))
+    files.append(atomic_write_text(out / "tables.md", body))
+    result = DemoResult(out, results, tables, files, notes, seconds, kc_exp)
+    if stdout is not None:
+        stdout.write(body + "\n")
+        for n in notes:
+            stdout.write(f"note: {n}\n")
+        stdout.write(f"\n{len(results) // (len(CALIBRATIONS) * len(METHODS))} trials in {seconds:.1f} s. Files in {out}/:\n"
+                     f"  {out}/README.md      tables and notes\n"
+                     f"  {out}/tables/        {len(tables)} tables (.md and .csv)\n"
+                     + (f"  {out}/figures/       {len(list((out / 'figures').glob('*.png')))} figures (PNG)\n"
+                        if not fig_note else f"  ({fig_note})\n")
+                     + f"  {out}/data/          needle files, logs, truths, shapes per trial\n"
+                       f"  {out}/results.csv    every trial, calibration and method\n")
+        stdout.flush()
+    return result
+
+
+def _kc_means(results: list[TrialResult], tissues: Sequence[str]) -> dict | None:
+    """Mean fitted kappa_c of the single-layer trials at 90 mm, per calibration and tissue."""
+    out: dict = {}
+    for c in CALIBRATIONS:
+        out[c] = {}
+        for t in tissues:
+            kc = [r.shape.kappa_c[0] for r in results if r.calibration == c and r.method == "model"
+                  and r.scenario == Scenario(t, 90.0)]
+            if not kc:
+                return None
+            out[c][t] = float(np.mean(kc))
+    return out
+
+
+# ------------------------------------------------------------------------------------------- tables
+def _label_order(label: str) -> tuple:
+    method, cal = label.rsplit(" (", 1)
+    return METHODS.index(method), CALIBRATIONS.index(cal.rstrip(")"))
+
+
+def _error_table(results, sc: Scenario, attr: str, title: str, metrics=("tip_error_mm", "rmse_mm")):
+    errs = sorted((getattr(r, attr) for r in results if r.scenario == sc), key=lambda e: _label_order(e.method))
+    summ = ev.summarize(errs)
+    return ev.summary_markdown(summ, metrics, title=title), ev.summary_csv(summ, extra={"scenario": sc.name})
+
+
+def _fmt(values, digits=4, sci=False) -> str:
+    s = ev.Stat.of(values)
+    if s.n == 0:
+        return "-"
+    if sci:
+        return f"{s.mean:.4f} ± {s.std:.2e}"
+    return f"{s.mean:.{digits}f} ± {s.std:.{digits}f}"
+
+
+def _tables(results: list[TrialResult], scenarios: Sequence[Scenario], n_trials: int):
+    tables: dict[str, str] = {}
+    csvs: dict[str, str] = {}
+    have = set(scenarios)
+
+    def kc_of(sc, c):
+        return [r.shape.kappa_c[0] for r in results if r.scenario == sc and r.calibration == c and r.method == "model"
+                and r.shape.kappa_c.size]
+
+    # Table II: kappa_c at 90 mm
+    single = [t for t in ("soft", "hard") if Scenario(t, 90.0) in have]
+    if single:
+        lines = ["**Table II analog: kappa_c (mean ± std) [1/mm], L = 90 mm**", "",
+                 "| calibration | " + " | ".join(f"{t} phantom" for t in single) + " |",
+                 "| --- | " + " | ".join("---:" for _ in single) + " |"]
+        rows = ["calibration," + ",".join(f"{t}_mean,{t}_std" for t in single)]
+        for c in CALIBRATIONS:
+            lines.append(f"| {c} | " + " | ".join(_fmt(kc_of(Scenario(t, 90.0), c), sci=True) for t in single) + " |")
+            stats = [ev.Stat.of(kc_of(Scenario(t, 90.0), c)) for t in single]
+            rows.append(c + "," + ",".join(f"{s.mean:.6g},{s.std:.6g}" for s in stats))
+        tables["table2_kappa_c"] = "\n".join(lines) + "\n"
+        csvs["table2_kappa_c"] = "\n".join(rows) + "\n"
+
+    # Tables III (soft, hard) and IV (soft-hard): the paper's protocol, then true theta0, then 3D
+    names = {"soft": "Table III analog", "hard": "Table III analog (hard)", "soft-hard": "Table IV analog"}
+    for t in ("soft", "hard", "soft-hard"):
+        sc = Scenario(t, 90.0)
+        if sc not in have:
+            continue
+        md, text = _error_table(results, sc, "errors", f"{names[t]}: {sc.title}, theta0 fitted to the image")
+        tables[f"errors_{sc.name}"] = md
+        csvs[f"errors_{sc.name}"] = text
+    others = [sc for sc in scenarios if sc.depth_mm != 90.0]
+    if others:
+        tables["errors_depths"], csvs["errors_depths"] = _combined(
+            results, others, "errors", "Errors at other depths, theta0 fitted to the image")
+    tables["errors_fbg_only"], csvs["errors_fbg_only"] = _combined(
+        results, scenarios, "errors_true_theta0",
+        "FBG data alone: the simulation's true theta0, no truth used (in-plane, eq. 10)")
+    tables["errors_3d"], csvs["errors_3d"] = _combined(
+        results, [sc for sc in scenarios if sc.depth_mm == 90.0] or list(scenarios), "errors_3d",
+        "Against the exact 3D truth, true theta0 (out-of-plane included)",
+        metrics=("tip_distance_mm", "rmse_3d_mm", "max_error_mm"))
+    tables["verdict"] = _verdict(results, scenarios)
+
+    # Table V: theta0
+    tissues = [t for t in ("soft", "hard", "soft-hard") if Scenario(t, 90.0) in have]
+    if tissues:
+        def th(c, t, true=False):
+            rs = [r for r in results if r.scenario == Scenario(t, 90.0) and r.method == "model"
+                  and (true or r.calibration == c)]
+            if true:
+                rs = [r for r in rs if r.calibration == CALIBRATIONS[0]]
+                vals = [math.degrees(r.trial.insertion.theta0_rad) for r in rs]
+            else:
+                vals = [r.theta0_deg for r in rs]
+            s = ev.Stat.of(vals)
+            return s
+        lines = ["**Table V analog: theta0 statistics, mean (standard deviation) [deg], model**", "",
+                 "| | " + " | ".join(f"{t} [°]" for t in tissues) + " |", "| --- | " + " | ".join("---:" for _ in tissues) + " |"]
+        rows = ["row," + ",".join(f"{t}_mean,{t}_std" for t in tissues)]
+        for c, true in [(c, False) for c in CALIBRATIONS] + [("true (simulation)", True)]:
+            stats = [th(c, t, true) for t in tissues]
+            lines.append(f"| {c} | " + " | ".join(f"{s.mean:.4f}({s.std:.4f})" for s in stats) + " |")
+            rows.append(c + "," + ",".join(f"{s.mean:.6g},{s.std:.6g}" for s in stats))
+        tables["table5_theta0"] = "\n".join(lines) + "\n"
+        csvs["table5_theta0"] = "\n".join(rows) + "\n"
+
+    # kappa_c against L (Fig. 10's question): constant, ~L or ~L^2?
+    kc_exp: dict = {}
+    depth_t = [t for t in ("soft", "hard") if sum(1 for sc in scenarios if sc.tissue == t) >= 2]
+    if depth_t:
+        lines = ["**kappa_c against L (Fig. 10 check), jig calibration**", "",
+                 "| tissue | " + " | ".join(f"L = {d:g} mm" for d in (60.0, 90.0, 120.0)) + " | exponent p (kc ~ L^p) | closest hypothesis |",
+                 "| --- | ---: | ---: | ---: | ---: | --- |"]
+        rows = ["tissue,depth_mm,kappa_c_mean,kappa_c_std,n"]
+        for t in depth_t:
+            ds = sorted(sc.depth_mm for sc in scenarios if sc.tissue == t)
+            means = []
+            cells = []
+            for d in (60.0, 90.0, 120.0):
+                vals = kc_of(Scenario(t, d), "jig") if d in ds else []
+                s = ev.Stat.of(vals)
+                cells.append(_fmt(vals, sci=True) if vals else "-")
+                if vals:
+                    means.append((d, s.mean))
+                    rows.append(f"{t},{d:g},{s.mean:.6g},{s.std:.6g},{s.n}")
+            dd, mm = np.array(means).T
+            p = float(np.polyfit(np.log(dd), np.log(mm), 1)[0])
+            kc_exp[t] = p
+            hyp = min((0, "constant"), (1, "kc ~ L"), (2, "kc ~ L^2"), key=lambda h: abs(h[0] - p))[1]
+            lines.append(f"| {t} | " + " | ".join(cells) + f" | {p:.2f} | {hyp} |")
+        tables["kappa_c_vs_L"] = "\n".join(lines) + "\n"
+        csvs["kappa_c_vs_L"] = "\n".join(rows) + "\n"
+    return tables, csvs, kc_exp
+
+
+def _combined(results, scenarios, attr: str, title: str, metrics=("tip_error_mm", "rmse_mm")):
+    """One table over several scenarios: a row per (scenario, method)."""
+    lines = [f"**{title}**", "", "| scenario | method | n | " + " | ".join(ev.METRICS[m] for m in metrics) + " |",
+             "| --- | --- | ---: | " + " | ".join("---:" for _ in metrics) + " |"]
+    text = []
+    for sc in scenarios:
+        errs = sorted((getattr(r, attr) for r in results if r.scenario == sc), key=lambda e: _label_order(e.method))
+        summ = ev.summarize(errs)
+        for su in summ:
+            lines.append(f"| {sc.title} | {su.method} | {su.n_trials} | "
+                         + " | ".join(su.stats[m].format() for m in metrics) + " |")
+        csv_text = ev.summary_csv(summ, extra={"scenario": sc.name})
+        text.append(csv_text if not text else csv_text.split("\n", 1)[1])
+    return "\n".join(lines) + "\n", "".join(text)
+
+
+def _mean_metric(results, sc, c, m, attr, metric):
+    return ev.Stat.of(getattr(getattr(r, attr), metric) for r in results
+                      if r.scenario == sc and r.calibration == c and r.method == m).mean
+
+
+def _verdict(results, scenarios) -> str:
+    """Where the model's mean RMSE beats the interpolation's, per protocol (computed, not asserted)."""
+    lines = ["**Model against interpolation: mean RMSE (eq. 10), lower is better**", "",
+             "| scenario | calibration | theta0 fitted: model / interpolation [mm] | true theta0: model / interpolation [mm] |",
+             "| --- | --- | ---: | ---: |"]
+    wins = {"errors": 0, "errors_true_theta0": 0}
+    total = 0
+    for sc in scenarios:
+        for c in CALIBRATIONS:
+            cells = []
+            for attr in ("errors", "errors_true_theta0"):
+                a = _mean_metric(results, sc, c, "model", attr, "rmse_mm")
+                b = _mean_metric(results, sc, c, "interpolation", attr, "rmse_mm")
+                wins[attr] += int(a < b)
+                cells.append(f"{a:.4f} / {b:.4f}{' (model)' if a < b else ''}")
+            total += 1
+            lines.append(f"| {sc.title} | {c} | " + " | ".join(cells) + " |")
+    lines += ["", f"The model has the lower mean RMSE in {wins['errors']} of {total} cases with theta0 fitted and "
+              f"{wins['errors_true_theta0']} of {total} with the true theta0."]
+    return "\n".join(lines) + "\n"
+
+
+def _results_csv(results: list[TrialResult]) -> str:
+    lines = ["scenario,trial,calibration,method,theta0_fit_deg,theta0_true_deg,kappa_c_per_mm,tip_error_mm,rmse_mm,"
+             "rmse_3d_mm,tip_distance_3d_mm,tip_error_true_theta0_mm,rmse_true_theta0_mm"]
+    for r in results:
+        kc = r.shape.kappa_c[0] if getattr(r.shape, "kappa_c", np.empty(0)).size else math.nan
+        lines.append(",".join([r.scenario.name, str(r.trial.index), r.calibration, r.method] + [
+            f"{v:.6g}" for v in (r.theta0_deg, math.degrees(r.trial.insertion.theta0_rad), kc, r.errors.tip_error_mm,
+                                 r.errors.rmse_mm, r.errors_3d.rmse_3d_mm, r.errors_3d.tip_distance_mm,
+                                 r.errors_true_theta0.tip_error_mm, r.errors_true_theta0.rmse_mm)]))
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------------- figures
+_COLOURS = {"jig": "black", "beam": "tab:blue"}
+_MARKERS = {"jig": "o", "beam": "s"}
+
+
+def _picked(results, sc, n=5):
+    trials = sorted({r.trial.index for r in results if r.scenario == sc})
+    return trials[:n]
+
+
+def _get(results, sc, idx, c, m):
+    for r in results:
+        if r.scenario == sc and r.trial.index == idx and r.calibration == c and r.method == m:
+            return r
+    return None
+
+
+def _curvature_figure(results, sc, path):
+    from matplotlib.figure import Figure
+
+    picks = _picked(results, sc)
+    fig = Figure(figsize=(10, 2.1 * len(picks) + 0.6))
+    axes = fig.subplots(len(picks), 2, squeeze=False, sharex=True)
+    for row, idx in enumerate(picks):
+        for col, (comp, name) in enumerate(((0, "ω_x"), (1, "ω_y"))):
+            ax = axes[row, col]
+            truth = _get(results, sc, idx, "jig", "model").trial.rod
+            ax.plot(truth.s_mm, truth.curvature[:, comp] * 1e3, color="0.6", lw=1, ls=":", label="true (simulation)")
+            for c in CALIBRATIONS:
+                r = _get(results, sc, idx, c, "model")
+                ax.plot(r.shape.s_mm, r.shape.curvature[:, comp] * 1e3, color=_COLOURS[c], lw=1.4, label=f"model ({c})")
+                ax.plot(r.shape.aa_s_mm, r.shape.measured[:, comp] * 1e3, _MARKERS[c], mfc="none",
+                        color=_COLOURS[c], label=f"FBG ({c})")
+            ax.set_ylabel(f"{name} [1/m]")
+            ax.set_title(f"trial {idx}", fontsize=8, loc="left")
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("s [mm]")
+    axes[0, 1].legend(fontsize=7, loc="best")
+    fig.suptitle(f"Curvature along the needle, {sc.title} (cf. Fig. 7 / 11)")
+    fig.tight_layout()
+    return _write_fig(path, fig)
+
+
+def _shape_figure(results, sc, path):
+    from matplotlib.figure import Figure
+
+    picks = _picked(results, sc)
+    fig = Figure(figsize=(10, 2.1 * len(picks) + 0.6))
+    axes = fig.subplots(len(picks), 2, squeeze=False, sharex=True)
+    for row, idx in enumerate(picks):
+        ref = _get(results, sc, idx, "jig", "model")
+        for col, (comp, name) in enumerate(((1, "y"), (0, "x"))):
+            ax = axes[row, col]
+            if comp == 1:
+                tz, tv = ref.trial.truth_yz[::3, 0], ref.trial.truth_yz[::3, 1]
+                ax.plot(tz, tv, "o", ms=3, mfc="none", color="tab:green", label="truth (image)")
+            else:
+                tz, tv = ref.trial.truth_xyz[::3, 2], ref.trial.truth_xyz[::3, 0]
+                ax.plot(tz, tv, "o", ms=3, mfc="none", color="tab:green", label="truth (3D)")
+            for c in CALIBRATIONS:
+                r = _get(results, sc, idx, c, "model")
+                ax.plot(r.shape.positions_mm[:, 2], r.shape.positions_mm[:, comp], color=_COLOURS[c], lw=1.4,
+                        label=f"model ({c})")
+            r = _get(results, sc, idx, "jig", "interpolation")
+            ax.plot(r.shape.positions_mm[:, 2], r.shape.positions_mm[:, comp], color="tab:red", ls="--", lw=1.2,
+                    label="interpolation (jig)")
+            ax.set_ylabel(f"{name} [mm]")
+            ax.set_title(f"trial {idx}, {name}z plane", fontsize=8, loc="left")
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("z [mm]")
+    axes[0, 0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"Needle shapes, {sc.title} (cf. Fig. 9 / 12)")
+    fig.tight_layout()
+    return _write_fig(path, fig)
+
+
+def _kc_figure(results, scenarios, path):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4))
+    ax, ax2 = fig.subplots(1, 2)
+    for t, colour in (("soft", "tab:blue"), ("hard", "tab:red")):
+        ds = sorted(sc.depth_mm for sc in scenarios if sc.tissue == t)
+        if len(ds) < 2:
+            continue
+        mean, std = [], []
+        for d in ds:
+            kc = [r.shape.kappa_c[0] for r in results if r.scenario == Scenario(t, d) and r.method == "model"
+                  and r.calibration == "jig"]
+            mean.append(np.mean(kc))
+            std.append(np.std(kc, ddof=1))
+        ax.errorbar(ds, mean, yerr=std, fmt="o", color=colour, capsize=3, label=f"{t}: fitted kc")
+        if 90.0 in ds:
+            k90 = mean[ds.index(90.0)]
+            grid = np.linspace(min(ds), max(ds), 50)
+            for p, ls in ((0, ":"), (1, "-"), (2, "--")):
+                ax.plot(grid, k90 * (grid / 90.0) ** p, ls, color=colour, lw=0.8, label=f"{t}: kc ~ L^{p}")
+    ax.set_xlabel("L [mm]")
+    ax.set_ylabel("kc [1/mm]")
+    ax.set_title("kc against insertion depth (jig)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    for d, ls in ((60.0, ":"), (90.0, "-"), (120.0, "--")):
+        sc = Scenario("soft", d)
+        if sc not in scenarios:
+            continue
+        r = _get(results, sc, 1, "jig", "model")
+        ax2.plot(r.shape.positions_mm[:, 2], r.shape.positions_mm[:, 1], ls, color="black", label=f"model, L = {d:g}")
+        ax2.plot(r.trial.truth_yz[::4, 0], r.trial.truth_yz[::4, 1], "o", ms=3, mfc="none", color="tab:green")
+    ax2.set_xlabel("z [mm]")
+    ax2.set_ylabel("y [mm]")
+    ax2.set_title("soft tissue, trial 1 at each depth (circles: truth)")
+    ax2.legend(fontsize=7)
+    ax2.grid(alpha=0.3)
+    fig.suptitle("Fig. 10 analog")
+    fig.tight_layout()
+    return _write_fig(path, fig)
+
+
+def _figures(results, folder: Path, scenarios) -> list[Path]:
+    out = []
+    for t, (fc, fs) in (("soft", ("fig7", "fig9")), ("soft-hard", ("fig11", "fig12"))):
+        sc = Scenario(t, 90.0)
+        if sc in scenarios:
+            out.append(_curvature_figure(results, sc, folder / f"{fc}_curvature_{t}.png"))
+            out.append(_shape_figure(results, sc, folder / f"{fs}_shapes_{t}.png"))
+    if sum(1 for sc in scenarios if sc.tissue == "soft") >= 2:
+        out.append(_kc_figure(results, scenarios, folder / "fig10_kappa_c_vs_L.png"))
+    return out
