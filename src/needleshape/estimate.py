@@ -511,7 +511,7 @@ def _scipy_solve(x, free, lo, hi, prior, grid, b, step, theta, phi_sens, meas, s
     if var.size != free.size:
         raise EstimationError("a free parameter has equal lower and upper bounds")
     res = least_squares(lambda z: both(z)[0], start, jac=lambda z: both(z)[1], bounds=(lo[free], hi[free]),
-                        method="trf", xtol=xtol, ftol=ftol, gtol=1e-15, max_nfev=max_iter, x_scale="jac")
+                        method="trf", xtol=xtol, ftol=ftol, gtol=1e-15, max_nfev=max_iter)
     full[free] = res.x
     r = both(res.x)[0][:m2]
     return full.copy(), r, 0.5 * float(r @ r), int(res.nfev), res.status > 0

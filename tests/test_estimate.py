@@ -1,0 +1,144 @@
+import numpy as np
+import pytest
+
+from needleshape import estimate, fbg, rod
+from needleshape.baselines import constant_curvature_shape, interpolation_shape
+from needleshape.errors import DepthError, EstimationError
+from needleshape.needle import example_needle
+
+
+def measured(needle, eta, depth, theta0=0.0):
+    """Curvatures at the AAs of the model itself (fine grid, exact interpolation)."""
+    s = needle.aa_s_mm(depth)
+    sol = rod.integrate(eta[:3], eta[3], depth, needle.stiffness, ds_mm=0.01, theta0_rad=theta0)
+    k = np.stack([np.interp(s, sol.s_mm, sol.curvature[:, j]) for j in range(2)], axis=1)
+    k[s <= 0] = 0.0  # not inserted: whatever the sensor reads is not used
+    return k
+
+
+def test_recovers_eta_from_model_data(needle_0004):
+    eta = np.array([0.0021, 0.0008, 0.0004, 0.0019])
+    res = estimate.estimate_shape(needle_0004, measured(needle_0004, eta, 120.0), 120.0)
+    assert res.converged
+    np.testing.assert_allclose(res.eta, eta, rtol=2e-4, atol=2e-8)  # np.interp at 0.01 mm limits this
+    assert res.aa_used.tolist() == [0, 1, 2, 3]
+    assert res.cost < 1e-16
+
+
+def test_full_pipeline_planar_closed_form(needle_0004):
+    # wavelengths built so the calibration decodes to w1 = kc (1 - s/L)^2, w2 = 0 at the AAs
+    L, kc = 90.0, 0.002
+    s = needle_0004.aa_s_mm(L)
+    k = np.zeros((4, 2))
+    k[:, 0] = np.where(s > 0, kc * (1 - s / L) ** 2, 0.0)
+    ref = np.linspace(1530, 1565, 12).reshape(3, 4)
+    w = fbg.wavelengths_for_curvatures(needle_0004, k, ref, temperature_shift_nm=0.3)
+    res = estimate.estimate_shape(needle_0004, fbg.curvatures(needle_0004, w, ref), L)
+    assert np.linalg.norm(res.tip_mm - [0, -4.048126, 89.895883]) < 5e-3  # 5 um
+    np.testing.assert_allclose(res.eta, [kc, 0, 0, kc], atol=1e-9)
+    assert res.s_mm[0] == 0 and res.s_mm[-1] == L
+
+
+def test_numba_and_scipy_find_the_same_minimum(needle_0004):
+    rng = np.random.default_rng(3)
+    k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), 100.0)
+    k += 2e-5 * rng.standard_normal(k.shape)
+    a = estimate.estimate_shape(needle_0004, k, 100.0, solver="numba")
+    b = estimate.estimate_shape(needle_0004, k, 100.0, solver="scipy")
+    assert a.converged and b.converged
+    assert a.cost == pytest.approx(b.cost, rel=1e-6)
+    np.testing.assert_allclose(a.eta, b.eta, rtol=1e-5, atol=1e-9)
+
+
+def test_fit_grid_is_converged(needle_0004):
+    k = measured(needle_0004, np.array([0.003, -0.001, 0.001, 0.0025]), 110.0)
+    coarse = estimate.estimate_shape(needle_0004, k, 110.0, fit_ds_mm=2.0)
+    fine = estimate.estimate_shape(needle_0004, k, 110.0, fit_ds_mm=0.25)
+    np.testing.assert_allclose(coarse.eta, fine.eta, rtol=1e-8, atol=1e-12)
+
+
+def test_weights_scale_residuals_linearly(needle_0004):
+    rng = np.random.default_rng(4)
+    k = measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 120.0) + 1e-5 * rng.standard_normal((4, 2))
+    w = np.array([0.1, 0.2, 0.3, 0.4])
+    res = estimate.estimate_shape(needle_0004, k, 120.0, weights=w)
+    sol_pred = (res.residuals.reshape(-1, 2) / np.sqrt(w[res.aa_used])[:, None]) + res.measured
+    # the unweighted prediction equals the model's curvature at the AAs
+    s = res.aa_s_mm
+    model = np.stack([np.interp(s, res.s_mm, res.curvature[:, j]) for j in range(2)], axis=1)
+    np.testing.assert_allclose(sol_pred, model, atol=1e-7)
+    # zero weight removes an AA
+    res0 = estimate.estimate_shape(needle_0004, k, 120.0, weights=[0, 1, 1, 1])
+    assert 0 not in res0.aa_used
+
+
+def test_warm_start_and_stream(needle_0004):
+    k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), 90.0)
+    cold = estimate.estimate_shape(needle_0004, k, 90.0)
+    warm = estimate.estimate_shape(needle_0004, k * 1.001, 90.0, x0=cold.eta)
+    colder = estimate.estimate_shape(needle_0004, k * 1.001, 90.0)
+    assert warm.iterations < colder.iterations
+    np.testing.assert_allclose(warm.eta, colder.eta, rtol=1e-6, atol=1e-10)
+    est = estimate.ShapeEstimator(needle_0004)
+    first = est.update(k, 90.0)
+    second = est.update(k, 90.0)
+    assert second.iterations <= 1 and np.allclose(first.eta, second.eta)
+
+
+def test_fixed_kappa_fits_w_init_only(needle_0004):
+    k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), 90.0)
+    res = estimate.estimate_shape(needle_0004, k, 90.0, kappa_c=0.0015)
+    assert res.kappa_c.tolist() == [0.0015]
+    assert res.converged
+
+
+def test_lost_peak_aa_is_left_out(needle_0004):
+    k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), 120.0)
+    k[2] = np.nan
+    res = estimate.estimate_shape(needle_0004, k, 120.0)
+    assert 2 not in res.aa_used and "AA 3 left out" in res.message
+
+
+def test_one_aa_is_underdetermined_but_regularised(needle_0004):
+    k = measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 20.0)
+    res = estimate.estimate_shape(needle_0004, k, 20.0)
+    assert res.aa_used.tolist() == [3] and "prior" in res.message
+    assert np.all(np.isfinite(res.positions_mm))
+
+
+def test_baselines_share_the_output_format(needle_0004):
+    k = measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 90.0)
+    model = estimate.estimate_shape(needle_0004, k, 90.0)
+    for fn in (interpolation_shape, constant_curvature_shape):
+        res = fn(needle_0004, k, 90.0)
+        assert res.positions_mm.shape == model.positions_mm.shape
+        assert res.s_mm[-1] == 90.0 and np.all(np.isfinite(res.positions_mm))
+    # the interpolation passes through the AA curvatures and is zero at the tip
+    interp = interpolation_shape(needle_0004, k, 90.0)
+    at = np.stack([np.interp(interp.aa_s_mm, interp.s_mm, interp.curvature[:, j]) for j in range(2)], 1)
+    np.testing.assert_allclose(at, interp.measured, atol=1e-12)
+    assert interp.curvature[-1, 0] == 0.0
+    const = constant_curvature_shape(needle_0004, k, 90.0)
+    assert np.ptp(const.curvature[:, 0]) < 1e-15
+
+
+@pytest.mark.parametrize("depth, err, msg", [
+    (0.0, DepthError, "> 0"),
+    (-3.0, DepthError, "> 0"),
+    (float("nan"), DepthError, "> 0"),
+    (200.0, DepthError, "exceeds the needle length"),
+    (5.0, DepthError, "no active area"),
+])
+def test_bad_depths(needle_0004, depth, err, msg):
+    with pytest.raises(err, match=msg):
+        estimate.estimate_shape(needle_0004, np.zeros((4, 2)), depth)
+
+
+def test_bad_shapes_and_all_lost():
+    n = example_needle()
+    with pytest.raises(EstimationError, match="expected \\(3, 2\\)"):
+        estimate.estimate_shape(n, np.zeros((4, 2)), 90.0)
+    with pytest.raises(EstimationError, match="lost peak"):
+        estimate.estimate_shape(n, np.full((3, 2), np.nan), 90.0)
+    with pytest.raises(EstimationError, match="solver"):
+        estimate.estimate_shape(n, np.zeros((3, 2)), 90.0, solver="magic")

@@ -1,0 +1,361 @@
+"""The live pipeline: reference capture, shapes per sample, depth sources, faults (reconnect,
+stale stream, lost peaks, malformed frames, silent depth source), recording and replay, publishing.
+
+Sessions run against the simulated interrogators on loopback for about a second each."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from needleshape import fbg
+from needleshape.cli import main as cli_main
+from needleshape.errors import InputFileError, NeedleShapeError
+from needleshape.interrogators import HyperionClient, HyperionSimulator, PeakFrame, SM130Client, SM130Simulator
+from needleshape.interrogators import hyperion
+from needleshape.interrogators.scenario import Scenario, ScenarioSource
+from needleshape.live import DepthReading, FixedDepth, LiveSession, ScheduleDepth, ShapePipeline, StreamDepth
+from needleshape.needle import example_needle
+
+h5py = pytest.importorskip("h5py")
+websockets = pytest.importorskip("websockets")
+
+from needleshape.live.recording import Recorder, replay  # noqa: E402
+from needleshape.live.server import ShapeServer  # noqa: E402
+
+DEPTH = 90.0
+
+
+@pytest.fixture(scope="module")
+def needle():
+    return example_needle()
+
+
+@pytest.fixture(scope="module")
+def source(needle):
+    return ScenarioSource(needle, Scenario.steady(DEPTH))
+
+
+def frames_of(wavelengths, t0=0.0, rate=1000.0):
+    return [PeakFrame.from_channels(list(w), t0 + i / rate) for i, w in enumerate(wavelengths)]
+
+
+def config_for(pipeline):
+    return {"reference_samples": pipeline.reference_samples, "window_nm": None, "ds_mm": pipeline.ds_mm,
+            "theta0_deg": pipeline.theta0_deg, "kappa_c": None,
+            "initial_reference_nm": None if pipeline.reference_nm is None else pipeline.reference_nm.tolist()}
+
+
+# -- pipeline ------------------------------------------------------------------------------------------
+def test_reference_capture_then_shape_matches_the_rod(needle, source):
+    rng = np.random.default_rng(1)
+    straight = source.reference_nm + rng.normal(0, 2e-4, (20, *source.reference_nm.shape))
+    straight[3, 1, 2] = np.nan  # a lost peak during the capture is ignored, not averaged as 0
+    pipe = ShapePipeline(needle, reference_samples=20)
+    assert pipe.capturing
+    frames = [PeakFrame.from_channels([row[np.isfinite(row)] for row in w], i * 1e-3) for i, w in enumerate(straight)]
+    out = [pipe.process(f, DepthReading(DEPTH)) for f in frames]
+    assert all(o is None for o in out) and not pipe.capturing
+    assert np.allclose(pipe.reference_nm, np.nanmean(straight, axis=0), atol=1e-12)
+    bent = source.clean_wavelengths(0.0)
+    shape = pipe.process(PeakFrame.from_channels(list(bent), 1.0), DepthReading(DEPTH))
+    truth = source.solve(DEPTH)[1]
+    assert shape.index == 20 and shape.flags == ()
+    assert np.linalg.norm(shape.tip_mm - truth.tip_mm) < 0.05  # reference noise only
+    assert shape.tip_mm[1] < -1.0  # eq. 2 bends the needle towards -y
+
+
+def test_lost_peak_leaves_its_aa_out_and_is_flagged(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = source.clean_wavelengths(0.0)
+    peaks = list(wl)
+    peaks[2] = wl[2][[0, 2]]  # channel 3 lost the grating of AA 2
+    shape = pipe.process(PeakFrame.from_channels(peaks, 0.0), DepthReading(DEPTH))
+    assert "lost_peaks" in shape.flags
+    assert np.isnan(shape.wavelengths_nm[2, 1]) and np.isnan(shape.curvatures[1]).all()
+    assert 1 not in shape.result.aa_used.tolist() and shape.result.aa_used.size == 2
+    full = pipe.process(PeakFrame.from_channels(list(wl), 0.001), DepthReading(DEPTH))
+    assert full.flags == () and full.result.aa_used.size == 3
+
+
+def test_temperature_drift_is_compensated(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = source.clean_wavelengths(0.0)
+    a = pipe.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    b = pipe.process(PeakFrame.from_channels(list(wl + 0.8), 0.001), DepthReading(DEPTH))  # +0.8 nm on every grating
+    assert np.allclose(a.curvatures, b.curvatures, atol=1e-12)
+    assert np.linalg.norm(a.tip_mm - b.tip_mm) < 1e-6
+
+
+def test_no_aa_inserted_gives_a_flagged_sample_not_an_exception(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    shape = pipe.process(PeakFrame.from_channels(list(source.reference_nm), 0.0), DepthReading(5.0))
+    assert "estimation_failed" in shape.flags and shape.result is None and "active area" in shape.message
+    assert np.isnan(shape.tip_mm).all()
+
+
+def test_theta0_from_the_depth_source_rotates_the_shape(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = list(source.clean_wavelengths(0.0))
+    a = pipe.process(PeakFrame.from_channels(wl, 0.0), DepthReading(DEPTH, 0.0))
+    b = pipe.process(PeakFrame.from_channels(wl, 0.001), DepthReading(DEPTH, 90.0))
+    assert b.theta0_deg == 90.0
+    # R0 = Rot_x(90 deg) turns the insertion direction from +z to -y
+    assert b.tip_mm[1] < -80 and abs(a.tip_mm[2] - b.tip_mm[2]) > 50
+
+
+# -- depth sources -------------------------------------------------------------------------------------
+def test_schedule_depth(tmp_path):
+    p = tmp_path / "sched.csv"
+    p.write_text("time_s,depth_mm,theta0_deg\n0,30,0\n2,90,10\n")
+    s = ScheduleDepth(p)
+    assert s.read(1.0) == DepthReading(60.0, 5.0, False)
+    assert s.read(5.0).depth_mm == 90.0
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,d\n0,1\n")
+    with pytest.raises(InputFileError, match="time_s,depth_mm"):
+        ScheduleDepth(bad)
+    bad.write_text("time_s,depth_mm\n0,abc\n")
+    with pytest.raises(InputFileError, match="non-numeric"):
+        ScheduleDepth(bad)
+    with pytest.raises(InputFileError, match="not found"):
+        ScheduleDepth(tmp_path / "missing.csv")
+    with pytest.raises(NeedleShapeError):
+        FixedDepth(-3)
+
+
+def test_stream_depth_parses_lines_and_goes_stale():
+    s = StreamDepth("tcp://127.0.0.1:9", stale_after_s=0.5)
+    assert s.read(0.0) is None
+    s.feed(b'{"depth_mm": 42.5, "theta0_deg": 3}\n')
+    for junk in (b"not json", b'{"depth": 1}', b'{"depth_mm": -4}', b"[1, 2]"):
+        s.feed(junk)
+    assert s.bad_messages == 4 and s.messages == 1
+    assert s.read(0.0) == DepthReading(42.5, 3.0, False)
+    s.last_message -= 0.6  # as if the stage had been silent for 0.6 s
+    assert s.read(0.0) == DepthReading(42.5, 3.0, True)
+    for bad in ("http://x:1", "tcp://host", "udp://:5"):
+        with pytest.raises(NeedleShapeError):
+            StreamDepth(bad)
+
+
+# -- sessions ------------------------------------------------------------------------------------------
+async def _stage_server(lines_then_silence):
+    async def serve(reader, writer):
+        for line in lines_then_silence:
+            writer.write(line)
+            await writer.drain()
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(10)
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    return server, server.sockets[0].getsockname()[1]
+
+
+def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_path):
+    path = tmp_path / "run.h5"
+    received = []
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        server = ShapeServer("127.0.0.1", 0)
+        recorder = Recorder(path, needle, config_for(pipe))
+        async with HyperionSimulator(source, rate_hz=1000) as sim:
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, FixedDepth(DEPTH),
+                                  recorder=recorder, server=server)
+            task = asyncio.create_task(session.run(1.2))
+            await asyncio.sleep(0.2)
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes") as ws:
+                t_end = time.perf_counter() + 0.5
+                while time.perf_counter() < t_end:
+                    received.append(json.loads(await asyncio.wait_for(ws.recv(), 1.0)))
+            await task
+        return session
+
+    session = asyncio.run(main())
+    assert session.samples > 900 and session.shapes == session.samples  # nothing dropped
+    assert session.processing_errors == 0 and session.bad_frames == 0
+    assert len(session.latencies_s) == session.shapes
+    shapes = [m for m in received if m["type"] == "shape"]
+    statuses = [m for m in received if m["type"] == "status"]
+    print(len(shapes), len(statuses), [ (m["type"], m.get("index"), m.get("stale"), m.get("connected")) for m in received[:12]])
+    assert len(shapes) > 300 and statuses and statuses[-1]["connected"] and statuses[-1]["reference"] == "ready"
+    idx = [m["index"] for m in shapes]
+    assert idx == list(range(idx[0], idx[0] + len(idx)))  # a full-rate subscriber sees every shape in order
+    m = shapes[-1]
+    for key in ("time_s", "depth_mm", "tip_mm", "points_mm", "kappa_c_per_mm", "w_init_per_mm",
+                "aa_curvature_per_mm", "curvature_per_mm", "flags", "latency_ms"):
+        assert key in m
+    assert m["depth_mm"] == DEPTH and np.allclose(m["tip_mm"], source.solve(DEPTH)[1].tip_mm, atol=0.01)
+    assert np.allclose(m["points_mm"][-1], m["tip_mm"], atol=1e-3)
+    # the recording holds every raw sample and shape; replay recomputes the same shapes
+    assert path.exists() and not path.with_name(path.name + ".partial").exists()
+    with h5py.File(path) as f:
+        assert f["raw/timestamp_s"].shape[0] == session.samples
+        assert f["shapes/index"].shape[0] == session.shapes
+        assert np.all(np.diff(f["raw/timestamp_s"][:]) > 0)
+    result = replay(path)
+    assert len(result.shapes) == session.shapes
+    assert result.max_tip_difference_mm < 1e-9
+    out = tmp_path / "shapes.csv"
+    assert cli_main(["replay", str(path), "-o", str(out), "--every", "100"]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "sample,s_mm,x_mm,y_mm,z_mm" and len(lines) > 100
+    assert cli_main(["replay", str(path), "-o", str(path)]) == 2  # never overwrite the input
+
+
+def test_session_survives_simulator_kill_and_restart(needle, source, tmp_path):
+    path = tmp_path / "restart.h5"
+    statuses = []
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        sim = HyperionSimulator(source, rate_hz=1000)
+        await sim.start()
+        port = sim.port
+        session = LiveSession(lambda: HyperionClient("127.0.0.1", port, timeout_s=0.3), pipe, FixedDepth(DEPTH),
+                              recorder=Recorder(path, needle, config_for(pipe)))
+        session._publish_status_orig = session._publish_status
+
+        def spy():
+            statuses.append(session.status())
+            session._publish_status_orig()
+
+        session._publish_status = spy
+        task = asyncio.create_task(session.run(2.6))
+        await asyncio.sleep(0.6)
+        before = session.shapes
+        await sim.stop()  # the instrument dies
+        await asyncio.sleep(0.8)
+        during = session.shapes
+        sim2 = HyperionSimulator(source, rate_hz=1000, port=port)
+        await sim2.start()
+        await task
+        await sim2.stop()
+        return session, before, during
+
+    session, before, during = asyncio.run(main())
+    assert before > 300 and session.shapes > during + 300  # it came back and went on
+    assert session.reconnects == 1 and session.connection_errors
+    assert any(not s["connected"] for s in statuses) and any(s["stale"] for s in statuses[1:])
+    assert statuses[-1]["connected"]
+    reconnected = [s for s in [session.last_shape] if s]  # the flag is on the first shape after it
+    with h5py.File(path) as f:
+        flags = f["shapes/flags"][:]
+        events = [json.loads(e)["event"] for e in f["events"].asstr()[:]]
+        assert f["raw/timestamp_s"].shape[0] == session.samples
+    assert np.count_nonzero(flags & 4) == 1  # exactly one shape flagged "reconnected"
+    assert events[:1] == ["connected"] and "disconnected" in events and "stale" in events
+    assert events.count("connected") == 2
+    assert replay(path).max_tip_difference_mm < 1e-9
+    assert reconnected
+
+
+def test_session_marks_stale_stream_and_silent_depth_source(needle, source):
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        stage, stage_port = await _stage_server([b'{"depth_mm": 90.0}\n', b"garbage\n", b'{"depth_mm": 90.0}\n'])
+        depth = StreamDepth(f"tcp://127.0.0.1:{stage_port}", stale_after_s=0.3)
+        async with HyperionSimulator(source, rate_hz=1000) as sim:
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, depth)
+            task = asyncio.create_task(session.run(2.0))
+            await asyncio.sleep(1.0)
+            stale_depth = session.last_shape
+            async with HyperionClient("127.0.0.1", sim.port) as ctl:
+                await ctl.enable_streaming(False)  # the instrument stops sending: the stream goes quiet
+            await asyncio.sleep(0.8)
+            stale = session.stale, session.connected
+            await task
+        stage.close()
+        return session, depth, stale_depth, stale
+
+    session, depth, stale_depth, (stale, connected) = asyncio.run(main())
+    assert depth.messages == 2 and depth.bad_messages == 1
+    assert "depth_stale" in stale_depth.flags and stale_depth.depth_mm == 90.0  # held, flagged
+    assert stale and connected  # still connected, but marked stale
+
+
+def test_session_on_malformed_frames_keeps_going(needle, source):
+    good = [hyperion.encode_response(hyperion.encode_peaks(PeakFrame.from_channels(list(source.clean_wavelengths(0)), 100 + i * 1e-3), 1))
+            for i in range(400)]
+    bad = hyperion.encode_response(hyperion.encode_peaks(PeakFrame.from_channels(list(source.clean_wavelengths(0)), 0.0), 1)[:-5])
+    out_of_step = struct.pack("<BBHI", 0, 0, 0, 0x7FFFFFFF)
+    connections = []
+
+    async def serve_stream(reader, writer):
+        connections.append(writer)
+        writer.write(b"".join(good[:100]) + bad + b"".join(good[100:200]) + out_of_step + b"".join(good[200:]))
+        await writer.drain()
+        await asyncio.sleep(5)
+
+    async def serve_command(reader, writer):
+        try:
+            while True:
+                _, _, n, m = struct.unpack("<BBHI", await reader.readexactly(8))
+                await reader.readexactly(n + m)
+                writer.write(hyperion.encode_response(message="ok"))
+        except asyncio.IncompleteReadError:
+            pass
+
+    async def main():
+        cmd = await asyncio.start_server(serve_command, "127.0.0.1", 0)
+        port = cmd.sockets[0].getsockname()[1]
+        stream = await asyncio.start_server(serve_stream, "127.0.0.1", port + 1)
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        session = LiveSession(lambda: HyperionClient("127.0.0.1", port), pipe, FixedDepth(DEPTH))
+        await session.run(0.8)
+        cmd.close()
+        stream.close()
+        return session
+
+    session = asyncio.run(main())
+    # frames before the out-of-step header, then a reconnection that delivers the whole burst again
+    assert len(connections) >= 2 and session.reconnects >= 1
+    assert session.bad_frames >= 2 and session.processing_errors == 0
+    assert session.shapes == session.samples >= 200 + 400
+
+
+def test_sm130_session_with_lost_peaks(needle):
+    src = ScenarioSource(needle, Scenario.steady(DEPTH, lost_peak_probability=0.05, noise_nm=2e-4, seed=3))
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=src.reference_nm)
+        pipe.warm_up(DEPTH)
+        shapes = []
+        async with SM130Simulator(src, rate_hz=1000) as sim:
+            session = LiveSession(lambda: SM130Client("127.0.0.1", sim.port), pipe, FixedDepth(DEPTH), on_shape=shapes.append)
+            await session.run(0.8)
+        return session, shapes
+
+    session, shapes = asyncio.run(main())
+    assert session.shapes == session.samples > 400
+    lost = [s for s in shapes if "lost_peaks" in s.flags]
+    # P(some of 9 peaks lost) = 1 - 0.95**9 = 37 %
+    assert 0.25 < len(lost) / len(shapes) < 0.5
+    assert all(s.result is not None for s in lost)
+    truth = src.solve(DEPTH)[1].tip_mm
+    assert max(np.linalg.norm(s.tip_mm - truth) for s in shapes) < 1.0
+
+
+def test_live_cli_rejects_bad_arguments(tmp_path, capsys):
+    from needleshape.needle import example_needle_path
+
+    assert cli_main(["live", "--interrogator", "ftp://x", "--needle", str(example_needle_path()), "--depth", "90"]) == 2
+    assert "unknown interrogator protocol" in capsys.readouterr().err
+    bogus = tmp_path / "x.h5"
+    bogus.write_text("not hdf5")
+    assert cli_main(["replay", str(bogus)]) == 2
+    assert "not an HDF5 recording" in capsys.readouterr().err
+    scen = tmp_path / "s.json"
+    scen.write_text('{"keyframes": [[0, 10]], "warp": 9}')
+    with pytest.raises(InputFileError, match="unknown scenario keys"):
+        Scenario.from_file(scen)
