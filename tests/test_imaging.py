@@ -204,6 +204,12 @@ def user_inputs(truth: NeedleTruth, pose, camera) -> tuple[np.ndarray, float]:
     return px[0], math.degrees(math.atan2(-d[1], d[0]))
 
 
+def user_scale(truth: NeedleTruth, pose, camera) -> float:
+    """px/mm as a user reads it off the undistorted grid: a 50 mm span along the needle."""
+    px = imaging.undistort_points(project(truth.to_plane(np.array([[0.0, 0.0], [50.0, 0.0]])), *pose), camera)
+    return float(np.hypot(*(px[1] - px[0]))) / 50.0
+
+
 def centerline_errors(z_mm: np.ndarray, y_mm: np.ndarray, truth: NeedleTruth) -> tuple[float, float]:
     """RMS distance (mm) of the points from the true inserted centerline, and the tip error (mm)."""
     from scipy.spatial import cKDTree
@@ -361,7 +367,7 @@ def test_extraction_orders_the_needle_and_finds_its_width(frontal_image):
 
 def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, camera):
     origin, axis = user_inputs(TRUTH, FRONTAL, camera)
-    px_per_mm = camera.camera_matrix[0, 0] / Z_FRONTAL_MM  # what the undistorted grid shows
+    px_per_mm = user_scale(TRUTH, FRONTAL, camera)
     gt = imaging.needle_ground_truth(frontal_image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera)
     rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
     print(f"\nfrontal view, calibrated camera: centerline RMS {rms:.3f} mm, tip error {tip:.3f} mm")
@@ -404,7 +410,7 @@ def test_ground_truth_from_a_board_in_the_tilted_needle_plane(camera):
 def test_gaps_are_bridged_and_spurs_ignored(camera):
     image = render(phantom_scene(TRUTH, gap_z_mm=(38.0, 39.5), spur=True), *FRONTAL, seed=12)
     origin, axis = user_inputs(TRUTH, FRONTAL, camera)
-    px_per_mm = camera.camera_matrix[0, 0] / Z_FRONTAL_MM
+    px_per_mm = user_scale(TRUTH, FRONTAL, camera)
     gt = imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera)
     mask = gt.extraction.mask
     assert cv2.connectedComponents(mask.astype(np.uint8))[0] - 1 == 2  # two pieces, one needle
@@ -421,6 +427,15 @@ def test_no_needle_fails_clearly():
     blank = np.random.default_rng(0).normal(200, 2, (120, 160))
     with pytest.raises(InputFileError, match="no needle found"):
         imaging.extract_needle(blank)
+
+
+def test_threshold_can_be_set(frontal_image):
+    ext = imaging.extract_needle(frontal_image, axis_deg=4.0, threshold=90.0)
+    assert ext.threshold == 90.0 and ext.contrast > 90.0
+    auto = imaging.extract_needle(frontal_image, axis_deg=4.0)
+    assert ext.mask.sum() < auto.mask.sum()  # a higher threshold keeps less of the blurred edge
+    with pytest.raises(InputFileError, match="no needle found"):
+        imaging.extract_needle(frontal_image, threshold=400.0)
 
 
 def test_two_separate_blobs_fail_clearly():
@@ -471,7 +486,7 @@ def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys
     origin, axis = user_inputs(TRUTH, FRONTAL, cam)
     out, debug = tmp_path / "truth.csv", tmp_path / "debug"
     args = ["extract-needle", str(needle_png), "--camera", str(camera_json),
-            "--px-per-mm", str(cam.camera_matrix[0, 0] / Z_FRONTAL_MM), "--origin-px", str(origin[0]), str(origin[1]),
+            "--px-per-mm", str(user_scale(TRUTH, FRONTAL, cam)), "--origin-px", str(origin[0]), str(origin[1]),
             "--axis-deg", str(axis), "-o", str(out), "--debug", str(debug)]
     assert main(args) == 0
     assert "points to" in capsys.readouterr().out
