@@ -27,6 +27,10 @@ W_BOUND = 0.1
 KC_BOUNDS = (0.0, 0.1)
 #: Integration step inside the fit (mm); see :func:`estimate_shape`.
 FIT_DS_MM = 2.0
+#: Default optimiser tolerances: relative step of eta, relative decrease of the cost. 1e-7 of eta is
+#: four orders below what 1 pm of interrogator noise moves it.
+XTOL = 1e-7
+FTOL = 1e-10
 #: Weight of the prior rows added when fewer curvatures than free parameters are measured.
 PRIOR_WEIGHT = 1e-3
 
@@ -236,7 +240,7 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
     jac = np.empty((m2, n))
     residual_jacobian(x, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac)
     cost = 0.5 * np.dot(r, r)
-    lam = 1e-3
+    lam = 1e-6  # near-linear problem: start close to Gauss-Newton, back off on failure
     rn = np.empty(m2)
     jn = np.empty((m2, n))
     it = 0
@@ -442,7 +446,7 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
 def estimate_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
                    fit_ds_mm: float | None = FIT_DS_MM, intrinsic: rod.Intrinsic | None = None, weights=None,
                    x0=None, kappa_c=None, bounds=None, solver: str = "numba", max_iter: int = 100,
-                   xtol: float = 1e-8, ftol: float = 1e-10) -> ShapeResult:
+                   xtol: float = XTOL, ftol: float = FTOL) -> ShapeResult:
     """Fit eta = [omega_init, kappa_c] to the measured curvatures (eq. 9) and return the shape.
 
     Parameters
@@ -556,7 +560,7 @@ class ShapeEstimator:
         setup = self._setup_for(depth_mm)
         prev = self.previous
         x0 = prev.eta if prev is not None and prev.eta.size == 3 + setup.n_params else None
-        result = _solve(setup, self.needle, curvatures, x0, "numba", 100, 1e-8, 1e-10)
+        result = _solve(setup, self.needle, curvatures, x0, "numba", 100, XTOL, FTOL)
         self.previous = result
         return result
 

@@ -1,0 +1,122 @@
+import hashlib
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from needleshape import fbg, rod
+from needleshape.cli import main
+from needleshape.cli.sense import default_example
+from needleshape.needle import Needle
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_sense_on_the_bundled_example(tmp_path, capsys):
+    needle, rec, ref = default_example()
+    out = tmp_path / "shape.csv"
+    pj = tmp_path / "p.json"
+    code, _, err = run(["sense", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out), "--params-json", str(pj)], capsys)
+    assert code == 0, err
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert out.read_text().splitlines()[0] == "s_mm,x_mm,y_mm,z_mm"
+    assert table[0].tolist() == [0, 0, 0, 0] and table[-1, 0] == 90.0
+    assert table.shape == (181, 4)
+    params = json.loads(pj.read_text())
+    assert params["converged"] and params["aa_used"] == [1, 2, 3]
+    # the example was generated with kc = 0.0017 1/mm and theta0 = 1.3 deg
+    assert params["kappa_c_per_mm"][0] == pytest.approx(0.0017, rel=0.05)
+
+
+def test_each_sample_and_methods(tmp_path, capsys):
+    needle, rec, ref = default_example()
+    code, out, err = run(["sense", needle, rec, "--reference", ref, "--depth", "90", "--each", "--ds", "1"], capsys)
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[0] == "sample,s_mm,x_mm,y_mm,z_mm"
+    assert len(lines) == 1 + 100 * 91
+    for method in ("interpolation", "constant-curvature"):
+        code, out, err = run(["sense", needle, rec, "--reference", ref, "--depth", "90", "--method", method], capsys)
+        assert code == 0 and out.splitlines()[0] == "s_mm,x_mm,y_mm,z_mm"
+
+
+def test_depth_from_csv_column(tmp_path, capsys, needle_0004):
+    ref = np.linspace(1530, 1565, 12).reshape(3, 4)
+    sol = rod.integrate([0.002, 0, 0], 0.002, 95.0, needle_0004.stiffness)
+    s = needle_0004.aa_s_mm(95.0)
+    k = np.stack([np.interp(s, sol.s_mm, sol.curvature[:, j]) for j in range(2)], 1)
+    w = fbg.wavelengths_for_curvatures(needle_0004, k, ref)
+    fbg.write_csv(tmp_path / "r.csv", fbg.Recording(np.stack([w, w]), np.array([0.0, 0.001]), np.array([95.0, 95.0])))
+    fbg.write_csv(tmp_path / "ref.csv", fbg.Recording(ref[None]))
+    code, out, err = run(["sense", needle_0004.source, str(tmp_path / "r.csv"), "--reference", str(tmp_path / "ref.csv")], capsys)
+    assert code == 0, err
+    assert float(out.splitlines()[-1].split(",")[0]) == 95.0
+
+
+def digest(p):
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("case", ["depth0", "deep", "shallow", "channels", "garbage", "missing", "nan_ref", "badjson", "noref"])
+def test_bad_input_one_line_no_traceback_output_untouched(tmp_path, capsys, case):
+    needle, rec, ref = default_example()
+    out = tmp_path / "shape.csv"
+    out.write_text("keep me\n")
+    args = ["sense", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out)]
+    if case == "depth0":
+        args[args.index("--depth") + 1] = "0"
+    elif case == "deep":
+        args[args.index("--depth") + 1] = "500"
+    elif case == "shallow":
+        args[args.index("--depth") + 1] = "5"
+    elif case == "channels":
+        bad = tmp_path / "bad.txt"
+        bad.write_text("12-00-00.000000: 1550.1, 1550.2\n")
+        args[2] = str(bad)
+    elif case == "garbage":
+        bad = tmp_path / "bad.txt"
+        bad.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+        args[2] = str(bad)
+    elif case == "missing":
+        args[2] = str(tmp_path / "nope.txt")
+    elif case == "nan_ref":
+        bad = tmp_path / "ref.txt"
+        bad.write_text("12-00-00.000000: " + ", ".join(["0"] + ["1550"] * 8) + "\n")
+        args[4] = str(bad)
+    elif case == "badjson":
+        bad = tmp_path / "n.json"
+        bad.write_text('{"length": 200, "# channels": 3,')
+        args[1] = str(bad)
+    elif case == "noref":
+        args = ["sense", needle, rec, "--depth", "90", "-o", str(out)]
+    before = digest(out)
+    code, stdout, err = run(args, capsys)
+    assert code != 0
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err and err.startswith("needleshape sense: error:")
+    assert digest(out) == before
+
+
+def test_output_may_not_be_an_input(tmp_path, capsys):
+    needle, rec, ref = default_example()
+    copy = tmp_path / "rec.txt"
+    copy.write_bytes(open(rec, "rb").read())
+    before = digest(copy)
+    code, _, err = run(["sense", needle, str(copy), "--reference", ref, "--depth", "90", "-o", str(copy)], capsys)
+    assert code != 0 and "overwrite" in err
+    assert digest(copy) == before
+
+
+def test_console_script_and_usage_errors():
+    r = subprocess.run([sys.executable, "-m", "needleshape", "sense"], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "required" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "needleshape", "bench", "--json", "-n", "200"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    result = json.loads(r.stdout)
+    assert result["median_us"] > 0 and result["p99_us"] >= result["median_us"]
