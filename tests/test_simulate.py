@@ -22,18 +22,18 @@ def one_layer(q=0.0, k=0.0, f=0.0):
 def test_uniform_load_matches_euler_bernoulli():
     q = 1e-4  # small: linear theory holds
     r = sm.solve_rod(NEEDLE.stiffness, L, one_layer(q=q))
-    assert r.tip_mm[1] == pytest.approx(-q * L**4 / (8 * EI), rel=2e-3)
+    assert r.tip_mm[1] == pytest.approx(-q * L**4 / (8 * EI), rel=1e-4)
     # M(s) = q (L - s)^2 / 2: the paper's eq. (2) analogy
     expected = q * (L - r.s_mm) ** 2 / (2 * EI)
-    assert np.max(np.abs(r.curvature[:, 0] - expected)) < 2e-3 * expected[0]
+    assert np.max(np.abs(r.curvature[:, 0] - expected)) < 1e-4 * expected[0]
     assert np.allclose(r.positions_mm[:, 0], 0.0, atol=1e-12)
 
 
 def test_tip_force_matches_euler_bernoulli():
     f = 1e-3
     r = sm.solve_rod(NEEDLE.stiffness, L, one_layer(f=f))
-    assert r.tip_mm[1] == pytest.approx(-f * L**3 / (3 * EI), rel=2e-3)
-    assert r.curvature[0, 0] == pytest.approx(f * L / EI, rel=2e-3)
+    assert r.tip_mm[1] == pytest.approx(-f * L**3 / (3 * EI), rel=1e-4)
+    assert r.curvature[0, 0] == pytest.approx(f * L / EI, rel=1e-4)
 
 
 def test_elastic_foundation_matches_hetenyi_semi_infinite_beam():
@@ -42,7 +42,7 @@ def test_elastic_foundation_matches_hetenyi_semi_infinite_beam():
     k = 4 * EI * lam**4
     p = 0.01
     r = sm.solve_rod(NEEDLE.stiffness, L, one_layer(k=k, f=p))
-    assert r.tip_mm[1] == pytest.approx(-2 * p * lam / k, rel=5e-3)
+    assert r.tip_mm[1] == pytest.approx(-2 * p * lam / k, rel=1e-3)
 
 
 def test_end_moment_gives_exact_circle_at_large_deflection():
