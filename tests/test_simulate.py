@@ -161,3 +161,13 @@ def test_bad_depth():
         sm.solve_rod(NEEDLE.stiffness, -1.0)
     with pytest.raises(NeedleShapeError):
         sm.simulate_insertion(NEEDLE, sm.TISSUES["soft"], 500.0)
+
+
+def test_uncalibrated_needle_cannot_be_simulated():
+    from dataclasses import replace
+
+    bare = replace(NEEDLE, calibration=np.zeros_like(NEEDLE.calibration), calibrated=False)
+    with pytest.raises(NeedleShapeError, match="no calibration"):
+        sm.simulate_trials(bare, sm.TISSUES["soft"], 90.0, 1, np.random.default_rng(0))
+    with pytest.raises(NeedleShapeError, match="no calibration"):
+        sm.miscalibrate(bare, np.random.default_rng(0))

@@ -488,6 +488,12 @@ def default_reference_wavelengths(needle) -> np.ndarray:
     return 1530.0 + 5.0 * a + 0.3 * c + 0.0 * c * a
 
 
+def _check_calibrated(needle) -> None:
+    if not needle.calibrated:
+        raise NeedleShapeError(f"{needle.source}: the needle has no calibration matrices, so its strain map "
+                               "is unknown; calibrate it before simulating its gratings")
+
+
 def fbg_samples(needle, curvature_per_mm: np.ndarray, rng: np.random.Generator, *,
                 reference_nm: np.ndarray | None = None, n_samples: int = 200, rate_hz: float = 100.0,
                 noise_pm: float = 1.0, temperature_offset_nm: float = 0.02,
@@ -520,6 +526,7 @@ def fbg_samples(needle, curvature_per_mm: np.ndarray, rng: np.random.Generator, 
     time_s : ndarray, shape (n_samples,)
         Seconds since midnight, starting at 12:00:00.
     """
+    _check_calibrated(needle)
     ref = default_reference_wavelengths(needle) if reference_nm is None else np.asarray(reference_nm, float)
     t = np.arange(n_samples) / rate_hz
     # temperature acts on every grating of a cross-section alike (one AA); compensation removes it
@@ -571,6 +578,7 @@ def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repea
 
     if method not in ("jig", "beam"):
         raise NeedleShapeError(f"calibration method must be 'jig' or 'beam', got {method!r}")
+    _check_calibrated(needle)
     ref = default_reference_wavelengths(needle)
     n_aa = needle.n_aa
     d_tip = needle.aa_from_tip_mm
@@ -703,6 +711,7 @@ def simulate_trials(needle, tissue: Tissue, depth_mm: float, n_trials: int, rng:
     """
     if n_trials < 1:
         raise NeedleShapeError(f"simulation: need at least one trial, got {n_trials}")
+    _check_calibrated(needle)
     ref = default_reference_wavelengths(needle) if reference_nm is None else np.asarray(reference_nm, float)
     out = []
     for i in range(n_trials):
