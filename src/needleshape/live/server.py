@@ -16,13 +16,14 @@ and, whenever the state changes and every 0.25 s, a status message::
      "depth_source": "...", "depth_stale": false, "samples": n, "shapes": n, "bad_frames": n,
      "reconnects": n, "interrogator": "hyperion://..."}
 
-A client may ask for fewer shapes with ``/shapes?max_hz=30`` (the browser view does) and may send
+A client may ask for fewer shapes with ``/shapes?max_hz=30`` (the browser view does) and for
+more or fewer points along the needle with ``points=N`` (default 61, evenly spaced in s), and may send
 ``{"command": "capture_reference"}`` to start a new reference capture.
 """
 
 from __future__ import annotations
 
-import asyncio
+import functools
 import json
 import math
 import time
@@ -36,7 +37,8 @@ from .pipeline import LiveShape
 
 _STATIC = {"/": ("index.html", "text/html; charset=utf-8"), "/index.html": ("index.html", "text/html; charset=utf-8"),
            "/view.js": ("view.js", "text/javascript; charset=utf-8")}
-MAX_POINTS = 121
+DEFAULT_POINTS = 61
+MAX_POINTS = 1001
 
 
 def _websockets():
@@ -50,35 +52,61 @@ def _websockets():
     return serve, broadcast, Headers, Response
 
 
-def _r(values, digits: int = 5):
-    """Rounded nested lists with NaN as null (JSON has no NaN)."""
-    a = np.round(np.asarray(values, dtype=float), digits)
-    out = a.tolist()
-    if np.isnan(a).any():
-        def fix(x):
-            return [fix(v) for v in x] if isinstance(x, list) else (None if isinstance(x, float) and math.isnan(x) else x)
-        out = fix(out)
-    return out
+@functools.lru_cache(maxsize=256)
+def _format(shape: tuple[int, ...], digits: int) -> str:
+    cell = f"%.{digits}f"
+    if len(shape) == 1:
+        return "[" + ",".join([cell] * shape[0]) + "]"
+    row = "[" + ",".join([cell] * shape[1]) + "]"
+    return "[" + ",".join([row] * shape[0]) + "]"
 
 
-def shape_message(shape: LiveShape, aa_s_mm: np.ndarray | None = None, max_points: int = MAX_POINTS) -> dict:
-    """The JSON-ready message of one shape (see the module docstring)."""
-    msg = {"type": "shape", "index": shape.index, "time_s": shape.timestamp_s, "depth_mm": shape.depth_mm,
-           "theta0_deg": shape.theta0_deg, "flags": list(shape.flags), "message": shape.message,
-           "latency_ms": round(shape.latency_s * 1e3, 4)}
-    curv = shape.curvatures
-    msg["aa_curvature_per_mm"] = [None if not np.all(np.isfinite(c)) else _r(c, 7) for c in curv]
+def _arr(values, digits: int) -> str:
+    """JSON text of a 1-D or 2-D float array with fixed decimals; NaN becomes null.
+
+    Printf-style formatting of the whole array in one operation is several times faster than
+    ``json.dumps`` of nested lists, which matters at 1000 messages per second.
+    """
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return "[]"
+    if np.isfinite(a).all():
+        return _format(a.shape, digits) % tuple(a.ravel().tolist())
+    rounded = np.round(a, digits).tolist()
+
+    def fix(x):
+        return [fix(v) for v in x] if isinstance(x, list) else (None if not math.isfinite(x) else x)
+
+    return json.dumps(fix(rounded), separators=(",", ":"))
+
+
+def encode_shape(shape: LiveShape, max_points: int = DEFAULT_POINTS) -> str:
+    """JSON text of the message of one shape (see the module docstring), with at most
+    ``max_points`` points along the needle (evenly spaced in s, tip included)."""
+    head = {"type": "shape", "index": shape.index, "time_s": shape.timestamp_s, "depth_mm": shape.depth_mm,
+            "theta0_deg": shape.theta0_deg, "flags": list(shape.flags), "message": shape.message,
+            "latency_ms": round(shape.latency_s * 1e3, 4)}
+    parts = [json.dumps(head, separators=(",", ":"))[:-1]]
+    aa = ",".join("null" if not np.all(np.isfinite(c)) else _arr(c, 8) for c in shape.curvatures)
+    parts.append(f'"aa_curvature_per_mm":[{aa}]')
     r = shape.result
     if r is None:
-        msg.update(tip_mm=None, s_mm=[], points_mm=[], curvature_per_mm=[], kappa_c_per_mm=None, w_init_per_mm=None,
-                   aa_s_mm=None if aa_s_mm is None else _r(aa_s_mm, 3))
-        return msg
-    step = max(1, int(math.ceil((r.s_mm.size - 1) / (max_points - 1))))
-    idx = np.r_[np.arange(0, r.s_mm.size - 1, step), r.s_mm.size - 1]
-    msg.update(tip_mm=_r(r.tip_mm, 4), s_mm=_r(r.s_mm[idx], 3), points_mm=_r(r.positions_mm[idx], 4),
-               curvature_per_mm=_r(r.curvature[idx, :2], 7), kappa_c_per_mm=_r(r.kappa_c, 7),
-               w_init_per_mm=_r(r.w_init, 7), aa_s_mm=_r(r.aa_s_mm if aa_s_mm is None else aa_s_mm, 3))
-    return msg
+        parts.append('"tip_mm":null,"s_mm":[],"points_mm":[],"curvature_per_mm":[],"kappa_c_per_mm":null,'
+                     '"w_init_per_mm":null,"aa_s_mm":null')
+    else:
+        n = r.s_mm.size
+        step = max(1, int(math.ceil((n - 1) / max(1, max_points - 1))))
+        idx = np.r_[np.arange(0, n - 1, step), n - 1]
+        parts.append(f'"tip_mm":{_arr(r.tip_mm, 4)},"s_mm":{_arr(r.s_mm[idx], 3)},'
+                     f'"points_mm":{_arr(r.positions_mm[idx], 4)},"curvature_per_mm":{_arr(r.curvature[idx, :2], 8)},'
+                     f'"kappa_c_per_mm":{_arr(r.kappa_c, 8)},"w_init_per_mm":{_arr(r.w_init, 8)},'
+                     f'"aa_s_mm":{_arr(r.aa_s_mm, 3)},"aa_used":{json.dumps(r.aa_used.tolist())}')
+    return ",".join(parts) + "}"
+
+
+def shape_message(shape: LiveShape, max_points: int = DEFAULT_POINTS) -> dict:
+    """The message of one shape as a dict (what :func:`encode_shape` sends)."""
+    return json.loads(encode_shape(shape, max_points))
 
 
 class ShapeServer:
@@ -109,10 +137,7 @@ class ShapeServer:
         serve, _, _, _ = _websockets()
         self._server = await serve(self._handle, self.host, self.port, process_request=self._process_request,
                                    compression=None, max_queue=64, write_limit=1 << 20)
-        self.port = self._server.sockets[0].getsockname()[1] if hasattr(self._server, "sockets") else self.port
-        for sock in self._server.sockets:
-            self.port = sock.getsockname()[1]
-            break
+        self.port = next(iter(self._server.sockets)).getsockname()[1]
 
     async def stop(self) -> None:
         if self._server is not None:
@@ -136,9 +161,11 @@ class ShapeServer:
         query = parse_qs(urlsplit(connection.request.path).query)
         try:
             max_hz = float(query.get("max_hz", ["0"])[0])
+            points = int(query.get("points", [str(DEFAULT_POINTS)])[0])
         except ValueError:
-            max_hz = 0.0
-        self._subscribers[connection] = [1.0 / max_hz if max_hz > 0 else 0.0, -math.inf]
+            max_hz, points = 0.0, DEFAULT_POINTS
+        points = min(max(points, 2), MAX_POINTS)
+        self._subscribers[connection] = [1.0 / max_hz if max_hz > 0 else 0.0, -math.inf, points]
         try:
             if self.last_status is not None:
                 await connection.send(json.dumps(self.last_status))
@@ -154,21 +181,21 @@ class ShapeServer:
         finally:
             self._subscribers.pop(connection, None)
 
-    def publish(self, shape: LiveShape, aa_s_mm=None) -> int:
+    def publish(self, shape: LiveShape) -> int:
         """Send a shape to every subscriber that is due one; returns how many got it."""
         if not self._subscribers:
             return 0
         _, broadcast, _, _ = _websockets()
         now = time.perf_counter()
-        due = [c for c, (interval, last) in self._subscribers.items() if now - last >= interval]
-        if not due:
-            return 0
-        text = json.dumps(shape_message(shape, aa_s_mm), separators=(",", ":"))
-        for c in due:
-            self._subscribers[c][1] = now
-        broadcast(due, text)
-        self.sent += len(due)
-        return len(due)
+        groups: dict[int, list] = {}
+        for c, sub in self._subscribers.items():
+            if now - sub[1] >= sub[0]:
+                sub[1] = now
+                groups.setdefault(sub[2], []).append(c)
+        for points, conns in groups.items():  # encode once per resolution asked for
+            broadcast(conns, encode_shape(shape, points))
+            self.sent += len(conns)
+        return sum(len(c) for c in groups.values())
 
     def publish_status(self, status: dict) -> None:
         self.last_status = {"type": "status", **status}
@@ -194,9 +221,10 @@ class ZmqPublisher:
         except zmq.ZMQError as exc:
             raise NeedleShapeError(f"{url}: cannot bind ZeroMQ socket ({exc})") from None
 
-    def publish(self, message: dict) -> None:
+    def publish(self, message: dict | str) -> None:
+        text = message if isinstance(message, str) else json.dumps(message, separators=(",", ":"))
         try:
-            self.socket.send_string(json.dumps(message, separators=(",", ":")), self._zmq.NOBLOCK)
+            self.socket.send_string(text, self._zmq.NOBLOCK)
         except self._zmq.Again:  # no room: a slow subscriber must not stall the stream
             pass
 

@@ -163,8 +163,8 @@ class LiveSession:
         if self.server is not None:
             self.server.publish(shape)
         if self.zmq is not None:
-            from .server import shape_message
-            self.zmq.publish(shape_message(shape))
+            from .server import encode_shape
+            self.zmq.publish(encode_shape(shape))
         self.latencies_s.append(time.perf_counter() - shape.receipt_s)
         self.shapes += 1
         self.last_shape = shape
@@ -192,6 +192,9 @@ class LiveSession:
                     self.handle_frame(frame)
                     if self._stop.is_set():
                         break
+                    # reading a buffered frame does not suspend: yield so that publishing, the
+                    # watchdog and the depth source run even while a backlog is worked off
+                    await asyncio.sleep(0)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # refused, reset, timed out, out-of-step frames: reconnect
