@@ -470,7 +470,7 @@ def load_rotations(spec: str | os.PathLike) -> Rotations:
     try:
         return parse_rotations(str(spec))
     except InputFileError:
-        raise InputFileError(f"--rotations {spec}: neither a rotations file nor DEPTH:ANGLE pairs (mm:deg) like 60:180") from None
+        raise InputFileError(f"{str(spec)!r}: neither a rotations file nor DEPTH:ANGLE pairs (mm:deg) like 60:180") from None
 
 
 # ------------------------------------------------------------------------------------------ basis

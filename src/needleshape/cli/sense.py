@@ -30,12 +30,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--each", action="store_true", help="one shape per sample instead of the average of all samples")
     p.add_argument("-o", "--output", metavar="SHAPE.csv", help="write the shape here (default: stdout)")
     p.add_argument("--params-json", metavar="FILE", help="write kappa_c, w_init, cost, AAs used as JSON")
+    from .tissue import add_model_options
+
+    add_model_options(p)  # --tissue, --rotations, --fit-kappa-c
     p.set_defaults(handler=run)
 
 
 def _model_kwargs(args, needle, depth_mm: float) -> dict:
-    """Keyword arguments of the model beyond the single layer (tissue, rotations)."""
-    return {}
+    """Keyword arguments of the model beyond the single layer (tissue, rotations).
+
+    The baselines take no tissue: they get nothing (with a note on stderr, once). With rotations
+    the shape is in the frame of the needle's current orientation (see docs/tissue.md).
+    """
+    tissue, rotations = getattr(args, "tissue", None), getattr(args, "rotations", None)
+    if tissue is None and rotations is None:
+        return {}
+    if args.method != "lie-group":
+        if not getattr(args, "_tissue_note", False):
+            print(f"needleshape sense: note: --tissue/--rotations apply to the lie-group method only; "
+                  f"{args.method} ignores them", file=sys.stderr)
+            args._tissue_note = True
+        return {}
+    from ..tissue import model_kwargs
+
+    return model_kwargs(depth_mm, tissue, rotations=rotations, theta0_deg=args.theta0,
+                        fit_kappa_c=getattr(args, "fit_kappa_c", False))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,129 @@
+"""``needleshape fit-theta0``: the initial rotation angle theta0 fitted to ground truth (Table V).
+
+Also the argument converters of ``--tissue`` and ``--rotations`` shared with ``needleshape sense``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from .. import evaluate, fbg
+from .. import tissue as tm
+from .._io import atomic_write_text, check_output_path
+from ..errors import DepthError, NeedleShapeError
+from ..needle import Needle
+
+
+def tissue_argument(spec: str) -> tm.Tissue:
+    """argparse ``type=`` for ``--tissue TISSUE.json|PRESET``."""
+    try:
+        return tm.load_tissue(spec)
+    except NeedleShapeError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def rotations_argument(spec: str) -> tm.Rotations:
+    """argparse ``type=`` for ``--rotations "60:180"|FILE``."""
+    try:
+        return tm.load_rotations(spec)
+    except NeedleShapeError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    """``--tissue``, ``--rotations`` and ``--fit-kappa-c`` (lie-group model only)."""
+    p.add_argument("--tissue", type=tissue_argument, metavar="TISSUE",
+                   help=f"layered tissue: a tissue JSON file or a preset ({', '.join(tm.PRESETS)}); "
+                        "kappa_c fixed at its values, omega_init fitted (lie-group method only)")
+    p.add_argument("--rotations", type=rotations_argument, metavar="DEPTH:DEG[,...]|FILE",
+                   help="needle rotations during insertion: at insertion depth DEPTH (mm) turned by DEG about its axis, "
+                        "e.g. 60:180 (lie-group method only; see docs/tissue.md)")
+    p.add_argument("--fit-kappa-c", action="store_true",
+                   help="with --tissue: fit every reached layer's kappa_c too, instead of fixing them")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fit-theta0", help="fit the initial rotation angle theta0 to ground-truth points",
+        description="Fit theta0 (R(0) = Rot_x(theta0)) of one or more trials by minimising the RMSE (eq. 10) "
+                    "between the model shape and ground-truth points (Kim et al., Fig. 8 and Table V).")
+    p.add_argument("needle", metavar="NEEDLE", help="needle file")
+    p.add_argument("fbg", metavar="FBG", nargs="+", help="recording(s), one per trial")
+    p.add_argument("--truth", metavar="POINTS.csv", nargs="+", required=True,
+                   help="ground truth per trial, in the order of FBG: CSV z_mm,y_mm (images) or x_mm,y_mm,z_mm")
+    p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's)")
+    p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: each recording's depth_mm column")
+    add_model_options(p)
+    p.add_argument("--bound", type=float, default=10.0, metavar="DEG", help="search theta0 in [-DEG, DEG] (default 10)")
+    p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
+    p.add_argument("--json", metavar="FILE", help="write the per-trial fits and the statistics as JSON")
+    p.set_defaults(handler=run)
+
+
+def _reference(args, needle: Needle) -> np.ndarray:
+    if args.reference:
+        ref = fbg.read_recording(args.reference, needle.n_channels, needle.n_aa).mean()
+        if np.isnan(ref).any():
+            raise NeedleShapeError(f"{args.reference}: peaks lost in every sample of the reference")
+        return ref
+    if needle.reference_wavelengths_nm is None:
+        raise NeedleShapeError(f"{args.needle}: the needle file has no reference wavelengths; give --reference REF")
+    return needle.reference_wavelengths_nm
+
+
+def _depth(args, rec: fbg.Recording, path: str) -> float:
+    if args.depth is not None:
+        return float(args.depth)
+    if rec.depth_mm is None:
+        raise DepthError(f"{path}: no --depth given and the recording has no depth_mm column")
+    if np.ptp(rec.depth_mm) > 1e-9:
+        raise DepthError(f"{path}: the depth changes during the recording; give --depth")
+    return float(rec.depth_mm[0])
+
+
+def run(args: argparse.Namespace) -> int:
+    if len(args.truth) != len(args.fbg):
+        raise NeedleShapeError(f"{len(args.fbg)} recording(s) but {len(args.truth)} --truth file(s); give one truth per recording")
+    needle = Needle.from_file(args.needle)
+    inputs = [args.needle, args.reference, *args.fbg, *args.truth]
+    out = check_output_path(args.json, inputs) if args.json else None
+    decode = fbg.CurvatureDecoder(needle, _reference(args, needle))
+    rows = []
+    for i, (fbg_path, truth_path) in enumerate(zip(args.fbg, args.truth), start=1):
+        rec = fbg.read_recording(fbg_path, needle.n_channels, needle.n_aa)
+        depth = _depth(args, rec, fbg_path)
+        truth = evaluate.read_truth(truth_path)
+        kappa = decode(rec.mean())
+
+        def shape_for(th: float, kappa=kappa, depth=depth):
+            return tm.estimate_in_tissue(needle, kappa, depth, args.tissue, rotations=args.rotations, theta0_deg=th,
+                                         fit_kappa_c=args.fit_kappa_c, ds_mm=args.ds)
+
+        try:
+            fit = tm.fit_theta0(shape_for, truth, bound_deg=args.bound)
+        except NeedleShapeError as exc:
+            raise type(exc)(f"trial {i} ({fbg_path}): {exc}") from None
+        if not fit.result.converged:
+            print(f"needleshape fit-theta0: warning: trial {i}: the fit {fit.result.message}", file=sys.stderr)
+        if abs(abs(fit.theta0_deg) - args.bound) < 1e-2 * args.bound:
+            print(f"needleshape fit-theta0: warning: trial {i}: theta0 at the search bound {args.bound} deg", file=sys.stderr)
+        rows.append({"trial": i, "fbg": fbg_path, "truth": truth_path, "depth_mm": depth, "theta0_deg": fit.theta0_deg,
+                     "rmse_mm": fit.rmse_mm, "tip_error_mm": fit.tip_error_mm,
+                     "kappa_c_per_mm": fit.result.kappa_c.tolist(), "w_init_per_mm": fit.result.w_init.tolist()})
+    stat = tm.theta0_statistics(r["theta0_deg"] for r in rows)
+    lines = ["trial  theta0_deg   rmse_mm  tip_error_mm  fbg  truth"]
+    lines += [f"{r['trial']:5d}  {r['theta0_deg']:10.4f}  {r['rmse_mm']:8.4f}  {r['tip_error_mm']:12.4f}  {r['fbg']}  {r['truth']}"
+              for r in rows]
+    std = f"{stat.std:.4f}" if stat.n > 1 else "-"
+    lines.append(f"theta0: mean {stat.mean:.4f} deg, std {std} deg over {stat.n} trial(s)")
+    if out is not None:
+        payload = {"trials": rows, "theta0_deg": {"mean": stat.mean, "std": stat.std if stat.n > 1 else None, "n": stat.n},
+                   "tissue": args.tissue.to_dict() if args.tissue is not None else None,
+                   "rotations": args.rotations.to_text() if args.rotations is not None else None}
+        atomic_write_text(out, json.dumps(payload, indent=2) + "\n")
+    sys.stdout.write("\n".join(lines) + "\n")
+    return 0
