@@ -8,6 +8,7 @@ Blur and noise follow. Sizes are small (480x360) so the module runs in seconds.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -35,7 +36,7 @@ def _undistort_normalized(xd: np.ndarray, yd: np.ndarray, k1: float, k2: float) 
     """Invert r_d = r (1 + k1 r^2 + k2 r^4) by Newton's method (radial model only)."""
     rd = np.hypot(xd, yd)
     r = rd.copy()
-    for _ in range(20):
+    for _ in range(10):  # quadratic convergence: ~1e-15 after 6 steps at these radii
         f = r * (1 + k1 * r**2 + k2 * r**4) - rd
         df = 1 + 3 * k1 * r**2 + 5 * k2 * r**4
         r = r - f / df
@@ -58,21 +59,27 @@ def project(points_mm: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, k=K_TRUE,
     return cv2.projectPoints(obj, rvec, tvec, k, dist)[0].reshape(-1, 2)
 
 
-def render(scene, rvec, tvec, *, ss: int = 3, blur_px: float = 0.7, noise: float = 2.0, seed: int = 0) -> np.ndarray:
-    """Render ``scene(X, Y) -> grey`` (plane coordinates in mm) through the true camera."""
+@functools.lru_cache(maxsize=4)
+def _rays(ss: int) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalised rays (x, y) of every subpixel of the true camera (cached)."""
     w, h = SIZE
     jj, ii = np.meshgrid(np.arange(w * ss), np.arange(h * ss))
     u = (jj + 0.5) / ss - 0.5  # OpenCV: integer coordinates are pixel centres
     v = (ii + 0.5) / ss - 0.5
     xd = (u - K_TRUE[0, 2]) / K_TRUE[0, 0]
     yd = (v - K_TRUE[1, 2]) / K_TRUE[1, 1]
-    x, y = _undistort_normalized(xd, yd, DIST_TRUE[0], DIST_TRUE[1])
+    return _undistort_normalized(xd, yd, DIST_TRUE[0], DIST_TRUE[1])
+
+
+def render(scene, rvec, tvec, *, ss: int = 3, blur_px: float = 0.7, noise: float = 2.0, seed: int = 0) -> np.ndarray:
+    """Render ``scene(X, Y) -> grey`` (plane coordinates in mm) through the true camera."""
+    x, y = _rays(ss)
     rot = cv2.Rodrigues(np.asarray(rvec, dtype=float))[0]
     d = np.stack([x, y, np.ones_like(x)], axis=-1)
     lam = (rot[:, 2] @ tvec) / (d @ rot[:, 2])  # ray (x, y, 1) meets the plane Z_world = 0
     pw = (lam[..., None] * d - tvec) @ rot  # R^T (P_c - t)
     img = scene(pw[..., 0], pw[..., 1]).astype(np.float32)
-    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)  # box average of the subpixels
+    img = cv2.resize(img, SIZE, interpolation=cv2.INTER_AREA)  # box average of the subpixels
     if blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), blur_px)
     img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
@@ -463,6 +470,68 @@ def test_bad_images_are_refused(tmp_path):
         imaging.read_image(junk)
     with pytest.raises(InputFileError, match="2D image"):
         imaging.extract_needle(np.zeros(10))
+
+
+# --------------------------------------------------------------------------------------------
+# stereo
+# --------------------------------------------------------------------------------------------
+def _right_pose(rvec: np.ndarray, tvec: np.ndarray, rotation: np.ndarray, translation: np.ndarray):
+    """A plane pose seen from the left camera, as the right camera sees it."""
+    rot = rotation @ cv2.Rodrigues(rvec)[0]
+    return cv2.Rodrigues(rot)[0].ravel(), rotation @ tvec + translation
+
+
+def test_stereo_triangulates_the_needle(camera):
+    # right camera 30 mm below the left one, converging on a point 110 mm away; the needle runs
+    # across the vertical epipolar lines
+    centre_r = np.array([0.0, 30.0, 0.0])
+    r_cam = cv2.Rodrigues(np.array([math.atan2(30.0, 110.0), 0.0, 0.0]))[0]  # right camera axes in the left frame
+    rotation, translation = r_cam.T, -r_cam.T @ centre_r
+    board_poses = [(0, 0, (0, 0, 100)), (25, 10, (-10, -5, 100)), (-20, -15, (10, 5, 105)), (10, -25, (0, 8, 95))]
+    lefts, rights = [], []
+    for i, (rx, ry, c) in enumerate(board_poses):
+        pose = _pose(rx, ry, c)
+        lefts.append(render(checkerboard_scene(), *pose, ss=2, seed=40 + i))
+        rights.append(render(checkerboard_scene(), *_right_pose(*pose, rotation, translation), ss=2, seed=50 + i))
+    stereo = imaging.stereo_calibrate(lefts, rights, BOARD, SQUARE_MM, left=camera, right=camera)
+    assert stereo.rms_px < 0.3 and len(stereo.pairs) == len(board_poses)
+    np.testing.assert_allclose(stereo.translation_mm, translation, atol=0.5)
+    back = imaging.StereoCalibration.from_dict(stereo.to_dict())
+    np.testing.assert_array_equal(back.rotation, stereo.rotation)
+
+    truth = NeedleTruth(origin_mm=(-30.0, -3.0), axis_deg=2.0, length_mm=60.0, curvature_per_mm=0.004, behind_mm=5.0)
+    plane_pose = _pose(20.0, 10.0, (0.0, 0.0, 110.0), pivot=np.array([0.0, 0.0, 0.0]))
+    scene = phantom_scene(truth)
+    ends = []
+    for pose, seed in ((plane_pose, 60), (_right_pose(*plane_pose, rotation, translation), 61)):
+        image = imaging.undistort_image(render(scene, *pose, seed=seed), camera)
+        px = imaging.undistort_points(project(truth.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *pose), camera)
+        d = px[1] - px[0]
+        ends.append(imaging.extract_needle(image, origin_px=px[0], axis_deg=math.degrees(math.atan2(-d[1], d[0]))))
+    points = imaging.triangulate_centerlines(ends[0].centerline_px, ends[1].centerline_px, stereo)
+    plane = truth.to_plane(truth.needle_frame())
+    true_3d = (cv2.Rodrigues(plane_pose[0])[0] @ np.column_stack([plane, np.zeros(len(plane))]).T).T + plane_pose[1]
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(true_3d)
+    absolute = float(np.sqrt(np.mean(tree.query(points)[0] ** 2)))
+    # the shape: after the rigid motion that fits best (iterated closest points, Kabsch); the small
+    # intrinsics errors of the calibration mostly move the whole reconstruction
+    moved = points.copy()
+    for _ in range(30):
+        target = true_3d[tree.query(moved)[1]]
+        mp, mt = moved.mean(axis=0), target.mean(axis=0)
+        u, _, vt = np.linalg.svd((moved - mp).T @ (target - mt))
+        rot = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+        moved = (moved - mp) @ rot.T + mt
+    shape = float(np.sqrt(np.mean(tree.query(moved)[0] ** 2)))
+    print(f"\nstereo: {len(points)} points; RMS distance from the true 3D centerline {absolute:.3f} mm "
+          f"in the left camera frame, {shape:.3f} mm after the best rigid motion")
+    assert len(points) > 0.8 * len(ends[0].centerline_px)
+    assert shape < 0.2 and absolute < 0.5
+    # a left centerline matched against an unrelated right one finds nothing
+    with pytest.raises(InputFileError, match="fewer than 2 matching points"):
+        imaging.triangulate_centerlines(ends[0].centerline_px, ends[1].centerline_px + [600.0, 0.0], stereo)
 
 
 # --------------------------------------------------------------------------------------------

@@ -62,6 +62,9 @@ __all__ = [
     "needle_ground_truth",
     "debug_images",
     "read_image",
+    "StereoCalibration",
+    "stereo_calibrate",
+    "triangulate_centerlines",
 ]
 
 CAMERA_FORMAT = "needleshape-camera"
@@ -563,6 +566,7 @@ def extract_needle(
     max_gap_px: float = 20.0,
     min_length_px: float = 20.0,
     min_path_fraction: float = 0.6,
+    bright: bool = False,
     source: str = "image",
 ) -> NeedleExtraction:
     """Find the needle (a dark, thin, elongated region) and its sub-pixel centerline.
@@ -597,6 +601,9 @@ def extract_needle(
     min_path_fraction : float
         Least share of the skeleton's pixels on its longest path; below it the region is a
         network or blob (e.g. the grid caught by too low a threshold), not a needle.
+    bright : bool
+        The needle is brighter than its surroundings (e.g. a lit, polished shaft on a dark
+        phantom): the response is then the white top-hat.
     source : str
         Name of the image for messages.
 
@@ -614,7 +621,9 @@ def extract_needle(
         _check_origin(origin_px, grey.shape, source)
     # dark-structure response: closing minus image, i.e. how much darker a pixel is than the
     # background around it; removes illumination gradients and the phantom's slow texture
-    response = cv2.morphologyEx(grey, cv2.MORPH_BLACKHAT, _disk(int(background_radius_px)))
+    kind = "bright" if bright else "dark"
+    op = cv2.MORPH_TOPHAT if bright else cv2.MORPH_BLACKHAT
+    response = cv2.morphologyEx(grey, op, _disk(int(background_radius_px)))
     response = cv2.GaussianBlur(response, (0, 0), 1.0)
     if threshold is None:
         threshold = float(threshold_otsu(response))
@@ -626,7 +635,7 @@ def extract_needle(
     big = [i for i in range(1, n_lab) if stats[i, cv2.CC_STAT_AREA] >= min_area_px]
     if not big:
         raise InputFileError(
-            f"{source}: no needle found (no dark region of at least {min_area_px} px above "
+            f"{source}: no needle found (no {kind} region of at least {min_area_px} px above "
             f"threshold {threshold:.1f})"
         )
     mask = np.isin(labels, big)
@@ -663,7 +672,7 @@ def extract_needle(
     if len(groups) > 1:
         areas = sorted((int(sum(stats[c, cv2.CC_STAT_AREA] for c in g)) for g in groups.values()), reverse=True)
         raise InputFileError(
-            f"{source}: found {len(groups)} separate dark regions ({', '.join(f'{a} px' for a in areas[:4])}); "
+            f"{source}: found {len(groups)} separate {kind} regions ({', '.join(f'{a} px' for a in areas[:4])}); "
             f"expected one needle - crop the image, raise the threshold or min_area_px"
         )
     if extra_r:
@@ -677,14 +686,14 @@ def extract_needle(
     on_path = len(path) / len(rc)
     if on_path < min_path_fraction:
         raise InputFileError(
-            f"{source}: no needle found (the dark region above threshold {threshold:.1f} is a network, "
+            f"{source}: no needle found (the {kind} region above threshold {threshold:.1f} is a network, "
             f"its longest path holds {100 * on_path:.0f}% of its skeleton); set the threshold"
         )
     dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
     width = float(2.0 * np.median(dist[rc[path, 0], rc[path, 1]]))
     if length < max(min_length_px, 3.0 * width):
         raise InputFileError(
-            f"{source}: no needle found (the dark region is {length:.0f} px long and {width:.0f} px "
+            f"{source}: no needle found (the {kind} region is {length:.0f} px long and {width:.0f} px "
             f"wide; a needle is long and thin)"
         )
     # order from the insertion side to the tip
@@ -1031,3 +1040,237 @@ def debug_images(truth: GroundTruth) -> dict[str, np.ndarray]:
         "skeleton": ext.skeleton.astype(np.uint8) * 255,
         "overlay": overlay,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# stereo: the lab's left/right set-up
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StereoCalibration:
+    """Two calibrated cameras and the pose of the right one relative to the left.
+
+    A point ``X_l`` (mm) in the left camera frame is ``X_r = rotation @ X_l + translation_mm`` in
+    the right camera frame. Pixels refer to the undistorted images of each camera.
+
+    Attributes
+    ----------
+    left, right : CameraCalibration
+    rotation : ndarray (3, 3)
+    translation_mm : ndarray (3,)
+    rms_px : float
+        RMS reprojection error of the stereo fit, pixels.
+    pairs : tuple of str
+        Names of the image pairs used.
+    """
+
+    left: CameraCalibration
+    right: CameraCalibration
+    rotation: np.ndarray
+    translation_mm: np.ndarray
+    rms_px: float = float("nan")
+    pairs: tuple[str, ...] = ()
+
+    def projection_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """3x4 projection matrices of the undistorted left and right images (left frame, mm)."""
+        p_left = self.left.camera_matrix @ np.hstack([np.eye(3), np.zeros((3, 1))])
+        p_right = self.right.camera_matrix @ np.hstack([self.rotation, self.translation_mm.reshape(3, 1)])
+        return p_left, p_right
+
+    def fundamental(self) -> np.ndarray:
+        """Fundamental matrix F of the undistorted images: ``x_r^T F x_l = 0``."""
+        t = self.translation_mm
+        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+        e = tx @ self.rotation
+        return np.linalg.inv(self.right.camera_matrix).T @ e @ np.linalg.inv(self.left.camera_matrix)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary (the format :meth:`from_dict` reads)."""
+        return {
+            "format": STEREO_FORMAT,
+            "version": 1,
+            "left": self.left.to_dict(),
+            "right": self.right.to_dict(),
+            "rotation": np.asarray(self.rotation, dtype=float).tolist(),
+            "translation_mm": np.asarray(self.translation_mm, dtype=float).ravel().tolist(),
+            "rms_reprojection_px": float(self.rms_px),
+            "pairs": list(self.pairs),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "stereo") -> "StereoCalibration":
+        """Inverse of :meth:`to_dict`; raises InputFileError naming ``source`` on bad content."""
+        try:
+            if d.get("format") != STEREO_FORMAT:
+                raise ValueError(f"not a {STEREO_FORMAT} file (format = {d.get('format')!r})")
+            rot = np.asarray(d["rotation"], dtype=float)
+            t = np.asarray(d["translation_mm"], dtype=float).ravel()
+            if rot.shape != (3, 3) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6):
+                raise ValueError("rotation must be a 3x3 rotation matrix")
+            if t.shape != (3,) or not np.all(np.isfinite(t)):
+                raise ValueError("translation_mm must hold 3 finite numbers")
+            left = CameraCalibration.from_dict(d["left"], f"{source} (left)")
+            right = CameraCalibration.from_dict(d["right"], f"{source} (right)")
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputFileError(f"{source}: bad stereo calibration: {exc}") from None
+        return cls(left, right, rot, t, float(d.get("rms_reprojection_px", float("nan"))),
+                   tuple(str(p) for p in d.get("pairs") or ()))
+
+    def save(self, path: str | Path) -> Path:
+        """Write the calibration as JSON (atomically)."""
+        from ._io import atomic_write_text
+
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "StereoCalibration":
+        """Read a file written by :meth:`save`."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputFileError(f"{path}: stereo calibration file not found") from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputFileError(f"{path}: not JSON: {exc}") from None
+        if not isinstance(d, dict):
+            raise InputFileError(f"{path}: bad stereo calibration: expected a JSON object")
+        return cls.from_dict(d, source=str(path))
+
+
+def stereo_calibrate(
+    left_images: Sequence[np.ndarray],
+    right_images: Sequence[np.ndarray],
+    board: tuple[int, int],
+    square_mm: float,
+    *,
+    left: CameraCalibration | None = None,
+    right: CameraCalibration | None = None,
+    names: Sequence[str] | None = None,
+    min_pairs: int = 3,
+    max_rms_px: float = 2.0,
+) -> StereoCalibration:
+    """Calibrate a stereo pair from simultaneous checkerboard views.
+
+    Each camera's intrinsics are taken from ``left`` / ``right`` if given, else calibrated by
+    :func:`calibrate_camera` from its own views; then only the relative pose is fitted (intrinsics
+    fixed), which is the better-conditioned problem.
+
+    Parameters
+    ----------
+    left_images, right_images : sequences of ndarray
+        Pair ``i`` was recorded at the same instant by both cameras.
+    board, square_mm
+        Checkerboard inner corners and square size (mm); the translation comes out in mm.
+    left, right : CameraCalibration, optional
+    names : sequence of str, optional
+        Names of the pairs.
+    min_pairs : int
+        Fewest pairs with the board seen by both cameras.
+    max_rms_px : float
+        Largest acceptable RMS reprojection error of the stereo fit, pixels.
+
+    Returns
+    -------
+    StereoCalibration
+    """
+    if len(left_images) != len(right_images):
+        raise InputFileError(f"stereo calibration: {len(left_images)} left but {len(right_images)} right images")
+    names = list(names) if names is not None else [f"pair {i + 1}" for i in range(len(left_images))]
+    if left is None:
+        left = calibrate_camera(left_images, board, square_mm, names=[f"{n} (left)" for n in names])
+    if right is None:
+        right = calibrate_camera(right_images, board, square_mm, names=[f"{n} (right)" for n in names])
+    obj = board_object_points(board, square_mm).astype(np.float32)
+    pts_l, pts_r, used = [], [], []
+    for name, il, ir in zip(names, left_images, right_images):
+        left.check_image(il, f"{name} (left)")
+        right.check_image(ir, f"{name} (right)")
+        cl, cr = find_board(il, board), find_board(ir, board)
+        if cl is None or cr is None:
+            continue
+        pts_l.append(cl.astype(np.float32).reshape(-1, 1, 2))
+        pts_r.append(cr.astype(np.float32).reshape(-1, 1, 2))
+        used.append(name)
+    if len(used) < min_pairs:
+        raise InputFileError(
+            f"stereo calibration: the {board[0]}x{board[1]} board was found in both images of "
+            f"{len(used)} of {len(names)} pairs; at least {min_pairs} needed"
+        )
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+    result = cv2.stereoCalibrate(
+        [obj] * len(used), pts_l, pts_r, left.camera_matrix, left.dist_coeffs,
+        right.camera_matrix, right.dist_coeffs, tuple(left.image_size),
+        flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria,
+    )
+    rms, rot, t = result[0], result[5], result[6]
+    if not rms < max_rms_px:
+        # the usual cause: one camera numbers the board's corners from the other end (a board
+        # seen upside down by one of them), or the pairs were not recorded simultaneously
+        raise InputFileError(
+            f"stereo calibration: RMS reprojection error {rms:.2f} px; are the pairs simultaneous and the "
+            f"board's corner order the same in both cameras (board not upside down in one)?"
+        )
+    return StereoCalibration(left, right, np.asarray(rot, dtype=float), np.asarray(t, dtype=float).ravel(),
+                             float(rms), tuple(used))
+
+
+def triangulate_centerlines(
+    left_px: np.ndarray,
+    right_px: np.ndarray,
+    stereo: StereoCalibration,
+    *,
+    min_angle_deg: float = 10.0,
+) -> np.ndarray:
+    """3D needle points from its centerlines in the undistorted left and right images.
+
+    Each left point is matched to where its epipolar line crosses the right centerline; points
+    whose epipolar line runs nearly along the needle (closer than ``min_angle_deg``) are left out,
+    since the crossing is ill-defined there.
+
+    Parameters
+    ----------
+    left_px, right_px : ndarray (n, 2), (m, 2)
+        Ordered centerlines (e.g. :attr:`NeedleExtraction.centerline_px` of the undistorted
+        images), pixels.
+    stereo : StereoCalibration
+    min_angle_deg : float
+
+    Returns
+    -------
+    ndarray (k, 3)
+        Points in the left camera frame, mm, in the order of ``left_px`` (k <= n).
+
+    Raises
+    ------
+    InputFileError
+        If fewer than two points can be matched (the centerlines do not correspond).
+    """
+    left_px = np.asarray(left_px, dtype=float).reshape(-1, 2)
+    right_px = np.asarray(right_px, dtype=float).reshape(-1, 2)
+    f = stereo.fundamental()
+    lines = np.column_stack([left_px, np.ones(len(left_px))]) @ f.T  # (a, b, c) in the right image
+    lines /= np.hypot(lines[:, 0], lines[:, 1])[:, None]
+    rh = np.column_stack([right_px, np.ones(len(right_px))])
+    seg = np.diff(right_px, axis=0)
+    seg_dir = seg / np.maximum(np.hypot(*seg.T), 1e-12)[:, None]
+    sin_min = math.sin(math.radians(min_angle_deg))
+    keep_l, matched, prev = [], [], None
+    for i, line in enumerate(lines):
+        d = rh @ line  # signed distances of the right centerline from the epipolar line
+        cross = np.flatnonzero(np.sign(d[:-1]) * np.sign(d[1:]) <= 0)
+        cross = cross[d[cross] != d[cross + 1]]
+        if cross.size == 0:
+            continue
+        # several crossings (a strongly bent needle): stay next to the previous match
+        j = int(cross[0] if prev is None else cross[np.argmin(np.abs(cross - prev))])
+        # |sin| of the angle between the needle and the epipolar line (direction (b, -a))
+        if abs(seg_dir[j] @ line[:2]) < sin_min:
+            continue
+        frac = d[j] / (d[j] - d[j + 1])
+        matched.append(right_px[j] + frac * seg[j])
+        keep_l.append(i)
+        prev = j
+    if len(matched) < 2:
+        raise InputFileError("stereo: the left and right centerlines have fewer than 2 matching points")
+    p_left, p_right = stereo.projection_matrices()
+    xh = cv2.triangulatePoints(p_left, p_right, left_px[keep_l].T, np.asarray(matched).T)
+    return (xh[:3] / xh[3]).T
