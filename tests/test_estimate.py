@@ -50,6 +50,25 @@ def test_numba_and_scipy_find_the_same_minimum(needle_0004):
     np.testing.assert_allclose(a.eta, b.eta, rtol=1e-5, atol=1e-9)
 
 
+def test_jacobian_is_exact_derivative_of_the_discrete_residuals(needle_0004):
+    grid = rod.make_grid(110.0, 2.0, rod.SingleLayer(110.0))
+    s = needle_0004.aa_s_mm(110.0)
+    step = np.minimum((s / grid.h).astype(np.int64), grid.n_steps - 1)
+    args = (grid.phi, grid.h, grid.n_steps, needle_0004.stiffness, step, s / grid.h - step,
+            rod.SingleLayer(110.0).basis(s), np.zeros((4, 2)), np.array([1.0, 0.5, 2.0, 1.0]))
+
+    def res(x):
+        r, j = np.empty(8), np.empty((8, 4))
+        estimate.residual_jacobian(x, *args, r, j)
+        return r, j
+
+    x = np.array([0.02, -0.015, 0.03, 0.025])  # strong curvature: a nonlinear regime
+    _, jac = res(x)
+    h = 1e-7
+    fd = np.array([(res(x + h * e)[0] - res(x - h * e)[0]) / (2 * h) for e in np.eye(4)]).T
+    np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-9)
+
+
 def test_fit_grid_is_converged(needle_0004):
     k = measured(needle_0004, np.array([0.003, -0.001, 0.001, 0.0025]), 110.0)
     coarse = estimate.estimate_shape(needle_0004, k, 110.0, fit_ds_mm=2.0)
@@ -78,7 +97,8 @@ def test_warm_start_and_stream(needle_0004):
     warm = estimate.estimate_shape(needle_0004, k * 1.001, 90.0, x0=cold.eta)
     colder = estimate.estimate_shape(needle_0004, k * 1.001, 90.0)
     assert warm.iterations < colder.iterations
-    np.testing.assert_allclose(warm.eta, colder.eta, rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(warm.eta, colder.eta, rtol=1e-6, atol=2 * estimate.XATOL)
+    # both stop once a step is below XATOL (1e-8 1/mm): they agree to that
     est = estimate.ShapeEstimator(needle_0004)
     first = est.update(k, 90.0)
     second = est.update(k, 90.0)

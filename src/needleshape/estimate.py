@@ -31,6 +31,9 @@ FIT_DS_MM = 2.0
 #: four orders below what 1 pm of interrogator noise moves it.
 XTOL = 1e-7
 FTOL = 1e-10
+#: Absolute step (1/mm) below which eta has converged: 1e-8 1/mm moves a 100 mm needle's tip by
+#: 0.05 um. Without it the weakly observable torsion omega_init[2] costs extra iterations.
+XATOL = 1e-8
 #: Weight of the prior rows added when fewer curvatures than free parameters are measured.
 PRIOR_WEIGHT = 1e-3
 
@@ -120,7 +123,8 @@ class ShapeResult:
 # ---------------------------------------------------------------------- kernels
 @njit(cache=True, inline="always")
 def _f_aug(u, sens, w0, phi, which, k, b, fu, fs):
-    # u' = -B^{-1} (w x B u); d/d eta_j: -B^{-1} (dw_j x B u + w x B du_j), dw_j = du_j (+ phi_i for kc_i)
+    # u' = -B^{-1} (w x B u). Its variation is linear: du' = A du + G dw0, with
+    # A = B^{-1} ([Bu]x - [w]x B) and G = B^{-1} [Bu]x (dw0 = phi_i for the kappa_c columns)
     wa = u[0] + w0[0]
     wb = u[1] + w0[1]
     wc = u[2] + w0[2]
@@ -129,18 +133,36 @@ def _f_aug(u, sens, w0, phi, which, k, b, fu, fs):
     fu[0] = -(wb * bu2 - wc * bu1) * i0
     fu[1] = -(wc * bu0 - wa * bu2) * i1
     fu[2] = -(wa * bu1 - wb * bu0) * i2
+    # G = B^{-1} [Bu]x
+    g01, g02 = -bu2 * i0, bu1 * i0
+    g10, g12 = bu2 * i1, -bu0 * i1
+    g20, g21 = -bu1 * i2, bu0 * i2
+    # A = G - B^{-1} [w]x B
+    a00 = 0.0
+    a01 = g01 + wc * b[1] * i0
+    a02 = g02 - wb * b[2] * i0
+    a10 = g10 - wc * b[0] * i1
+    a11 = 0.0
+    a12 = g12 + wa * b[2] * i1
+    a20 = g20 + wb * b[0] * i2
+    a21 = g21 - wa * b[1] * i2
+    a22 = 0.0
     n = sens.shape[1]
     for c in range(n):
         d0, d1, d2 = sens[0, c], sens[1, c], sens[2, c]
-        e0, e1, e2 = d0, d1, d2
+        f0 = a00 * d0 + a01 * d1 + a02 * d2
+        f1 = a10 * d0 + a11 * d1 + a12 * d2
+        f2 = a20 * d0 + a21 * d1 + a22 * d2
         if c >= 3:
-            e0 += phi[c - 3, which, k, 0]
-            e1 += phi[c - 3, which, k, 1]
-            e2 += phi[c - 3, which, k, 2]
-        bd0, bd1, bd2 = b[0] * d0, b[1] * d1, b[2] * d2
-        fs[0, c] = -((e1 * bu2 - e2 * bu1) + (wb * bd2 - wc * bd1)) * i0
-        fs[1, c] = -((e2 * bu0 - e0 * bu2) + (wc * bd0 - wa * bd2)) * i1
-        fs[2, c] = -((e0 * bu1 - e1 * bu0) + (wa * bd1 - wb * bd0)) * i2
+            p0 = phi[c - 3, which, k, 0]
+            p1 = phi[c - 3, which, k, 1]
+            p2 = phi[c - 3, which, k, 2]
+            f0 += g01 * p1 + g02 * p2
+            f1 += g10 * p0 + g12 * p2
+            f2 += g20 * p0 + g21 * p1
+        fs[0, c] = f0
+        fs[1, c] = f1
+        fs[2, c] = f2
 
 
 @njit(cache=True)
@@ -234,8 +256,8 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
     n = x0.size
     m2 = 2 * sens_step.size
     nf = free.size
-    x = x0.copy()
-    xp = x0.copy()  # prior centre
+    x = np.minimum(np.maximum(x0, lo), hi)
+    xp = x.copy()  # prior centre
     r = np.empty(m2)
     jac = np.empty((m2, n))
     residual_jacobian(x, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac)
@@ -272,7 +294,7 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
             for i in range(nf):
                 sn2 += step[i] ** 2
                 xs2 += x[free[i]] ** 2
-            if math.sqrt(sn2) <= xtol * (math.sqrt(xs2) + xtol):
+            if math.sqrt(sn2) <= xtol * math.sqrt(xs2) + XATOL:
                 # the next step would not move x: converged (evaluating it would only see round-off)
                 status = 1
                 accepted = True
@@ -305,7 +327,7 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
                 cost = costn
                 lam = max(lam / 10.0, 1e-12)
                 accepted = True
-                if math.sqrt(dx) <= xtol * (math.sqrt(xs) + xtol) or decrease <= ftol * cost_tot or costn <= 1e-36:
+                if math.sqrt(dx) <= xtol * math.sqrt(xs) + XATOL or decrease <= ftol * cost_tot or costn <= 1e-36:
                     status = 1
                 break
             lam *= 10.0
@@ -315,6 +337,16 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
         if status == 1:
             break
     return x, r, cost, it, status
+
+
+@njit(cache=True)
+def _fit_and_shape(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
+                   max_iter, xtol, ftol, shape_phi, shape_h, shape_n, r0):
+    """The whole hot path in one compiled call: the fit, then the rod at the output step."""
+    x, r, cost, it, status = _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens,
+                                 meas, sqrtw, max_iter, xtol, ftol)
+    w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), shape_phi, shape_h, shape_n, b, r0)
+    return x, r, cost, it, status, w, w0n, frames, pos
 
 
 # ---------------------------------------------------------------------- problem set-up
@@ -415,31 +447,32 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
     lo, hi, free = setup.lo, setup.hi, setup.free
     if x0 is None:
         mean = meas.mean(axis=0)
-        x = np.r_[mean[0], mean[1], 0.0, np.full(setup.n_params, abs(mean[0]) + 1e-4)]
+        x = np.full(3 + setup.n_params, abs(mean[0]) + 1e-4)
+        x[:3] = mean[0], mean[1], 0.0
     else:
-        x = np.array(x0, dtype=float)
-        if x.shape != (3 + setup.n_params,) or not np.all(np.isfinite(x)):
+        x = np.asarray(x0, dtype=float)
+        if x.shape != (3 + setup.n_params,) or not np.isfinite(x).all():
             raise EstimationError(f"x0 must be {3 + setup.n_params} finite numbers")
-    x = np.minimum(np.maximum(x, lo), hi)
     prior = PRIOR_WEIGHT if 2 * aa.size < free.size else 0.0
     if prior:
         note = "; ".join(filter(None, [note, f"only {aa.size} AA(s) for {free.size} parameters: weak prior towards the start"]))
-    grid = setup.grid
+    grid, sg = setup.grid, setup.shape_grid
     if solver == "numba":
-        x, r, cost, it, status = _lm(x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness,
-                                     step, theta, phi_sens, meas, sqrtw, max_iter, xtol, ftol)
+        x, r, cost, it, status, w, w0n, frames, pos = _fit_and_shape(
+            x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness, step, theta, phi_sens, meas,
+            sqrtw, max_iter, xtol, ftol, sg.phi, sg.h, sg.n_steps, setup.r0)
         ok = status == 1
     elif solver == "scipy":
-        x, r, cost, it, ok = _scipy_solve(x, free, lo, hi, prior, grid, setup.stiffness, step, theta, phi_sens,
-                                          meas, sqrtw, max_iter, xtol, ftol)
+        x, r, cost, it, ok = _scipy_solve(np.clip(x, lo, hi), free, lo, hi, prior, grid, setup.stiffness, step, theta,
+                                          phi_sens, meas, sqrtw, max_iter, xtol, ftol)
+        w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), sg.phi, sg.h, sg.n_steps,
+                                               setup.stiffness, setup.r0)
     else:
         raise EstimationError(f"unknown solver {solver!r} (numba or scipy)")
-    sg = setup.shape_grid
-    w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), sg.phi, sg.h, sg.n_steps, setup.stiffness, setup.r0)
     msg = "converged" if ok else "did not converge"
     if note:
         msg += f"; {note}"
-    return ShapeResult("lie-group", setup.depth_mm, sg.s_mm, pos, frames, w, x[:3].copy(), x[3:].copy(), x, r,
+    return ShapeResult("lie-group", setup.depth_mm, sg.s_mm, pos, frames, w, x[:3], x[3:], x, r,
                        float(cost), int(it), bool(ok), aa, aa_s, meas, setup.theta0_rad, msg, w0n)
 
 
