@@ -383,6 +383,7 @@ def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, c
     assert np.all(np.diff(gt.z_mm) > 0)
     np.testing.assert_allclose(np.hypot(np.diff(gt.z_mm), np.diff(gt.y_mm))[:-1], 0.5, rtol=0.02)
     assert gt.y_mm[-1] < -5.0  # bends towards -y (image down): the curve, not only the axis
+    assert 6.0 < gt.behind_mm < 12.0  # the ~40 px from the image border to the insertion point
     # the same image without undistortion is off by more than the bound: the calibration matters
     origin_raw, axis_raw = user_inputs(TRUTH, FRONTAL, None)
     raw = imaging.needle_ground_truth(frontal_image, origin_px=origin_raw, axis_deg=axis_raw, px_per_mm=px_per_mm)
@@ -565,6 +566,10 @@ def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys
     for name in ("mask", "skeleton", "overlay", "response", "image"):
         picture = cv2.imread(str(debug / f"{name}.png"), cv2.IMREAD_UNCHANGED)
         assert picture is not None and picture.shape[:2] == (SIZE[1], SIZE[0])
+    # a reversed axis still gives a (short) result, with a warning
+    args[args.index("--axis-deg") + 1] = str(axis + 180.0)
+    assert main(args) == 0
+    assert "is --axis-deg reversed?" in capsys.readouterr().err
 
 
 def test_cli_errors_are_one_line_and_keep_outputs(tmp_path, capsys):

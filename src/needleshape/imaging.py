@@ -887,6 +887,9 @@ class GroundTruth:
     origin_offset_mm : float
         Distance of the insertion point from the needle's centerline, mm (large values mean the
         origin was not placed on the needle).
+    behind_mm : float
+        Length of the visible needle before the insertion point (z < 0), left out of the
+        result, mm. Longer than the result usually means a reversed ``axis_deg``.
     """
 
     z_mm: np.ndarray
@@ -895,6 +898,7 @@ class GroundTruth:
     frame: PlaneFrame
     image: np.ndarray
     origin_offset_mm: float
+    behind_mm: float = 0.0
 
     @property
     def tip_mm(self) -> np.ndarray:
@@ -1004,8 +1008,11 @@ def needle_ground_truth(
     ext = extract_needle(grey, origin_px=origin_px, axis_deg=axis_deg, threshold=threshold, source=source, **extract_options)
     zy = frame.to_needle_frame(ext.centerline_px)
     offset = float(np.min(np.hypot(zy[:, 0], zy[:, 1])))
+    total = float(np.sum(np.hypot(*np.diff(zy, axis=0).T)))
     zy = _clip_resample(zy, step_mm, source)
-    return GroundTruth(z_mm=zy[:, 0], y_mm=zy[:, 1], extraction=ext, frame=frame, image=grey, origin_offset_mm=offset)
+    inserted = float(np.sum(np.hypot(*np.diff(zy, axis=0).T)))
+    return GroundTruth(z_mm=zy[:, 0], y_mm=zy[:, 1], extraction=ext, frame=frame, image=grey,
+                       origin_offset_mm=offset, behind_mm=max(total - inserted, 0.0))
 
 
 def debug_images(truth: GroundTruth) -> dict[str, np.ndarray]:

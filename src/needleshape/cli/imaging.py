@@ -18,6 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .._io import atomic_write_bytes, atomic_write_text, check_output_path
 from ..errors import NeedleShapeError
 
@@ -92,6 +94,8 @@ def register(subparsers) -> None:
     ext.add_argument("--threshold", type=float, default=None, metavar="T",
                      help="threshold on the darkness above local background, grey levels "
                           "(default: Otsu)")
+    ext.add_argument("--bright-needle", action="store_true",
+                     help="the needle is brighter than the background (default: darker)")
     ext.add_argument("--min-area-px", type=int, default=40, metavar="N",
                      help="dark regions smaller than this are noise (default 40)")
     ext.add_argument("--max-gap-px", type=float, default=20.0, metavar="D",
@@ -158,6 +162,7 @@ def _extract_needle(args) -> int:
         threshold=args.threshold,
         min_area_px=args.min_area_px,
         max_gap_px=args.max_gap_px,
+        bright=args.bright_needle,
         source=str(args.image),
     )
     if args.debug is not None:
@@ -170,6 +175,10 @@ def _extract_needle(args) -> int:
     print(f"wrote {len(truth.z_mm)} points to {out}: tip at z {tip[0]:.2f} mm, y {tip[1]:.2f} mm; "
           f"needle {ext.width_px:.1f} px wide, threshold {ext.threshold:.1f}, "
           f"{truth.frame.mm_per_px():.4f} mm/px")
+    inserted = float(np.sum(np.hypot(np.diff(truth.z_mm), np.diff(truth.y_mm))))
+    if truth.behind_mm > inserted:
+        print(f"needleshape extract-needle: warning: {truth.behind_mm:.1f} mm of needle lie behind the insertion "
+              f"point and only {inserted:.1f} mm in front of it; is --axis-deg reversed?", file=sys.stderr)
     if truth.origin_offset_mm > 1.0:
         print(f"needleshape extract-needle: warning: the insertion point is {truth.origin_offset_mm:.2f} mm "
               f"from the needle's centerline", file=sys.stderr)
