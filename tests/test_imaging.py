@@ -387,7 +387,9 @@ def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, c
     # the same image without undistortion is off by more than the bound: the calibration matters
     origin_raw, axis_raw = user_inputs(TRUTH, FRONTAL, None)
     raw = imaging.needle_ground_truth(frontal_image, origin_px=origin_raw, axis_deg=axis_raw, px_per_mm=px_per_mm)
-    assert centerline_errors(raw.z_mm, raw.y_mm, TRUTH)[0] > 0.3
+    raw_rms, raw_tip = centerline_errors(raw.z_mm, raw.y_mm, TRUTH)
+    print(f"same image without undistortion: centerline RMS {raw_rms:.3f} mm, tip error {raw_tip:.3f} mm")
+    assert raw_rms > 0.3
     flipped = imaging.needle_ground_truth(
         frontal_image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera, flip_y=True
     )
@@ -561,8 +563,11 @@ def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys
     assert main(args) == 0
     assert "points to" in capsys.readouterr().out
     assert out.read_text().splitlines()[0] == "z_mm,y_mm"
-    zy = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert centerline_errors(zy[:, 0], zy[:, 1], TRUTH)[0] < 0.2
+    from needleshape.evaluate import read_truth
+
+    truth = read_truth(out)  # the evaluation reads what extract-needle writes
+    assert truth.in_plane
+    assert centerline_errors(truth.z, truth.y, TRUTH)[0] < 0.2
     for name in ("mask", "skeleton", "overlay", "response", "image"):
         picture = cv2.imread(str(debug / f"{name}.png"), cv2.IMREAD_UNCHANGED)
         assert picture is not None and picture.shape[:2] == (SIZE[1], SIZE[0])
