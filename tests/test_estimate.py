@@ -103,6 +103,16 @@ def test_warm_start_and_stream(needle_0004):
     first = est.update(k, 90.0)
     second = est.update(k, 90.0)
     assert second.iterations <= 1 and np.allclose(first.eta, second.eta)
+    # the stream reuses the last fit's prediction and Jacobian: exactly the same as a plain warm start
+    rng = np.random.default_rng(7)
+    prev = second
+    for _ in range(5):
+        ki = k + 2e-6 * rng.standard_normal(k.shape)
+        streamed = est.update(ki, 90.0)
+        plain = estimate.estimate_shape(needle_0004, ki, 90.0, x0=prev.eta)
+        np.testing.assert_array_equal(streamed.eta, plain.eta)
+        np.testing.assert_array_equal(streamed.positions_mm, plain.positions_mm)
+        prev = streamed
 
 
 def test_fixed_kappa_fits_w_init_only(needle_0004):

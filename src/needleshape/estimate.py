@@ -251,8 +251,14 @@ def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, 
 
 @njit(cache=True)
 def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
-        max_iter, xtol, ftol):
-    """Bounded Levenberg-Marquardt; returns x, r, cost, iterations, status (1 converged, 0 not)."""
+        max_iter, xtol, ftol, use_cache, pred_cache, jac_cache):
+    """Bounded Levenberg-Marquardt; returns x, r, cost, iterations, status (1 converged, 0 not),
+    and the weighted model prediction and Jacobian at x.
+
+    The model's prediction and Jacobian do not depend on the measurements, so a stream that
+    starts from the previous sample's x passes them in (``use_cache``) and skips a whole
+    evaluation: exactly, not as an approximation.
+    """
     n = x0.size
     m2 = 2 * sens_step.size
     nf = free.size
@@ -260,7 +266,13 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
     xp = x.copy()  # prior centre
     r = np.empty(m2)
     jac = np.empty((m2, n))
-    residual_jacobian(x, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac)
+    if use_cache:
+        for q in range(m2):
+            r[q] = pred_cache[q] - sqrtw[q // 2] * meas[q // 2, q % 2]
+            for c in range(n):
+                jac[q, c] = jac_cache[q, c]
+    else:
+        residual_jacobian(x, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac)
     cost = 0.5 * np.dot(r, r)
     lam = 1e-6  # near-linear problem: start close to Gauss-Newton, back off on failure
     rn = np.empty(m2)
@@ -336,17 +348,21 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
             break
         if status == 1:
             break
-    return x, r, cost, it, status
+    pred = np.empty(m2)
+    for q in range(m2):
+        pred[q] = r[q] + sqrtw[q // 2] * meas[q // 2, q % 2]
+    return x, r, cost, it, status, pred, jac
 
 
 @njit(cache=True)
 def _fit_and_shape(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
-                   max_iter, xtol, ftol, shape_phi, shape_h, shape_n, r0):
+                   max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, shape_phi, shape_h, shape_n, r0):
     """The whole hot path in one compiled call: the fit, then the rod at the output step."""
-    x, r, cost, it, status = _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens,
-                                 meas, sqrtw, max_iter, xtol, ftol)
+    x, r, cost, it, status, pred, jac = _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta,
+                                            phi_sens, meas, sqrtw, max_iter, xtol, ftol, use_cache, pred_cache,
+                                            jac_cache)
     w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), shape_phi, shape_h, shape_n, b, r0)
-    return x, r, cost, it, status, w, w0n, frames, pos
+    return x, r, cost, it, status, pred, jac, w, w0n, frames, pos
 
 
 # ---------------------------------------------------------------------- problem set-up
@@ -429,7 +445,12 @@ def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, in
                   lo, hi, free, np.ascontiguousarray(needle.stiffness), rod.rot_x(theta0_rad), theta0_rad)
 
 
-def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xtol: float, ftol: float) -> ShapeResult:
+_NO_CACHE = (np.empty(0), np.empty((0, 0)))
+
+
+def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xtol: float, ftol: float,
+           cache: tuple | None = None) -> tuple[ShapeResult, tuple | None]:
+    """One fit; ``cache`` = (x, pred, jac) of the previous fit on the same setup (streams)."""
     kappa = np.asarray(curvatures, dtype=float)
     if kappa.shape != (needle.n_aa, 2):
         raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
@@ -457,11 +478,16 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
     if prior:
         note = "; ".join(filter(None, [note, f"only {aa.size} AA(s) for {free.size} parameters: weak prior towards the start"]))
     grid, sg = setup.grid, setup.shape_grid
+    new_cache = None
     if solver == "numba":
-        x, r, cost, it, status, w, w0n, frames, pos = _fit_and_shape(
+        use = cache is not None and not note and cache[0] is x0
+        pc, jc = (cache[1], cache[2]) if use else _NO_CACHE
+        x, r, cost, it, status, pred, jac, w, w0n, frames, pos = _fit_and_shape(
             x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness, step, theta, phi_sens, meas,
-            sqrtw, max_iter, xtol, ftol, sg.phi, sg.h, sg.n_steps, setup.r0)
+            sqrtw, max_iter, xtol, ftol, use, pc, jc, sg.phi, sg.h, sg.n_steps, setup.r0)
         ok = status == 1
+        if not note:
+            new_cache = (x, pred, jac)
     elif solver == "scipy":
         x, r, cost, it, ok = _scipy_solve(np.clip(x, lo, hi), free, lo, hi, prior, grid, setup.stiffness, step, theta,
                                           phi_sens, meas, sqrtw, max_iter, xtol, ftol)
@@ -472,8 +498,9 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
     msg = "converged" if ok else "did not converge"
     if note:
         msg += f"; {note}"
-    return ShapeResult("lie-group", setup.depth_mm, sg.s_mm, pos, frames, w, x[:3], x[3:], x, r,
-                       float(cost), int(it), bool(ok), aa, aa_s, meas, setup.theta0_rad, msg, w0n)
+    result = ShapeResult("lie-group", setup.depth_mm, sg.s_mm, pos, frames, w, x[:3], x[3:], x, r,
+                         float(cost), int(it), bool(ok), aa, aa_s, meas, setup.theta0_rad, msg, w0n)
+    return result, new_cache
 
 
 def estimate_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
@@ -523,7 +550,7 @@ def estimate_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     """
     setup = _setup(needle, depth_mm, ds_mm=ds_mm, fit_ds_mm=fit_ds_mm, intrinsic=intrinsic, weights=weights,
                    bounds=bounds, kappa_c=kappa_c, theta0_deg=theta0_deg)
-    return _solve(setup, needle, curvatures, x0, solver, max_iter, xtol, ftol)
+    return _solve(setup, needle, curvatures, x0, solver, max_iter, xtol, ftol)[0]
 
 
 def _scipy_solve(x, free, lo, hi, prior, grid, b, step, theta, phi_sens, meas, sqrtw, max_iter, xtol, ftol):
@@ -575,6 +602,8 @@ class ShapeEstimator:
         self._setups: OrderedDict[float, _Setup] = OrderedDict()
         self._cache_size = cache_size
         self.previous: ShapeResult | None = None
+        self._cache: tuple | None = None  # (x, prediction, Jacobian) of the last fit
+        self._cache_setup: _Setup | None = None
 
     def _setup_for(self, depth_mm: float) -> _Setup:
         key = round(float(depth_mm), 6)
@@ -593,10 +622,13 @@ class ShapeEstimator:
         setup = self._setup_for(depth_mm)
         prev = self.previous
         x0 = prev.eta if prev is not None and prev.eta.size == 3 + setup.n_params else None
-        result = _solve(setup, self.needle, curvatures, x0, "numba", 100, XTOL, FTOL)
+        cache = self._cache if self._cache is not None and self._cache_setup is setup else None
+        result, self._cache = _solve(setup, self.needle, curvatures, x0, "numba", 100, XTOL, FTOL, cache)
+        self._cache_setup = setup
         self.previous = result
         return result
 
     def reset(self) -> None:
         """Forget the warm start (e.g. after a reference capture)."""
         self.previous = None
+        self._cache = None
