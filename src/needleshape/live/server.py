@@ -125,6 +125,8 @@ class ShapeServer:
         self._server = None
         self._subscribers: dict = {}  # connection -> [min interval s, last sent perf_counter]
         self.sent = 0
+        self.skipped = 0
+        self.max_buffer_bytes = 4 << 20
         self.last_status: dict | None = None
         self._pages = {path: (resources.files("needleshape.web").joinpath(name).read_bytes(), ctype)
                        for path, (name, ctype) in _STATIC.items()}
@@ -192,10 +194,22 @@ class ShapeServer:
             if now - sub[1] >= sub[0]:
                 sub[1] = now
                 groups.setdefault(sub[2], []).append(c)
+        sent = 0
         for points, conns in groups.items():  # encode once per resolution asked for
-            broadcast(conns, encode_shape(shape, points))
-            self.sent += len(conns)
-        return sum(len(c) for c in groups.values())
+            ready = []
+            for c in conns:
+                # a client that does not keep up must not make the session buffer without bound:
+                # it misses shapes until it has caught up (every shape is in the recording anyway)
+                transport = c.transport
+                if transport is not None and transport.get_write_buffer_size() > self.max_buffer_bytes:
+                    self.skipped += 1
+                else:
+                    ready.append(c)
+            if ready:
+                broadcast(ready, encode_shape(shape, points))
+                sent += len(ready)
+        self.sent += sent
+        return sent
 
     def publish_status(self, status: dict) -> None:
         self.last_status = {"type": "status", **status}
