@@ -397,6 +397,21 @@ def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, c
     assert gt.to_csv().splitlines()[0] == "z_mm,y_mm" and len(gt.to_csv().splitlines()) == len(gt.z_mm) + 1
 
 
+@pytest.mark.parametrize("axis_deg, curvature, noise", [(90.0, 0.008, 8.0), (-50.0, 0.001, 2.0), (215.0, 0.008, 8.0)])
+def test_accuracy_for_any_direction_bend_and_noise(camera, axis_deg, curvature, noise):
+    # a 55 mm needle centred in a frontal view, inserted in any direction of the image
+    a = math.radians(axis_deg)
+    truth = NeedleTruth(origin_mm=(-27.5 * math.cos(a), 27.5 * math.sin(a)), axis_deg=axis_deg,
+                        length_mm=55.0, curvature_per_mm=curvature)
+    pose = (np.zeros(3), np.array([0.0, 0.0, Z_FRONTAL_MM]))
+    image = render(phantom_scene(truth), *pose, noise=noise, seed=int(abs(axis_deg)))
+    origin, axis = user_inputs(truth, pose, camera)
+    gt = imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=user_scale(truth, pose, camera), camera=camera)
+    rms, tip = centerline_errors(gt.z_mm, gt.y_mm, truth)
+    assert rms < 0.2 and tip < 0.2
+    assert gt.y_mm[-1] == pytest.approx(truth.inserted()[-1, 1], abs=0.2)  # the sign of y holds in any direction
+
+
 def test_ground_truth_from_a_board_in_the_tilted_needle_plane(camera):
     image = render(phantom_scene(TRUTH_TILTED), *TILTED, seed=5)
     board_image = render(checkerboard_scene(PLANE_BOARD, PLANE_SQUARE_MM), *TILTED, ss=2, seed=6)
