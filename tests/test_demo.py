@@ -42,7 +42,7 @@ def test_model_beats_interpolation_on_deep_insertions(deep_run):
 def test_demo_outputs(deep_run):
     res, progress, stdout = deep_run
     out = res.out_dir
-    assert len(res.results) == 3 * 3 * len(demo.CALIBRATIONS) * len(demo.METHODS)
+    assert len(res.results) == 3 * 3 * len(demo.CALIBRATIONS) * 3  # single layers: 3 methods
     assert "9/9 trials" in progress
     assert str(out) in stdout and "figures skipped" in stdout
     for name in ("kappa_c_vs_L", "errors_fbg_only", "verdict"):
@@ -106,3 +106,20 @@ def test_cli_simulate_then_evaluate(tmp_path, capsys):
     assert main(["simulate", "--trials", "0", "--out", str(sim)]) == 2
     assert main(["demo", "--trials", "1", "--out", str(tmp_path / "d")]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_layered_tissue_uses_the_single_layer_kappa_c(tmp_path):
+    pytest.importorskip("needleshape.tissue")
+    scen = (Scenario("soft", 90.0), Scenario("hard", 90.0), Scenario("soft-hard", 90.0))
+    res = demo.run_demo(tmp_path, n_trials=2, figures=False, progress=None, scenarios=scen, stdout=None)
+    layered = Scenario("soft-hard", 90.0)
+    assert {r.method for r in res.select(layered)} == {"model", "model, one layer", "interpolation",
+                                                      "constant curvature"}
+    for c in demo.CALIBRATIONS:
+        soft = np.mean([r.shape.kappa_c[0] for r in res.select(scen[0], c, "model")])
+        hard = np.mean([r.shape.kappa_c[0] for r in res.select(scen[1], c, "model")])
+        for r in res.select(layered, c, "model"):
+            # the paper's procedure: kappa_c fixed at the Table II means, omega_init fitted
+            assert np.allclose(r.shape.kappa_c, [soft, hard])
+    assert any("eq. (3)" in n and "p = 1.00" in n for n in res.notes)  # no depth runs: the paper's law
+    assert "model, one layer (jig)" in res.tables["errors_soft-hard-90mm"]

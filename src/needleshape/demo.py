@@ -57,12 +57,14 @@ class Scenario:
 
 
 #: The paper's design: three tissues at 90 mm (Tables II-V), single layers at 60 and 120 mm (Fig. 10).
+#: Soft-hard comes last: like the paper, it takes the layers' kappa_c and the depth law from the others.
 SCENARIOS: tuple[Scenario, ...] = (
-    Scenario("soft", 90.0), Scenario("hard", 90.0), Scenario("soft-hard", 90.0),
+    Scenario("soft", 90.0), Scenario("hard", 90.0),
     Scenario("soft", 60.0), Scenario("soft", 120.0), Scenario("hard", 60.0), Scenario("hard", 120.0),
+    Scenario("soft-hard", 90.0),
 )
 CALIBRATIONS = ("jig", "beam")
-METHODS = ("model", "interpolation", "constant curvature")
+METHODS = ("model", "model, one layer", "interpolation", "constant curvature")
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,6 +188,21 @@ def fit_theta0(positions_mm: np.ndarray, truth_yz: np.ndarray, *, bound_deg: flo
     return float(res.x)
 
 
+def _theta0_and_shape(fn, kappa, truth: ev.Truth, rigid: bool):
+    """theta0 fitted to the image truth (eq. 10), and the shape at it.
+
+    For one layer theta0 only rotates the shape (``rigid``), so one shape and :func:`fit_theta0`
+    suffice; with layers it also moves the boundaries s*, so needleshape.tissue.fit_theta0 solves
+    the model at every trial angle.
+    """
+    api = _tissue_api()
+    if not rigid and api is not None:
+        fit = api.fit_theta0(lambda th: fn(kappa, th), truth)
+        return fit.theta0_deg, fit.result
+    th = fit_theta0(fn(kappa, 0.0).positions_mm, truth.points_mm)
+    return th, fn(kappa, th)
+
+
 def _tissue_api():
     """The layered-tissue module, if it has landed (kc scaling, eq. 3); else None."""
     try:
@@ -195,55 +212,57 @@ def _tissue_api():
     return tissue
 
 
-def _estimators(needle, scenario: Scenario, kc_layers: dict | None, notes: list[str]):
-    """Callables (curvatures, theta0_deg) -> ShapeResult for each method."""
+def _estimators(needle, scenario: Scenario, layered: dict | None, notes: list[str]):
+    """Callables (curvatures, theta0_deg) -> ShapeResult for each method.
+
+    ``layered`` (multi-layer tissue only) holds the layers' kappa_c and the depth-scaling exponent
+    from the single-layer trials; without it, or without needleshape.tissue, the model fits one layer.
+    """
     from . import baselines
     from .estimate import estimate_shape
 
     depth = scenario.depth_mm
     tissue = sm.tissue_preset(scenario.tissue)
-    model = lambda k, th: estimate_shape(needle, k, depth, theta0_deg=th)  # noqa: E731
+    one_layer = lambda k, th: estimate_shape(needle, k, depth, theta0_deg=th)  # noqa: E731
+    out = {"model": one_layer}
     if len(tissue.layers) > 1:
-        layered = _layered_model(needle, scenario, tissue, kc_layers, notes)
-        if layered is not None:
-            model = layered
-    return {
-        "model": model,
-        "interpolation": lambda k, th: baselines.interpolation_shape(needle, k, depth, theta0_deg=th),
-        "constant curvature": lambda k, th: baselines.constant_curvature_shape(needle, k, depth, theta0_deg=th),
-    }
+        model = _layered_model(needle, scenario, tissue, layered, notes)
+        if model is not None:
+            out = {"model": model, "model, one layer": one_layer}
+    out["interpolation"] = lambda k, th: baselines.interpolation_shape(needle, k, depth, theta0_deg=th)
+    out["constant curvature"] = lambda k, th: baselines.constant_curvature_shape(needle, k, depth, theta0_deg=th)
+    return out
 
 
-def _layered_model(needle, scenario, tissue, kc_layers, notes):
-    """The paper's double-layer procedure via needleshape.tissue, or None (single-layer fallback)."""
+def _layered_model(needle, scenario, tissue, layered, notes):
+    """The paper's layered procedure via needleshape.tissue, or None (single-layer fallback)."""
     api = _tissue_api()
-    if api is None or kc_layers is None:
-        msg = (f"{scenario.title}: needleshape.tissue is not available, so the model fits a single layer "
-               "(kappa_c and omega_init) instead of eq. (3) with the layers' kappa_c")
+    if api is None or layered is None:
+        why = "needleshape.tissue is not available" if api is None else "no single-layer trials at 90 mm ran first"
+        msg = (f"{scenario.title}: {why}, so the model fits a single layer (kappa_c and omega_init) "
+               "instead of eq. (3) with the layers' kappa_c")
         if msg not in notes:
             notes.append(msg)
         return None
-    return _layered_with_api(api, needle, scenario, tissue, kc_layers, notes)
+    layers = []
+    for i, sim_layer in enumerate(tissue.layers):
+        fitted = layered["layers"][sim_layer.name]
+        thick = sim_layer.thickness_mm if i < len(tissue.layers) - 1 else math.inf
+        layers.append(replace(fitted, thickness_mm=thick))
+    p = layered["exponent"]
+    model_tissue = api.Tissue(tuple(layers), reference_depth_mm=90.0, scaling="power", scaling_power=p,
+                              name=scenario.tissue)
+    note = (f"{scenario.title}, {layered['calibration']}: model = eq. (3) with fixed kappa_c = " + ", ".join(
+        f"{x.name} {x.kappa_c:.5f}" for x in layers) + " 1/mm (the single-layer means at "
+        f"90 mm) scaled (L_i / 90 mm)^p with p = {p:.2f} {layered['exponent_source']}; omega_init fitted "
+        "(needleshape.tissue). 'model, one layer' fits kappa_c and omega_init of eq. (2)")
+    notes.append(note)
 
+    def model(k, th):
+        return api.estimate_in_tissue(needle, k, scenario.depth_mm, model_tissue, theta0_deg=th)
 
-def _layered_with_api(api, needle, scenario, tissue, kc_layers, notes):
-    from .estimate import estimate_shape
-
-    boundaries = tissue.boundaries_mm
-    names = [layer.name for layer in tissue.layers]
-    kc_90 = np.array([kc_layers[n] for n in names])
-    fn = getattr(api, "estimate_layered", None)
-    if fn is None:
-        msg = (f"{scenario.title}: needleshape.tissue has no estimate_layered(); the model fits a single layer")
-        if msg not in notes:
-            notes.append(msg)
-        return None
-    note = (f"{scenario.title}: model = eq. (3) with kappa_c of {', '.join(names)} from the single-layer "
-            f"trials at 90 mm (Table II means), scaled kc_i L_i / L by needleshape.tissue; omega_init fitted")
-    if note not in notes:
-        notes.append(note)
-    return lambda k, th: fn(needle, k, scenario.depth_mm, boundaries_mm=boundaries, kappa_c_ref=kc_90,
-                            reference_depth_mm=90.0, theta0_deg=th)
+    model.layered = True
+    return model
 
 
 def _write_fig(path: Path, fig) -> Path:
@@ -272,7 +291,8 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
     progress : text stream or None
         Where the progress bar goes.
     scenarios : sequence of Scenario
-        Default :data:`SCENARIOS`; soft-hard needs soft and hard at 90 mm first for its kappa_c.
+        Default :data:`SCENARIOS`; soft-hard needs soft and hard at 90 mm first for its kappa_c
+        (and their other depths for the depth law), else its model fits one layer.
     stdout : text stream or None
         Where the tables and the closing file list are printed.
 
@@ -306,14 +326,11 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
 
     bar = _Progress(n_trials * len(scenarios), progress)
     results: list[TrialResult] = []
-    kc_layers: dict | None = None
     for si, sc in enumerate(scenarios):
-        if sc.tissue == "soft-hard":
-            kc_layers = _kc_means(results, ("soft", "hard"))
         tissue = sm.tissue_preset(sc.tissue)
         rng = np.random.default_rng([seed, si])
-        estimators = {c: _estimators(needles[c], sc, kc_layers.get(c) if kc_layers else None, notes)
-                      for c in CALIBRATIONS}
+        estimators = {c: _estimators(needles[c], sc, _layered_inputs(results, tissue, c) if len(tissue.layers) > 1
+                                     else None, notes) for c in CALIBRATIONS}
 
         def on_trial(trial, sc=sc, estimators=estimators):
             folder = out / "data" / sc.name / f"trial_{trial.index:02d}"
@@ -328,8 +345,7 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
             for c in CALIBRATIONS:
                 k = fbg.curvatures(needles[c], sample, ref)
                 for m, fn in estimators[c].items():
-                    th = fit_theta0(fn(k, 0.0).positions_mm, trial.truth_yz)
-                    shape = fn(k, th)
+                    th, shape = _theta0_and_shape(fn, k, truth_yz, rigid=not getattr(fn, "layered", False))
                     known = fn(k, true_th)
                     label = f"{m} ({c})"
                     results.append(TrialResult(
@@ -380,7 +396,8 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
         stdout.write(body + "\n")
         for n in notes:
             stdout.write(f"note: {n}\n")
-        stdout.write(f"\n{len(results) // (len(CALIBRATIONS) * len(METHODS))} trials in {seconds:.1f} s. Files in {out}/:\n"
+        n_done = len({(r.scenario, r.trial.index) for r in results})
+        stdout.write(f"\n{n_done} trials in {seconds:.1f} s. Files in {out}/:\n"
                      f"  {out}/README.md      tables and notes\n"
                      f"  {out}/tables/        {len(tables)} tables (.md and .csv)\n"
                      + (f"  {out}/figures/       {len(list((out / 'figures').glob('*.png')))} figures (PNG)\n"
@@ -391,18 +408,39 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
     return result
 
 
-def _kc_means(results: list[TrialResult], tissues: Sequence[str]) -> dict | None:
-    """Mean fitted kappa_c of the single-layer trials at 90 mm, per calibration and tissue."""
-    out: dict = {}
-    for c in CALIBRATIONS:
-        out[c] = {}
-        for t in tissues:
-            kc = [r.shape.kappa_c[0] for r in results if r.calibration == c and r.method == "model"
-                  and r.scenario == Scenario(t, 90.0)]
-            if not kc:
-                return None
-            out[c][t] = float(np.mean(kc))
-    return out
+def _layered_inputs(results: list[TrialResult], tissue: sm.Tissue, calibration: str) -> dict | None:
+    """Step one of the paper's layered procedure, from the single-layer trials already run.
+
+    Each layer's kappa_c is the mean of the model's fits at 90 mm in that tissue (Table II); the
+    depth-scaling exponent p is the mean log-log slope of kappa_c against L over the single-layer
+    tissues run at several depths (the Fig. 10 check), clipped at 0; without such runs the paper's
+    p = 1.
+    """
+    api = _tissue_api()
+    if api is None:
+        return None
+    layers = {}
+    for layer in tissue.layers:
+        kc = [r.shape.kappa_c[0] for r in results if r.calibration == calibration and r.method == "model"
+              and r.scenario == Scenario(layer.name, 90.0)]
+        if not kc:
+            return None
+        layers[layer.name] = api.layer_from_trials(layer.name, kc, 90.0)
+    slopes = []
+    for layer in tissue.layers:
+        by_depth = {}
+        for r in results:
+            if r.calibration == calibration and r.method == "model" and r.scenario.tissue == layer.name:
+                by_depth.setdefault(r.scenario.depth_mm, []).append(r.shape.kappa_c[0])
+        if len(by_depth) >= 2:
+            d = np.array(sorted(by_depth))
+            m = np.array([np.mean(by_depth[x]) for x in d])
+            slopes.append(float(np.polyfit(np.log(d), np.log(m), 1)[0]))
+    if slopes:
+        return {"layers": layers, "exponent": max(0.0, float(np.mean(slopes))), "calibration": calibration,
+                "exponent_source": "(measured here: the mean kappa_c-vs-L slope of the single layers)"}
+    return {"layers": layers, "exponent": 1.0, "calibration": calibration,
+            "exponent_source": "(the paper's kappa_c ~ L)"}
 
 
 # ------------------------------------------------------------------------------------------- tables
@@ -595,6 +633,13 @@ def _get(results, sc, idx, c, m):
     return None
 
 
+def _margins(fig, rows: int) -> None:
+    # fixed margins: tight_layout would cost a full extra draw of every axis
+    height = fig.get_figheight()
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.45 / height, top=1 - 0.8 / height,
+                        hspace=0.35 if rows > 1 else 0.2, wspace=0.22)
+
+
 def _curvature_figure(results, sc, path):
     from matplotlib.figure import Figure
 
@@ -618,7 +663,7 @@ def _curvature_figure(results, sc, path):
         ax.set_xlabel("s [mm]")
     axes[0, 1].legend(fontsize=7, loc="best")
     fig.suptitle(f"Curvature along the needle, {sc.title} (cf. Fig. 7 / 11)")
-    fig.tight_layout()
+    _margins(fig, len(picks))
     return _write_fig(path, fig)
 
 
@@ -652,7 +697,7 @@ def _shape_figure(results, sc, path):
         ax.set_xlabel("z [mm]")
     axes[0, 0].legend(fontsize=7, loc="lower left")
     fig.suptitle(f"Needle shapes, {sc.title} (cf. Fig. 9 / 12)")
-    fig.tight_layout()
+    _margins(fig, len(picks))
     return _write_fig(path, fig)
 
 
@@ -695,7 +740,7 @@ def _kc_figure(results, scenarios, path):
     ax2.legend(fontsize=7)
     ax2.grid(alpha=0.3)
     fig.suptitle("Fig. 10 analog")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.13, top=0.86, wspace=0.25)
     return _write_fig(path, fig)
 
 
