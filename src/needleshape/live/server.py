@@ -14,7 +14,7 @@ and, whenever the state changes and every 0.25 s, a status message::
 
     {"type": "status", "connected": true, "stale": false, "reference": "ready" | "capturing",
      "depth_source": "...", "depth_stale": false, "samples": n, "shapes": n, "bad_frames": n,
-     "reconnects": n, "interrogator": "hyperion://..."}
+     "reconnects": n, "interrogator": "hyperion://...", "needle_length_mm": 200.0, "needle": "serial"}
 
 A client may ask for fewer shapes with ``/shapes?max_hz=30`` (the browser view does) and for
 more or fewer points along the needle with ``points=N`` (default 61, evenly spaced in s), and may send

@@ -104,7 +104,8 @@ class LiveSession:
                 "depth_source": self.depth_source.describe(), "depth_stale": bool(depth is None or depth.stale),
                 "samples": self.samples, "shapes": self.shapes, "bad_frames": self.bad_frames,
                 "processing_errors": self.processing_errors, "reconnects": self.reconnects,
-                "interrogator": self.describe}
+                "interrogator": self.describe, "needle_length_mm": float(self.pipeline.needle.length_mm),
+                "needle": self.pipeline.needle.serial}
 
     def _publish_status(self) -> None:
         status = self.status()

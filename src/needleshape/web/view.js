@@ -21,7 +21,12 @@ function connect() {
   ws.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
     if (msg.type === "shape") { state.latest = msg; state.messages += 1; }
-    else if (msg.type === "status") { state.status = msg; renderStatus(); }
+    else if (msg.type === "status") {
+      state.status = msg;
+      // a fixed z axis (the needle's length) so that the drawing shows the insertion progressing
+      if (msg.needle_length_mm) state.zFixed = msg.needle_length_mm;
+      renderStatus();
+    }
   };
 }
 
@@ -107,9 +112,14 @@ function project(p) {
 function view3d(m) {
   const c = el("view3d"), ctx = c.getContext("2d"), w = c.width, h = c.height;
   ctx.clearRect(0, 0, w, h);
-  const s = Math.min(w, h) / (1.3 * state.zMax);
-  const X = (v) => w / 2 + s * (v - state.zMax / 2 * Math.cos(state.yaw));
-  const Y = (v) => h / 2 - s * v;
+  // fit the projected box [-zMax/4, zMax/4]^2 x [0, zMax] into the canvas
+  const q = state.zMax / 4, corners = [];
+  for (const x of [-q, q]) for (const y of [-q, q]) for (const z of [0, state.zMax]) corners.push(project([x, y, z]));
+  const xs = corners.map((p) => p[0]), ys = corners.map((p) => p[1]);
+  const x0 = Math.min(...xs), x1 = Math.max(...xs), y0 = Math.min(...ys), y1 = Math.max(...ys);
+  const s = 0.9 * Math.min(w / (x1 - x0), h / (y1 - y0));
+  const X = (v) => w / 2 + s * (v - (x0 + x1) / 2);
+  const Y = (v) => h / 2 - s * (v - (y0 + y1) / 2);
   const axis = [[[0, 0, 0], [0, 0, state.zMax], "z"], [[0, 0, 0], [state.zMax / 4, 0, 0], "x"], [[0, 0, 0], [0, state.zMax / 4, 0], "y"]];
   ctx.font = "11px sans-serif";
   for (const [a, b, name] of axis) {
@@ -126,7 +136,7 @@ function view3d(m) {
 
 function updateLimits(m) {
   for (const p of m.points_mm) {
-    state.zMax = Math.max(state.zMax, 1.1 * p[2]);
+    state.zMax = state.zFixed ? Math.max(state.zFixed, p[2]) : Math.max(state.zMax, 1.1 * p[2]);
     state.yMax = Math.max(state.yMax, 1.3 * Math.abs(p[1]));
     state.xMax = Math.max(state.xMax, 1.3 * Math.abs(p[0]));
   }
