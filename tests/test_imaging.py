@@ -9,6 +9,7 @@ Blur and noise follow. Sizes are small (480x360) so the module runs in seconds.
 from __future__ import annotations
 
 import functools
+import json
 import math
 from dataclasses import dataclass
 
@@ -47,7 +48,9 @@ def _undistort_normalized(xd: np.ndarray, yd: np.ndarray, k1: float, k2: float) 
 BOARD_CENTRE_MM = np.array([(BOARD[0] - 1) * SQUARE_MM / 2, (BOARD[1] - 1) * SQUARE_MM / 2, 0.0])
 
 
-def _pose(rx_deg: float, ry_deg: float, centre: tuple[float, float, float], pivot=BOARD_CENTRE_MM) -> tuple[np.ndarray, np.ndarray]:
+def _pose(
+    rx_deg: float, ry_deg: float, centre: tuple[float, float, float], pivot=BOARD_CENTRE_MM
+) -> tuple[np.ndarray, np.ndarray]:
     """Plane pose (Rodrigues vector, translation) putting plane point ``pivot`` at camera ``centre``."""
     rot = cv2.Rodrigues(np.radians([rx_deg, 0.0, 0.0]))[0] @ cv2.Rodrigues(np.radians([0.0, ry_deg, 0.0]))[0]
     return cv2.Rodrigues(rot)[0].ravel(), np.asarray(centre, dtype=float) - rot @ np.asarray(pivot, dtype=float)
@@ -133,8 +136,13 @@ class NeedleTruth:
         return zy[zy[:, 0] >= 0]
 
 
-def phantom_scene(truth: NeedleTruth | None, *, second_blob: bool = False, gap_z_mm: tuple[float, float] | None = None,
-                  spur: bool = False):
+def phantom_scene(
+    truth: NeedleTruth | None,
+    *,
+    second_blob: bool = False,
+    gap_z_mm: tuple[float, float] | None = None,
+    spur: bool = False,
+):
     """Bright textured phantom with a thin 10 mm grid and (optionally) the dark needle.
 
     ``gap_z_mm`` hides the needle over that range of z (glare); ``spur`` adds a short dark scratch
@@ -143,7 +151,10 @@ def phantom_scene(truth: NeedleTruth | None, *, second_blob: bool = False, gap_z
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(7)
-    waves = [(rng.uniform(0.05, 0.4), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi), rng.uniform(2, 5)) for _ in range(6)]
+    waves = [
+        (rng.uniform(0.05, 0.4), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi), rng.uniform(2, 5))
+        for _ in range(6)
+    ]
 
     def darken(out: np.ndarray, X: np.ndarray, Y: np.ndarray, line: np.ndarray, radius: float, keep=None) -> None:
         pts = np.column_stack([X.ravel(), Y.ravel()])
@@ -197,8 +208,13 @@ TILTED = _pose(15.0, -8.0, (0.0, 0.0, 115.0), pivot=np.array([40.0, 24.0, 0.0]))
 TRUTH_TILTED = NeedleTruth(origin_mm=(4.0, 20.0), axis_deg=-3.0, length_mm=70.0, curvature_per_mm=0.004)
 
 CALIBRATION_POSES = [  # (rx, ry) degrees and board centre in the camera frame (mm)
-    (0, 0, (0, 0, 85)), (30, 0, (0, 0, 85)), (-25, 10, (0, 0, 85)), (10, 25, (-18, -12, 85)),
-    (-10, -25, (18, -12, 85)), (20, 20, (15, 10, 88)), (-20, -20, (-18, 12, 85)),
+    (0, 0, (0, 0, 85)),
+    (30, 0, (0, 0, 85)),
+    (-25, 10, (0, 0, 85)),
+    (10, 25, (-18, -12, 85)),
+    (-10, -25, (18, -12, 85)),
+    (20, 20, (15, 10, 88)),
+    (-20, -20, (-18, 12, 85)),
 ]
 
 
@@ -229,7 +245,9 @@ def centerline_errors(z_mm: np.ndarray, y_mm: np.ndarray, truth: NeedleTruth) ->
 
 @pytest.fixture(scope="module")
 def board_views() -> list[np.ndarray]:
-    return [render(checkerboard_scene(), *_pose(rx, ry, c), ss=2, seed=i) for i, (rx, ry, c) in enumerate(CALIBRATION_POSES)]
+    return [
+        render(checkerboard_scene(), *_pose(rx, ry, c), ss=2, seed=i) for i, (rx, ry, c) in enumerate(CALIBRATION_POSES)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -277,9 +295,11 @@ def test_calibration_recovers_the_lens(camera):
     distortion_px = np.hypot(*(ideal - grid).T)
     error_px = np.hypot(*(found - ideal).T)
     central = np.all(np.abs(grid - [SIZE[0] / 2, SIZE[1] / 2]) < [0.4 * SIZE[0], 0.4 * SIZE[1]], axis=1)
-    print(f"\nlens: up to {distortion_px.max():.1f} px of distortion; calibrated model off by "
-          f"{np.sqrt(np.mean(error_px**2)):.3f} px RMS, {error_px[central].max():.3f} px max in the central 80%, "
-          f"{error_px.max():.3f} px max in the corners")
+    print(
+        f"\nlens: up to {distortion_px.max():.1f} px of distortion; calibrated model off by "
+        f"{np.sqrt(np.mean(error_px**2)):.3f} px RMS, {error_px[central].max():.3f} px max in the central 80%, "
+        f"{error_px.max():.3f} px max in the corners"
+    )
     assert distortion_px.max() > 30.0  # the lens matters ...
     assert np.sqrt(np.mean(error_px**2)) < 0.15  # ... and the calibration removes it
     assert error_px[central].max() < 0.2 and error_px.max() < 1.0  # the corners are extrapolated
@@ -305,7 +325,9 @@ def test_camera_file_round_trip(camera, tmp_path):
     assert back.image_size == camera.image_size and back.views == camera.views
     assert back.rms_px == camera.rms_px and back.board == BOARD and back.square_mm == SQUARE_MM
     bad = tmp_path / "bad.json"
-    bad.write_text('{"format": "needleshape-camera", "camera_matrix": [[1, 0], [0, 1]], "dist_coeffs": [0, 0, 0, 0], "image_size": [4, 4]}')
+    d = {"format": "needleshape-camera", "camera_matrix": [[1, 0], [0, 1]], "dist_coeffs": [0] * 4}
+    d["image_size"] = [4, 4]
+    bad.write_text(json.dumps(d))
     with pytest.raises(InputFileError, match="bad.json: bad camera calibration: camera_matrix"):
         imaging.CameraCalibration.load(bad)
     bad.write_text("{")
@@ -401,12 +423,18 @@ def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, c
 def test_accuracy_for_any_direction_bend_and_noise(camera, axis_deg, curvature, noise):
     # a 55 mm needle centred in a frontal view, inserted in any direction of the image
     a = math.radians(axis_deg)
-    truth = NeedleTruth(origin_mm=(-27.5 * math.cos(a), 27.5 * math.sin(a)), axis_deg=axis_deg,
-                        length_mm=55.0, curvature_per_mm=curvature)
+    truth = NeedleTruth(
+        origin_mm=(-27.5 * math.cos(a), 27.5 * math.sin(a)),
+        axis_deg=axis_deg,
+        length_mm=55.0,
+        curvature_per_mm=curvature,
+    )
     pose = (np.zeros(3), np.array([0.0, 0.0, Z_FRONTAL_MM]))
     image = render(phantom_scene(truth), *pose, noise=noise, seed=int(abs(axis_deg)))
     origin, axis = user_inputs(truth, pose, camera)
-    gt = imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=user_scale(truth, pose, camera), camera=camera)
+    gt = imaging.needle_ground_truth(
+        image, origin_px=origin, axis_deg=axis, px_per_mm=user_scale(truth, pose, camera), camera=camera
+    )
     rms, tip = centerline_errors(gt.z_mm, gt.y_mm, truth)
     assert rms < 0.2 and tip < 0.2
     assert gt.y_mm[-1] == pytest.approx(truth.inserted()[-1, 1], abs=0.2)  # the sign of y holds in any direction
@@ -417,8 +445,13 @@ def test_ground_truth_from_a_board_in_the_tilted_needle_plane(camera):
     board_image = render(checkerboard_scene(PLANE_BOARD, PLANE_SQUARE_MM), *TILTED, ss=2, seed=6)
     origin, axis = user_inputs(TRUTH_TILTED, TILTED, camera)
     gt = imaging.needle_ground_truth(
-        image, origin_px=origin, axis_deg=axis, board=PLANE_BOARD, square_mm=PLANE_SQUARE_MM,
-        board_image=board_image, camera=camera,
+        image,
+        origin_px=origin,
+        axis_deg=axis,
+        board=PLANE_BOARD,
+        square_mm=PLANE_SQUARE_MM,
+        board_image=board_image,
+        camera=camera,
     )
     rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH_TILTED)
     print(f"\ntilted view, board homography: centerline RMS {rms:.3f} mm, tip error {tip:.3f} mm")
@@ -442,7 +475,9 @@ def test_gaps_are_bridged_and_spurs_ignored(camera):
     rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
     assert rms < 0.2 and tip < 0.2
     with pytest.raises(InputFileError, match="2 separate dark regions"):
-        imaging.needle_ground_truth(image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera, max_gap_px=3.0)
+        imaging.needle_ground_truth(
+            image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera, max_gap_px=3.0
+        )
 
 
 def test_no_needle_fails_clearly():
@@ -543,8 +578,10 @@ def test_stereo_triangulates_the_needle(camera):
         rot = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
         moved = (moved - mp) @ rot.T + mt
     shape = float(np.sqrt(np.mean(tree.query(moved)[0] ** 2)))
-    print(f"\nstereo: {len(points)} points; RMS distance from the true 3D centerline {absolute:.3f} mm "
-          f"in the left camera frame, {shape:.3f} mm after the best rigid motion")
+    print(
+        f"\nstereo: {len(points)} points; RMS distance from the true 3D centerline {absolute:.3f} mm "
+        f"in the left camera frame, {shape:.3f} mm after the best rigid motion"
+    )
     assert len(points) > 0.8 * len(ends[0].centerline_px)
     assert shape < 0.2 and absolute < 0.5
     # a left centerline matched against an unrelated right one finds nothing
@@ -572,9 +609,23 @@ def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys
     cv2.imwrite(str(needle_png), frontal_image)
     origin, axis = user_inputs(TRUTH, FRONTAL, cam)
     out, debug = tmp_path / "truth.csv", tmp_path / "debug"
-    args = ["extract-needle", str(needle_png), "--camera", str(camera_json),
-            "--px-per-mm", str(user_scale(TRUTH, FRONTAL, cam)), "--origin-px", str(origin[0]), str(origin[1]),
-            "--axis-deg", str(axis), "-o", str(out), "--debug", str(debug)]
+    args = [
+        "extract-needle",
+        str(needle_png),
+        "--camera",
+        str(camera_json),
+        "--px-per-mm",
+        str(user_scale(TRUTH, FRONTAL, cam)),
+        "--origin-px",
+        str(origin[0]),
+        str(origin[1]),
+        "--axis-deg",
+        str(axis),
+        "-o",
+        str(out),
+        "--debug",
+        str(debug),
+    ]
     assert main(args) == 0
     assert "points to" in capsys.readouterr().out
     assert out.read_text().splitlines()[0] == "z_mm,y_mm"
@@ -599,15 +650,59 @@ def test_cli_errors_are_one_line_and_keep_outputs(tmp_path, capsys):
     cv2.imwrite(str(blank), np.full((120, 160), 200, np.uint8))
     out = tmp_path / "truth.csv"
     out.write_text("keep me\n")
-    code = main(["extract-needle", str(blank), "--px-per-mm", "5.5", "--origin-px", "10", "10", "--axis-deg", "0", "-o", str(out)])
+    code = main(
+        [
+            "extract-needle",
+            str(blank),
+            "--px-per-mm",
+            "5.5",
+            "--origin-px",
+            "10",
+            "10",
+            "--axis-deg",
+            "0",
+            "-o",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "blank.png: no needle found" in err
     assert out.read_text() == "keep me\n"
-    code = main(["extract-needle", str(blank), "--px-per-mm", "5.5", "--origin-px", "500", "10", "--axis-deg", "0", "-o", str(out)])
+    code = main(
+        [
+            "extract-needle",
+            str(blank),
+            "--px-per-mm",
+            "5.5",
+            "--origin-px",
+            "500",
+            "10",
+            "--axis-deg",
+            "0",
+            "-o",
+            str(out),
+        ]
+    )
     assert code == 2 and "outside the 160x120 px image" in capsys.readouterr().err
-    code = main(["extract-needle", str(blank), "--board", "9x6", "--origin-px", "5", "5", "--axis-deg", "0", "-o", str(out)])
+    code = main(
+        ["extract-needle", str(blank), "--board", "9x6", "--origin-px", "5", "5", "--axis-deg", "0", "-o", str(out)]
+    )
     assert code == 2 and "--board needs --square" in capsys.readouterr().err
-    code = main(["extract-needle", str(blank), "--px-per-mm", "5.5", "--origin-px", "5", "5", "--axis-deg", "0", "-o", str(blank)])
+    code = main(
+        [
+            "extract-needle",
+            str(blank),
+            "--px-per-mm",
+            "5.5",
+            "--origin-px",
+            "5",
+            "5",
+            "--axis-deg",
+            "0",
+            "-o",
+            str(blank),
+        ]
+    )
     assert code == 2 and "refusing to overwrite an input" in capsys.readouterr().err
     code = main(["camera-calibrate", str(blank), "--board", "9x6", "--square", "5", "-o", str(tmp_path / "c.json")])
     assert code == 2 and "found in 0 of 1 images" in capsys.readouterr().err

@@ -42,9 +42,7 @@ try:  # optional dependencies: needleshape[imaging]
     from skimage.filters import threshold_otsu
     from skimage.morphology import skeletonize
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "needleshape.imaging needs OpenCV and scikit-image: pip install needleshape[imaging]"
-    ) from exc
+    raise ImportError("needleshape.imaging needs OpenCV and scikit-image: pip install needleshape[imaging]") from exc
 
 __all__ = [
     "CameraCalibration",
@@ -208,7 +206,7 @@ class CameraCalibration:
             "dist_coeffs": np.asarray(self.dist_coeffs, dtype=float).ravel().tolist(),
             "rms_reprojection_px": float(self.rms_px),
             "views": [
-                {"image": name, "rms_px": float(err)} for name, err in zip(self.views, self.view_rms_px)
+                {"image": name, "rms_px": float(err)} for name, err in zip(self.views, self.view_rms_px, strict=True)
             ],
             "rejected": list(self.rejected),
             "board": list(self.board) if self.board is not None else None,
@@ -317,7 +315,7 @@ def calibrate_camera(
     obj = board_object_points(board, square_mm).astype(np.float32)
     size = None
     used, rejected, img_pts = [], [], []
-    for name, image in zip(names, images):
+    for name, image in zip(names, images, strict=True):
         h, w = np.asarray(image).shape[:2]
         if size is None:
             size = (w, h)
@@ -340,7 +338,7 @@ def calibrate_camera(
         [obj] * len(used), img_pts, size, None, None, flags=flags, criteria=criteria
     )
     view_rms = []
-    for pts, rvec, tvec in zip(img_pts, rvecs, tvecs):
+    for pts, rvec, tvec in zip(img_pts, rvecs, tvecs, strict=True):
         proj, _ = cv2.projectPoints(obj, rvec, tvec, k, dist)
         view_rms.append(float(np.sqrt(np.mean(np.sum((proj - pts) ** 2, axis=-1)))))
     return CameraCalibration(
@@ -390,9 +388,7 @@ def undistort_points(points_px: np.ndarray, camera: CameraCalibration) -> np.nda
     pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
     # more iterations than OpenCV's default five: strong barrel distortion needs them
-    out = cv2.undistortPoints(
-        pts, camera.camera_matrix, camera.dist_coeffs, P=camera.camera_matrix, criteria=criteria
-    )
+    out = cv2.undistortPoints(pts, camera.camera_matrix, camera.dist_coeffs, P=camera.camera_matrix, criteria=criteria)
     return out.reshape(-1, 2)
 
 
@@ -635,8 +631,7 @@ def extract_needle(
     big = [i for i in range(1, n_lab) if stats[i, cv2.CC_STAT_AREA] >= min_area_px]
     if not big:
         raise InputFileError(
-            f"{source}: no needle found (no {kind} region of at least {min_area_px} px above "
-            f"threshold {threshold:.1f})"
+            f"{source}: no needle found (no {kind} region of at least {min_area_px} px above threshold {threshold:.1f})"
         )
     mask = np.isin(labels, big)
     skeleton = skeletonize(mask)
@@ -655,7 +650,7 @@ def extract_needle(
     extra_r, extra_c, extra_w = [], [], []
     for i, ci in enumerate(big):
         ei = ends[comp[ends] == ci]
-        for cj in big[i + 1:]:
+        for cj in big[i + 1 :]:
             ej = ends[comp[ends] == cj]
             if ei.size == 0 or ej.size == 0:
                 continue
@@ -815,10 +810,14 @@ def _plane_frame(h: np.ndarray, origin_px: Sequence[float], axis_deg: float, fli
         y = -y
     if flip_y:
         y = -y
-    return PlaneFrame(homography=h, origin_px=o, axis_deg=float(axis_deg), origin_mm=q[0], z_axis=z, y_axis=y, flip_y=flip_y)
+    return PlaneFrame(
+        homography=h, origin_px=o, axis_deg=float(axis_deg), origin_mm=q[0], z_axis=z, y_axis=y, flip_y=flip_y
+    )
 
 
-def plane_frame_from_scale(px_per_mm: float, origin_px: Sequence[float], axis_deg: float, *, flip_y: bool = False) -> PlaneFrame:
+def plane_frame_from_scale(
+    px_per_mm: float, origin_px: Sequence[float], axis_deg: float, *, flip_y: bool = False
+) -> PlaneFrame:
     """Needle-plane frame from a uniform scale (fronto-parallel camera, e.g. 5.5 px/mm).
 
     Parameters
@@ -907,7 +906,7 @@ class GroundTruth:
 
     def to_csv(self) -> str:
         """The ground-truth CSV the evaluation reads: header ``z_mm,y_mm``."""
-        rows = "".join(f"{z:.4f},{y:.4f}\n" for z, y in zip(self.z_mm, self.y_mm))
+        rows = "".join(f"{z:.4f},{y:.4f}\n" for z, y in zip(self.z_mm, self.y_mm, strict=True))
         return "z_mm,y_mm\n" + rows
 
 
@@ -923,7 +922,7 @@ def _clip_resample(zy: np.ndarray, step_mm: float, source: str) -> np.ndarray:
             raise InputFileError(f"{source}: the needle's tip lies behind the insertion point (z < 0)")
         f = -z[k] / (z[k + 1] - z[k])
         start = zy[k] + f * (zy[k + 1] - zy[k])
-        zy = np.vstack([start, zy[k + 1:]])
+        zy = np.vstack([start, zy[k + 1 :]])
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(zy, axis=0).T))])
     if s[-1] <= 0:
         raise InputFileError(f"{source}: the needle has no length beyond the insertion point")
@@ -1005,14 +1004,23 @@ def needle_ground_truth(
             where = "board image" if board_image is not None else source
             raise InputFileError(f"{where}: no {board[0]}x{board[1]} checkerboard found")
         frame = plane_frame_from_board(corners, board, square_mm, origin_px, axis_deg, flip_y=flip_y)
-    ext = extract_needle(grey, origin_px=origin_px, axis_deg=axis_deg, threshold=threshold, source=source, **extract_options)
+    ext = extract_needle(
+        grey, origin_px=origin_px, axis_deg=axis_deg, threshold=threshold, source=source, **extract_options
+    )
     zy = frame.to_needle_frame(ext.centerline_px)
     offset = float(np.min(np.hypot(zy[:, 0], zy[:, 1])))
     total = float(np.sum(np.hypot(*np.diff(zy, axis=0).T)))
     zy = _clip_resample(zy, step_mm, source)
     inserted = float(np.sum(np.hypot(*np.diff(zy, axis=0).T)))
-    return GroundTruth(z_mm=zy[:, 0], y_mm=zy[:, 1], extraction=ext, frame=frame, image=grey,
-                       origin_offset_mm=offset, behind_mm=max(total - inserted, 0.0))
+    return GroundTruth(
+        z_mm=zy[:, 0],
+        y_mm=zy[:, 1],
+        extraction=ext,
+        frame=frame,
+        image=grey,
+        origin_offset_mm=offset,
+        behind_mm=max(total - inserted, 0.0),
+    )
 
 
 def debug_images(truth: GroundTruth) -> dict[str, np.ndarray]:
@@ -1119,8 +1127,14 @@ class StereoCalibration:
             right = CameraCalibration.from_dict(d["right"], f"{source} (right)")
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputFileError(f"{source}: bad stereo calibration: {exc}") from None
-        return cls(left, right, rot, t, float(d.get("rms_reprojection_px", float("nan"))),
-                   tuple(str(p) for p in d.get("pairs") or ()))
+        return cls(
+            left,
+            right,
+            rot,
+            t,
+            float(d.get("rms_reprojection_px", float("nan"))),
+            tuple(str(p) for p in d.get("pairs") or ()),
+        )
 
     def save(self, path: str | Path) -> Path:
         """Write the calibration as JSON (atomically)."""
@@ -1188,7 +1202,7 @@ def stereo_calibrate(
         right = calibrate_camera(right_images, board, square_mm, names=[f"{n} (right)" for n in names])
     obj = board_object_points(board, square_mm).astype(np.float32)
     pts_l, pts_r, used = [], [], []
-    for name, il, ir in zip(names, left_images, right_images):
+    for name, il, ir in zip(names, left_images, right_images, strict=True):
         left.check_image(il, f"{name} (left)")
         right.check_image(ir, f"{name} (right)")
         cl, cr = find_board(il, board), find_board(ir, board)
@@ -1204,9 +1218,16 @@ def stereo_calibrate(
         )
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
     result = cv2.stereoCalibrate(
-        [obj] * len(used), pts_l, pts_r, left.camera_matrix, left.dist_coeffs,
-        right.camera_matrix, right.dist_coeffs, tuple(left.image_size),
-        flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria,
+        [obj] * len(used),
+        pts_l,
+        pts_r,
+        left.camera_matrix,
+        left.dist_coeffs,
+        right.camera_matrix,
+        right.dist_coeffs,
+        tuple(left.image_size),
+        flags=cv2.CALIB_FIX_INTRINSIC,
+        criteria=criteria,
     )
     rms, rot, t = result[0], result[5], result[6]
     if not rms < max_rms_px:
@@ -1216,8 +1237,9 @@ def stereo_calibrate(
             f"stereo calibration: RMS reprojection error {rms:.2f} px; are the pairs simultaneous and the "
             f"board's corner order the same in both cameras (board not upside down in one)?"
         )
-    return StereoCalibration(left, right, np.asarray(rot, dtype=float), np.asarray(t, dtype=float).ravel(),
-                             float(rms), tuple(used))
+    return StereoCalibration(
+        left, right, np.asarray(rot, dtype=float), np.asarray(t, dtype=float).ravel(), float(rms), tuple(used)
+    )
 
 
 def triangulate_centerlines(

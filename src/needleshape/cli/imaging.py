@@ -55,57 +55,115 @@ def _positive(text: str) -> float:
 
 def register(subparsers) -> None:
     cal = subparsers.add_parser(
-        "camera-calibrate", help="calibrate a camera by Zhang's method from checkerboard images",
+        "camera-calibrate",
+        help="calibrate a camera by Zhang's method from checkerboard images",
         description="Calibrate a camera (intrinsics and lens distortion) by Zhang's method from "
-                    "images of a planar checkerboard; prints the reprojection error.")
+        "images of a planar checkerboard; prints the reprojection error.",
+    )
     cal.add_argument("images", nargs="+", type=Path, metavar="IMAGE", help="checkerboard views")
-    cal.add_argument("--board", type=_board, required=True, metavar="COLSxROWS",
-                     help="inner corners per row and column, e.g. 9x6")
+    cal.add_argument(
+        "--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners per row and column, e.g. 9x6"
+    )
     cal.add_argument("--square", type=_positive, required=True, metavar="MM", help="square size, mm")
-    cal.add_argument("--fit-k3", action="store_true",
-                     help="also fit the sixth-order radial term (needs many well-spread views)")
-    cal.add_argument("-o", "--output", type=Path, required=True, metavar="CAMERA.json",
-                     help="camera calibration file to write")
+    cal.add_argument(
+        "--fit-k3", action="store_true", help="also fit the sixth-order radial term (needs many well-spread views)"
+    )
+    cal.add_argument(
+        "-o", "--output", type=Path, required=True, metavar="CAMERA.json", help="camera calibration file to write"
+    )
     cal.set_defaults(handler=_camera_calibrate)
 
     ext = subparsers.add_parser(
-        "extract-needle", help="needle centerline (ground truth z_mm,y_mm) from a camera image",
+        "extract-needle",
+        help="needle centerline (ground truth z_mm,y_mm) from a camera image",
         description="Extract the needle's centerline from a top-view image (undistorted with a "
-                    "camera calibration), from the insertion point to the tip, and write it in the "
-                    "insertion frame: z along the insertion axis, +y towards image up.")
+        "camera calibration), from the insertion point to the tip, and write it in the "
+        "insertion frame: z along the insertion axis, +y towards image up.",
+    )
     ext.add_argument("image", type=Path, metavar="IMAGE", help="needle image")
-    ext.add_argument("--camera", type=Path, default=None, metavar="CAMERA.json",
-                     help="camera calibration (from camera-calibrate) to undistort with")
+    ext.add_argument(
+        "--camera",
+        type=Path,
+        default=None,
+        metavar="CAMERA.json",
+        help="camera calibration (from camera-calibrate) to undistort with",
+    )
     scale = ext.add_mutually_exclusive_group(required=True)
-    scale.add_argument("--px-per-mm", type=_positive, default=None, metavar="X",
-                       help="image scale in the needle plane (the paper: 5.5 px/mm)")
-    scale.add_argument("--board", type=_board, default=None, metavar="COLSxROWS",
-                       help="a checkerboard lying in the needle plane gives the scale (homography)")
-    ext.add_argument("--square", type=_positive, default=None, metavar="MM",
-                     help="square size of --board, mm")
-    ext.add_argument("--board-image", type=Path, default=None, metavar="IMG",
-                     help="image of the --board from the same camera pose (default: IMAGE itself)")
-    ext.add_argument("--origin-px", type=float, nargs=2, required=True, metavar=("U", "V"),
-                     help="insertion point in the (undistorted) image: column, row (px)")
-    ext.add_argument("--axis-deg", type=float, required=True, metavar="A",
-                     help="insertion direction in the image, degrees counter-clockwise from +u "
-                          "(0 = right, 90 = up)")
+    scale.add_argument(
+        "--px-per-mm",
+        type=_positive,
+        default=None,
+        metavar="X",
+        help="image scale in the needle plane (the paper: 5.5 px/mm)",
+    )
+    scale.add_argument(
+        "--board",
+        type=_board,
+        default=None,
+        metavar="COLSxROWS",
+        help="a checkerboard lying in the needle plane gives the scale (homography)",
+    )
+    ext.add_argument("--square", type=_positive, default=None, metavar="MM", help="square size of --board, mm")
+    ext.add_argument(
+        "--board-image",
+        type=Path,
+        default=None,
+        metavar="IMG",
+        help="image of the --board from the same camera pose (default: IMAGE itself)",
+    )
+    ext.add_argument(
+        "--origin-px",
+        type=float,
+        nargs=2,
+        required=True,
+        metavar=("U", "V"),
+        help="insertion point in the (undistorted) image: column, row (px)",
+    )
+    ext.add_argument(
+        "--axis-deg",
+        type=float,
+        required=True,
+        metavar="A",
+        help="insertion direction in the image, degrees counter-clockwise from +u (0 = right, 90 = up)",
+    )
     ext.add_argument("--flip-y", action="store_true", help="+y towards image down")
-    ext.add_argument("--threshold", type=float, default=None, metavar="T",
-                     help="threshold on the darkness above local background, grey levels "
-                          "(default: Otsu)")
-    ext.add_argument("--bright-needle", action="store_true",
-                     help="the needle is brighter than the background (default: darker)")
-    ext.add_argument("--min-area-px", type=int, default=40, metavar="N",
-                     help="dark regions smaller than this are noise (default 40)")
-    ext.add_argument("--max-gap-px", type=float, default=20.0, metavar="D",
-                     help="bridge gaps in the needle up to this long (default 20)")
-    ext.add_argument("--step-mm", type=_positive, default=0.5, metavar="S",
-                     help="spacing of the output points along the needle (default 0.5 mm)")
-    ext.add_argument("-o", "--output", type=Path, required=True, metavar="TRUTH.csv",
-                     help="ground-truth CSV to write (z_mm,y_mm)")
-    ext.add_argument("--debug", type=Path, default=None, metavar="DIR",
-                     help="write intermediate images (mask, skeleton, overlay, ...) as PNG here")
+    ext.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        metavar="T",
+        help="threshold on the darkness above local background, grey levels (default: Otsu)",
+    )
+    ext.add_argument(
+        "--bright-needle", action="store_true", help="the needle is brighter than the background (default: darker)"
+    )
+    ext.add_argument(
+        "--min-area-px", type=int, default=40, metavar="N", help="dark regions smaller than this are noise (default 40)"
+    )
+    ext.add_argument(
+        "--max-gap-px",
+        type=float,
+        default=20.0,
+        metavar="D",
+        help="bridge gaps in the needle up to this long (default 20)",
+    )
+    ext.add_argument(
+        "--step-mm",
+        type=_positive,
+        default=0.5,
+        metavar="S",
+        help="spacing of the output points along the needle (default 0.5 mm)",
+    )
+    ext.add_argument(
+        "-o", "--output", type=Path, required=True, metavar="TRUTH.csv", help="ground-truth CSV to write (z_mm,y_mm)"
+    )
+    ext.add_argument(
+        "--debug",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write intermediate images (mask, skeleton, overlay, ...) as PNG here",
+    )
     ext.set_defaults(handler=_extract_needle)
 
 
@@ -125,15 +183,15 @@ def _camera_calibrate(args) -> int:
     )
     camera.save(out)
     k, d = camera.camera_matrix, camera.dist_coeffs
-    print(f"calibrated from {len(camera.views)} of {len(images)} images: "
-          f"RMS reprojection error {camera.rms_px:.3f} px")
-    print(f"fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
-          f"k1 {d[0]:.5f} k2 {d[1]:.5f} p1 {d[2]:.5f} p2 {d[3]:.5f}" + (f" k3 {d[4]:.5f}" if d.size > 4 else ""))
-    worst = max(zip(camera.view_rms_px, camera.views))
+    print(f"calibrated from {len(camera.views)} of {len(images)} images: RMS reprojection error {camera.rms_px:.3f} px")
+    print(
+        f"fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
+        f"k1 {d[0]:.5f} k2 {d[1]:.5f} p1 {d[2]:.5f} p2 {d[3]:.5f}" + (f" k3 {d[4]:.5f}" if d.size > 4 else "")
+    )
+    worst = max(zip(camera.view_rms_px, camera.views, strict=True))
     print(f"worst view: {worst[1]} ({worst[0]:.3f} px)")
     if camera.rejected:
-        print(f"needleshape camera-calibrate: warning: no board found in {', '.join(camera.rejected)}",
-              file=sys.stderr)
+        print(f"needleshape camera-calibrate: warning: no board found in {', '.join(camera.rejected)}", file=sys.stderr)
     print(f"wrote {out}")
     return 0
 
@@ -172,14 +230,22 @@ def _extract_needle(args) -> int:
     atomic_write_text(out, truth.to_csv())
     ext = truth.extraction
     tip = truth.tip_mm
-    print(f"wrote {len(truth.z_mm)} points to {out}: tip at z {tip[0]:.2f} mm, y {tip[1]:.2f} mm; "
-          f"needle {ext.width_px:.1f} px wide, threshold {ext.threshold:.1f}, "
-          f"{truth.frame.mm_per_px():.4f} mm/px")
+    print(
+        f"wrote {len(truth.z_mm)} points to {out}: tip at z {tip[0]:.2f} mm, y {tip[1]:.2f} mm; "
+        f"needle {ext.width_px:.1f} px wide, threshold {ext.threshold:.1f}, "
+        f"{truth.frame.mm_per_px():.4f} mm/px"
+    )
     inserted = float(np.sum(np.hypot(np.diff(truth.z_mm), np.diff(truth.y_mm))))
     if truth.behind_mm > inserted:
-        print(f"needleshape extract-needle: warning: {truth.behind_mm:.1f} mm of needle lie behind the insertion "
-              f"point and only {inserted:.1f} mm in front of it; is --axis-deg reversed?", file=sys.stderr)
+        print(
+            f"needleshape extract-needle: warning: {truth.behind_mm:.1f} mm of needle lie behind the insertion "
+            f"point and only {inserted:.1f} mm in front of it; is --axis-deg reversed?",
+            file=sys.stderr,
+        )
     if truth.origin_offset_mm > 1.0:
-        print(f"needleshape extract-needle: warning: the insertion point is {truth.origin_offset_mm:.2f} mm "
-              f"from the needle's centerline", file=sys.stderr)
+        print(
+            f"needleshape extract-needle: warning: the insertion point is {truth.origin_offset_mm:.2f} mm "
+            f"from the needle's centerline",
+            file=sys.stderr,
+        )
     return 0
