@@ -49,7 +49,8 @@ from .errors import InputFileError, NeedleShapeError
 __all__ = [
     "TissueLayer", "Tissue", "TISSUES", "tissue_preset", "load_tissue", "Insertion", "sample_insertion",
     "RodSimulation", "solve_rod", "simulate_insertion", "grating_curvatures", "fbg_samples",
-    "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths",
+    "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths", "Trial", "simulate_trials",
+    "trial_row", "write_trial",
 ]
 
 
@@ -485,7 +486,7 @@ def default_reference_wavelengths(needle) -> np.ndarray:
         return np.asarray(needle.reference_wavelengths_nm, float)
     c = np.arange(needle.n_channels)[:, None]
     a = np.arange(needle.n_aa)[None, :]
-    return 1530.0 + 5.0 * a + 0.3 * c + 0.0 * c * a
+    return 1530.0 + 5.0 * a + 0.3 * c  # broadcasts to (n_channels, n_aa)
 
 
 def _check_calibrated(needle) -> None:
