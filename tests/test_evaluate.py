@@ -160,3 +160,15 @@ def test_files_round_trip_and_bad_files(tmp_path):
         ev.read_shape(multi, sample=7)
     with pytest.raises(InputFileError, match="unknown matching"):
         ev.compare(model, model, match="nearest")
+
+
+def test_registration_in_3d():
+    th = math.radians(1.0)
+    ry = np.array([[math.cos(th), 0, math.sin(th)], [0, 1, 0], [-math.sin(th), 0, math.cos(th)]])
+    truth = arc(0.003)
+    moved = truth @ ry.T + np.array([0.1, 0.0, -0.2])
+    raw = ev.compare(moved, truth[::7], match="closest")
+    reg = ev.compare(moved, truth[::7], match="closest", register=True)
+    assert raw.rmse_3d_mm > 0.5 and reg.rmse_3d_mm < 0.02
+    assert reg.registration.angle_deg == pytest.approx(1.0, abs=0.05)
+    assert np.allclose(reg.registration.rotation @ ry, np.eye(3), atol=1e-3)
