@@ -189,6 +189,24 @@ def test_180_rotation_mirrors_the_curvature_beyond_its_depth():
     assert shapes["turned"].tip_mm[1] > shapes["plain"].tip_mm[1] + 0.1  # the S bends back towards +y
 
 
+def test_turned_body_frame_plus_frame_change_equals_the_never_turned_frame(needle):
+    """Route 1 (body frame at depth L, then G) against route 2 (the frame that never turned), with u != 0."""
+    rots = T.Rotations.from_degrees([(30.0, 90.0), (60.0, 180.0)])
+    th, kc = math.radians(2.0), 0.003
+    body = T.layered_intrinsic(L, rotations=rots)
+    a_l = float(rots.angle_at(L))
+    rz = np.array([[math.cos(a_l), -math.sin(a_l), 0], [math.sin(a_l), math.cos(a_l), 0], [0, 0, 1]])
+    s = np.linspace(0.0, L, 9001)
+    never = Profile(s, np.einsum("ij,nj->ni", rz, omega0(body, [kc], s)))  # directions alpha(s)
+    w_world = np.array([0.004, -0.001, 0.0005])
+    ref = rod.integrate(w_world, 1.0, L, needle.stiffness, theta0_rad=th, ds_mm=0.5, intrinsic=never)
+    sol = rod.integrate(rz.T @ w_world, kc, L, needle.stiffness, theta0_rad=th, ds_mm=0.5, intrinsic=body)
+    out = T.to_insertion_frame(sol, rots)
+    np.testing.assert_allclose(out.positions_mm, ref.positions_mm, atol=1e-6)
+    np.testing.assert_allclose(np.einsum("nij,jk->nik", out.frames, rz.T), ref.frames, atol=1e-8)
+    assert np.linalg.norm(sol.positions_mm - ref.positions_mm, axis=1).max() > 1.0  # without G it is wrong
+
+
 def test_s_shaped_insertions_rotation_aware_beats_single_bend(needle):
     """Truth: a follow-the-leader path (constant-ish bevel curvature, not the model's (1 - s/L)^2), turned 180 deg."""
     rng = np.random.default_rng(7)

@@ -569,15 +569,18 @@ def to_insertion_frame(result, rotations: Rotations | None):
     """A ShapeResult (or RodSolution) whose rod started at Rot_x(theta0), turned into the insertion frame.
 
     With rotations the needle's base frame is R(0) = Rot_x(theta0) Rot_z(alpha(L)); positions and
-    frames are left-multiplied by :func:`insertion_frame_rotation`. Curvatures (body frame) are
-    unchanged. Without rotations (or a net rotation of 0) the input is returned as is.
+    frames are left-multiplied by G = R0 Rot_z(alpha(L)) R0^T with R0 = ``result.frames[0]`` (which is
+    :func:`insertion_frame_rotation` for R0 = Rot_x(theta0)). Curvatures (body frame) are unchanged.
+    Without rotations (or a net rotation of 0) the input is returned as is.
     """
     if rotations is None or len(rotations) == 0:
         return result
-    depth = float(result.s_mm[-1])
-    g = insertion_frame_rotation(getattr(result, "theta0_rad", 0.0), rotations, depth)
-    if np.allclose(g, np.eye(3), atol=1e-15, rtol=0):
+    a = float(rotations.angle_at(float(result.s_mm[-1])))
+    if math.remainder(a, 2 * math.pi) == 0.0:
         return result
+    r0 = np.asarray(result.frames[0], dtype=float)
+    c, s = math.cos(a), math.sin(a)
+    g = r0 @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ r0.T
     return replace(result, positions_mm=result.positions_mm @ g.T, frames=np.einsum("ij,njk->nik", g, result.frames))
 
 
