@@ -327,6 +327,11 @@ def test_cli_fit_theta0(tmp_path, needle, capsys):
     got = [r["theta0_deg"] for r in d["trials"]]
     np.testing.assert_allclose(got, [1.0, 1.6], atol=0.1)
     assert d["theta0_deg"]["n"] == 2 and d["theta0_deg"]["mean"] == pytest.approx(np.mean(got))
+    # a baseline's own theta0; its JSON has no NaN (strict JSON)
+    assert main(["fit-theta0", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta),
+                 "--method", "interpolation", "--json", str(out)]) == 0
+    d = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert d["trials"][0]["method"] == "interpolation" and d["trials"][0]["w_init_per_mm"] == [None] * 3
 
 
 def test_cli_bad_input_is_one_line(tmp_path, needle, capsys):

@@ -14,6 +14,7 @@ import numpy as np
 from .. import evaluate, fbg
 from .. import tissue as tm
 from .._io import atomic_write_text, check_output_path
+from ..baselines import METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle
 
@@ -57,6 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="ground truth per trial, in the order of FBG: CSV z_mm,y_mm (images) or x_mm,y_mm,z_mm")
     p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's)")
     p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: each recording's depth_mm column")
+    p.add_argument("--method", choices=sorted(METHODS), default="lie-group",
+                   help="shape method whose theta0 is fitted (default lie-group)")
     add_model_options(p)
     p.add_argument("--bound", type=float, default=10.0, metavar="DEG", help="search theta0 in [-DEG, DEG] (default 10)")
     p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
@@ -85,6 +88,11 @@ def _depth(args, rec: fbg.Recording, path: str) -> float:
     return float(rec.depth_mm[0])
 
 
+def _json_list(a: np.ndarray) -> list:
+    """Floats for JSON, None for NaN (the baselines have no w_init)."""
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, dtype=float).reshape(-1)]
+
+
 def run(args: argparse.Namespace) -> int:
     if len(args.truth) != len(args.fbg):
         raise NeedleShapeError(f"{len(args.fbg)} recording(s) but {len(args.truth)} --truth file(s); give one truth per recording")
@@ -92,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
     inputs = [args.needle, args.reference, *args.fbg, *args.truth]
     out = check_output_path(args.json, inputs) if args.json else None
     decode = fbg.CurvatureDecoder(needle, _reference(args, needle))
+    if args.method != "lie-group" and (args.tissue is not None or args.rotations is not None):
+        print(f"needleshape fit-theta0: note: --tissue/--rotations apply to the lie-group method only; "
+              f"{args.method} ignores them", file=sys.stderr)
     rows = []
     for i, (fbg_path, truth_path) in enumerate(zip(args.fbg, args.truth), start=1):
         rec = fbg.read_recording(fbg_path, needle.n_channels, needle.n_aa)
@@ -100,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
         kappa = decode(rec.mean())
 
         def shape_for(th: float, kappa=kappa, depth=depth):
+            if args.method != "lie-group":
+                return METHODS[args.method](needle, kappa, depth, theta0_deg=th, ds_mm=args.ds)
             return tm.estimate_in_tissue(needle, kappa, depth, args.tissue, rotations=args.rotations, theta0_deg=th,
                                          fit_kappa_c=args.fit_kappa_c, ds_mm=args.ds)
 
@@ -113,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"needleshape fit-theta0: warning: trial {i}: theta0 at the search bound {args.bound} deg", file=sys.stderr)
         rows.append({"trial": i, "fbg": fbg_path, "truth": truth_path, "depth_mm": depth, "theta0_deg": fit.theta0_deg,
                      "rmse_mm": fit.rmse_mm, "tip_error_mm": fit.tip_error_mm,
-                     "kappa_c_per_mm": fit.result.kappa_c.tolist(), "w_init_per_mm": fit.result.w_init.tolist()})
+                     "method": args.method, "kappa_c_per_mm": _json_list(fit.result.kappa_c),
+                     "w_init_per_mm": _json_list(fit.result.w_init)})
     stat = tm.theta0_statistics(r["theta0_deg"] for r in rows)
     lines = ["trial  theta0_deg   rmse_mm  tip_error_mm  fbg  truth"]
     lines += [f"{r['trial']:5d}  {r['theta0_deg']:10.4f}  {r['rmse_mm']:8.4f}  {r['tip_error_mm']:12.4f}  {r['fbg']}  {r['truth']}"
