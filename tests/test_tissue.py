@@ -189,6 +189,18 @@ def test_180_rotation_mirrors_the_curvature_beyond_its_depth():
     assert shapes["turned"].tip_mm[1] > shapes["plain"].tip_mm[1] + 0.1  # the S bends back towards +y
 
 
+def test_layers_and_rotations_combine():
+    t = T.preset("soft-hard-jig")
+    rots = T.Rotations.from_degrees([(60.0, 90.0)])
+    s = np.linspace(0.0, L, 91)
+    plain, turned = t.intrinsic(L).basis(s), t.intrinsic(L, rotations=rots).basis(s)
+    beta = np.where(s < 60.0, -math.pi / 2, 0.0)  # body frame at L: the earlier segment is 90 deg behind
+    np.testing.assert_allclose(turned[..., 0], plain[..., 0] * np.cos(beta), atol=1e-16)
+    np.testing.assert_allclose(turned[..., 1], plain[..., 0] * np.sin(beta), atol=1e-16)
+    # before the rotation depth nothing has turned yet
+    np.testing.assert_array_equal(t.intrinsic(50.0, rotations=rots).basis(s[s <= 50]), t.intrinsic(50.0).basis(s[s <= 50]))
+
+
 def test_turned_body_frame_plus_frame_change_equals_the_never_turned_frame(needle):
     """Route 1 (body frame at depth L, then G) against route 2 (the frame that never turned), with u != 0."""
     rots = T.Rotations.from_degrees([(30.0, 90.0), (60.0, 180.0)])
