@@ -65,6 +65,12 @@ def test_theta0_rotates_the_clamp():
     rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
     assert np.allclose(rot.positions_mm, base.positions_mm @ rx.T, atol=1e-6)
     assert rot.tip_mm[1] < base.tip_mm[1]  # positive theta0 tilts towards -y, as the bevel bends
+    # in one layer of tissue too: the foundation holds the needle to the guide's axis, not to z
+    soft = sm.TISSUES["soft"]
+    base = sm.solve_rod(NEEDLE.stiffness, L, soft)
+    rot = sm.solve_rod(NEEDLE.stiffness, L, soft, sm.Insertion(theta0_rad=th))
+    assert np.allclose(rot.positions_mm, base.positions_mm @ rx.T, atol=1e-5)
+    assert np.allclose(rot.curvature, base.curvature, atol=1e-9)
 
 
 def test_presets_resemble_the_paper_and_hard_bends_more():

@@ -7,8 +7,9 @@ tissue loads it with
 
 * a distributed load ``q`` (N/mm) normal to the needle, towards the bevel side (the reaction of the
   tissue the bevel pushes aside, the paper's uniform-load analogy, ref. [24]);
-* an elastic (Winkler) foundation ``k`` (N/mm^2) pulling each point back towards the insertion
-  axis, the tissue's resistance to lateral displacement;
+* an elastic (Winkler) foundation ``k`` (N/mm^2) pulling each point back towards the guide's
+  axis (the straight path through the insertion point along R(0) e3), the tissue's resistance to
+  lateral displacement;
 * the bevel force ``F`` (N) at the tip, normal to the needle.
 
 Each property is set per tissue layer; layers are slabs along the insertion axis z and blend over
@@ -20,7 +21,8 @@ In the insertion frame (``docs/conventions.md``) the static balance of a rod wit
 
     r' = R e3,   R' = R [w]x,   n' = -f,   m' = -r' x n,   w = B^-1 R^T m,
 
-with ``r(0) = 0``, ``R(0) = Rot_x(theta0)``, ``n(L) = F R(L) d``, ``m(L) = 0``. It is solved as a
+with ``r(0) = 0``, ``R(0) = Rot_x(theta0)``, ``n(L) = F R(L) d``, ``m(L) = 0`` and
+``f = q R d - k (r - (r . t0) t0)``, ``t0 = R(0) e3``. It is solved as a
 boundary-value problem with :func:`scipy.integrate.solve_bvp` (collocation), continuing in the load
 if Newton does not converge from the straight needle.
 
@@ -357,6 +359,7 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
     ins = insertion or Insertion()
     length = float(depth_mm)
     r0 = _rot_x(ins.theta0_rad)
+    t0 = r0[:, 2]
     if tissue is None:
         q_layer = k_layer = f_layer = np.zeros(1)
         tissue_name = "none"
@@ -387,7 +390,10 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
             z = y[2]
             direction = np.einsum("ijk,j->ik", rot, d_body)
             f = load * blend(q_layer, z) * direction
-            f[:2] -= load * blend(k_layer, z) * y[:2]
+            # the foundation resists displacement away from the guide's axis t0 (the path a straight
+            # needle would cut), so theta0 alone tilts the needle without loading it
+            lateral = y[:3] - np.outer(t0, t0 @ y[:3])
+            f -= load * blend(k_layer, z) * lateral
             dm = -np.cross(dr, nf, axis=0)
             return np.concatenate([dr, drot.reshape(9, m), -f, dm])
 
