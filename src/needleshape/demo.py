@@ -18,6 +18,7 @@ demo reports the errors with it too. Numbers are computed on every run, never st
 
 from __future__ import annotations
 
+import csv
 import io
 import math
 import sys
@@ -605,15 +606,19 @@ def _verdict(results, scenarios) -> str:
 
 
 def _results_csv(results: list[TrialResult]) -> str:
-    lines = ["scenario,trial,calibration,method,theta0_fit_deg,theta0_true_deg,kappa_c_per_mm,tip_error_mm,rmse_mm,"
-             "rmse_3d_mm,tip_distance_3d_mm,tip_error_true_theta0_mm,rmse_true_theta0_mm"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["scenario", "trial", "calibration", "method", "theta0_fit_deg", "theta0_true_deg", "kappa_c_per_mm",
+                "tip_error_mm", "rmse_mm", "rmse_3d_mm", "tip_distance_3d_mm", "tip_error_true_theta0_mm",
+                "rmse_true_theta0_mm"])
     for r in results:
-        kc = r.shape.kappa_c[0] if getattr(r.shape, "kappa_c", np.empty(0)).size else math.nan
-        lines.append(",".join([r.scenario.name, str(r.trial.index), r.calibration, r.method] + [
-            f"{v:.6g}" for v in (r.theta0_deg, math.degrees(r.trial.insertion.theta0_rad), kc, r.errors.tip_error_mm,
-                                 r.errors.rmse_mm, r.errors_3d.rmse_3d_mm, r.errors_3d.tip_distance_mm,
-                                 r.errors_true_theta0.tip_error_mm, r.errors_true_theta0.rmse_mm)]))
-    return "\n".join(lines) + "\n"
+        # kappa_c: one value per layer, semicolon-separated; empty for the baselines
+        w.writerow([r.scenario.name, r.trial.index, r.calibration, r.method, f"{r.theta0_deg:.6g}",
+                    f"{math.degrees(r.trial.insertion.theta0_rad):.6g}", ";".join(f"{v:.6g}" for v in r.shape.kappa_c)]
+                   + [f"{v:.6g}" for v in (r.errors.tip_error_mm, r.errors.rmse_mm, r.errors_3d.rmse_3d_mm,
+                                           r.errors_3d.tip_distance_mm, r.errors_true_theta0.tip_error_mm,
+                                           r.errors_true_theta0.rmse_mm)])
+    return buf.getvalue()
 
 
 # ------------------------------------------------------------------------------------------- figures
