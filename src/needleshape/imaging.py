@@ -525,20 +525,45 @@ def _refine_across(response: np.ndarray, pts: np.ndarray, tan: np.ndarray, half:
     return pts
 
 
-def _end_position(response: np.ndarray, end: np.ndarray, direction: np.ndarray, level: float, reach: float) -> float:
-    """Signed distance along ``direction`` from ``end`` to where the response falls to ``level``."""
-    taus = np.arange(-reach, reach + 1e-9, 0.25)
-    prof = _sample(response, end[None, :] + taus[:, None] * direction[None, :])
-    inside = prof >= level
-    if not inside[0]:  # the end point is not on the needle at all: leave it where it is
-        return 0.0
-    out = np.flatnonzero(~inside)
-    if out.size == 0:
-        return float(taus[-1])
-    i = int(out[0])
-    # linear interpolation of the crossing between samples i-1 (inside) and i (outside)
-    f = (prof[i - 1] - level) / max(prof[i - 1] - prof[i], 1e-12)
-    return float(taus[i - 1] + f * (taus[i] - taus[i - 1]))
+def _extend_end(response: np.ndarray, pts: np.ndarray, level: float, reach: float, fit_px: float) -> np.ndarray:
+    """Extend (or cut) an ordered centerline at its last point to where the response falls to ``level``.
+
+    The search follows a quadratic fitted to the last ``fit_px`` of the line, not its tangent, so
+    that a bent needle's end is not straightened. Returns the new centerline, about 1 px spaced
+    at the new part, ending at the crossing (unchanged if none is found within ``reach`` inwards).
+    """
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s = s - s[-1]  # arclength up to the end, <= 0
+    near = s >= -max(fit_px, 4.0)
+    deg = 2 if near.sum() >= 5 else 1
+    cu = np.polyfit(s[near], pts[near, 0], deg)
+    cv = np.polyfit(s[near], pts[near, 1], deg)
+    taus = np.arange(0.0, reach + 1e-9, 0.25)
+
+    def along(t: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.polyval(cu, t), np.polyval(cv, t)])
+
+    prof = _sample(response, along(taus))
+    outward = prof[0] >= level
+    if not outward:  # already past the end: walk back onto the needle
+        prof = _sample(response, along(-taus))
+        hits = np.flatnonzero(prof >= level)
+    else:
+        hits = np.flatnonzero(prof < level)
+    if hits.size == 0:
+        if not outward:
+            return pts
+        cross = float(taus[-1])
+    else:
+        i = int(hits[0])
+        # linear interpolation of the crossing between samples i-1 and i
+        f = (prof[i - 1] - level) / (prof[i - 1] - prof[i])
+        cross = float(taus[i - 1] + f * (taus[i] - taus[i - 1]))
+    if outward:
+        t = np.append(np.arange(1.0, cross, 1.0), cross) if cross > 0 else np.empty(0)
+        return np.vstack([pts, along(t)])
+    keep = s < -cross
+    return np.vstack([pts[keep], along(np.array([-cross]))])
 
 
 def _check_origin(origin_px: Sequence[float], shape: tuple[int, ...], source: str) -> None:
@@ -685,7 +710,8 @@ def extract_needle(
             f"its longest path holds {100 * on_path:.0f}% of its skeleton); set the threshold"
         )
     dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
-    width = float(2.0 * np.median(dist[rc[path, 0], rc[path, 1]]))
+    # the distance from a bar's middle pixel to the nearest background pixel is (width + 1) / 2
+    width = max(float(2.0 * np.median(dist[rc[path, 0], rc[path, 1]])) - 1.0, 1.0)
     if length < max(min_length_px, 3.0 * width):
         raise InputFileError(
             f"{source}: no needle found (the {kind} region is {length:.0f} px long and {width:.0f} px "
@@ -709,28 +735,15 @@ def extract_needle(
     pts, tan = _smooth_curve(core, scale_px=max(2.0 * width, 4.0))
     half = max(1.5 * width, 3.0)
     pts = _refine_across(response, pts, tan, half)
-    pts, tan = _smooth_curve(pts, scale_px=max(width, 3.0))
+    # the refined points are already precise: smooth only lightly, since a smoothing spline
+    # straightens the ends of a bent line
+    pts, _ = _smooth_curve(pts, scale_px=2.0)
     contrast = float(np.median(_sample(response, pts)))
-    level = 0.5 * contrast
+    level = 0.5 * contrast  # a blurred edge lies at half contrast
     reach = 3.0 * width + 4.0
-    t_tip = _end_position(response, pts[-1], tan[-1], level, reach)
-    t_base = _end_position(response, pts[0], -tan[0], level, reach)
-    pieces = []
-    if t_base > 0:
-        steps = np.arange(t_base, 0.0, -1.0)
-        pieces.append(pts[0] - steps[:, None] * tan[0])
-    else:
-        pieces.append(np.empty((0, 2)))
-    pieces.append(pts)
-    if t_tip > 0:
-        steps = np.append(np.arange(1.0, t_tip, 1.0), t_tip)
-        pieces.append(pts[-1] + steps[:, None] * tan[-1])
-    centerline = np.vstack(pieces)
-    if t_base < 0 or t_tip < 0:  # ends inside the smoothed core: cut back along the arclength
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(centerline, axis=0).T))])
-        lo, hi = max(-t_base, 0.0), s[-1] - max(-t_tip, 0.0)
-        grid = np.append(np.arange(lo, hi, 1.0), hi)
-        centerline = np.column_stack([np.interp(grid, s, centerline[:, 0]), np.interp(grid, s, centerline[:, 1])])
+    fit = 3.0 * width
+    centerline = _extend_end(response, pts, level, reach, fit)
+    centerline = _extend_end(response, centerline[::-1], level, reach, fit)[::-1]
     return NeedleExtraction(
         centerline_px=centerline,
         skeleton_path_px=path_uv,
