@@ -398,3 +398,22 @@ def test_errors_are_needleshape_errors():
         T.estimate_layered(None, None, L, boundaries_mm=[45.0], kappa_c_ref=[0.001])
     with pytest.raises(NeedleShapeError):
         T.fit_theta0(lambda th: None, np.zeros((3, 2)), bound_deg=0.0)
+
+
+def test_sense_rotations_writes_the_insertion_frame(tmp_path):
+    # sense --rotations must give the same insertion-frame shape as estimate_in_tissue
+    import numpy as np
+
+    from needleshape import fbg, tissue
+    from needleshape.cli import main
+    from needleshape.cli.sense import default_example
+    from needleshape.needle import Needle
+
+    needle_path, rec, ref = default_example()
+    out = tmp_path / "s.csv"
+    assert main(["sense", needle_path, rec, "--reference", ref, "--depth", "90", "--rotations", "60:180", "-o", str(out)]) == 0
+    needle = Needle.from_file(needle_path)
+    kappa = fbg.curvatures(needle, fbg.read_recording(rec, 3, 3).mean(), fbg.read_recording(ref, 3, 3).mean())
+    expected = tissue.estimate_in_tissue(needle, kappa, 90.0, rotations=tissue.parse_rotations("60:180"))
+    got = np.loadtxt(out, delimiter=",", skiprows=1)
+    np.testing.assert_allclose(got[-1, 1:], expected.tip_mm, atol=2e-6)

@@ -40,7 +40,7 @@ def _model_kwargs(args, needle, depth_mm: float) -> dict:
     """Keyword arguments of the model beyond the single layer (tissue, rotations).
 
     The baselines take no tissue: they get nothing (with a note on stderr, once). With rotations
-    the shape is in the frame of the needle's current orientation (see docs/tissue.md).
+    the fit runs in the needle's turned frame; :func:`run` turns the shape into the insertion frame.
     """
     tissue, rotations = getattr(args, "tissue", None), getattr(args, "rotations", None)
     if tissue is None and rotations is None:
@@ -97,6 +97,10 @@ def run(args: argparse.Namespace) -> int:
             raise NeedleShapeError(f"sample {i + 1}: {exc}") from None
         except NeedleShapeError as exc:
             raise type(exc)(f"{args.fbg}: sample {i + 1}: {exc}" if args.each else f"{args.fbg}: {exc}") from None
+        if args.method == "lie-group" and getattr(args, "rotations", None) is not None:
+            from ..tissue import to_insertion_frame
+
+            res = to_insertion_frame(res, args.rotations)  # the fit ran in the needle's turned frame
         if args.method == "lie-group" and not res.converged:
             print(f"needleshape sense: warning: sample {i + 1}: the fit {res.message}", file=sys.stderr)
         previous = res
