@@ -273,9 +273,12 @@ def _write_fig(path: Path, fig) -> Path:
 
 
 # ------------------------------------------------------------------------------------------- run
+_STD = object()  # "the process's stream at call time" (sys.stdout/stderr may be replaced after import)
+
+
 def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, seed: int = 0, figures: bool = True,
-             progress: TextIO | None = sys.stderr, scenarios: Sequence[Scenario] = SCENARIOS,
-             stdout: TextIO | None = sys.stdout) -> DemoResult:
+             progress: TextIO | None = _STD, scenarios: Sequence[Scenario] = SCENARIOS,
+             stdout: TextIO | None = _STD) -> DemoResult:
     """Run the paper's experiment design on simulated data and write tables and figures.
 
     Parameters
@@ -290,18 +293,20 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
     figures : bool
         Write figures (needs matplotlib; without it the tables are still written).
     progress : text stream or None
-        Where the progress bar goes.
+        Where the progress bar goes (default ``sys.stderr``).
     scenarios : sequence of Scenario
         Default :data:`SCENARIOS`; soft-hard needs soft and hard at 90 mm first for its kappa_c
         (and their other depths for the depth law), else its model fits one layer.
     stdout : text stream or None
-        Where the tables and the closing file list are printed.
+        Where the tables and the closing file list are printed (default ``sys.stdout``).
 
     Returns
     -------
     DemoResult
     """
     t_start = time.perf_counter()
+    progress = sys.stderr if progress is _STD else progress
+    stdout = sys.stdout if stdout is _STD else stdout
     if n_trials < 2:
         raise NeedleShapeError(f"demo: need at least 2 trials per scenario, got {n_trials}")
     out = Path(out_dir)
@@ -337,7 +342,6 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
             folder = out / "data" / sc.name / f"trial_{trial.index:02d}"
             folder.mkdir(parents=True, exist_ok=True)
             sm.write_trial(folder, trial)
-            files.extend(sorted(folder.iterdir()))
             # read back what was written: the demo uses the same path as real data
             rec = fbg.read_recording(folder / "fbg.txt", physical.n_channels, physical.n_aa)
             sample = rec.mean()
@@ -355,8 +359,8 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
                         ev.compare(known.positions_mm, truth_3d, s_mm=known.s_mm, method=label),
                         ev.compare(known.positions_mm, truth_yz, s_mm=known.s_mm, method=label), known))
                     if m in ("model", "interpolation"):
-                        tag = m.split()[0]
-                        files.append(ev.write_shape(folder / f"shape_{tag}_{c}.csv", shape.s_mm, shape.positions_mm))
+                        ev.write_shape(folder / f"shape_{m}_{c}.csv", shape.s_mm, shape.positions_mm)
+            files.extend(sorted(folder.iterdir()))
             bar.step(sc.title)
 
         sm.simulate_trials(physical, tissue, sc.depth_mm, n_trials, rng, reference_nm=ref, on_trial=on_trial)
