@@ -171,7 +171,7 @@ def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_
                                   recorder=recorder, server=server)
             task = asyncio.create_task(session.run(1.2))
             await asyncio.sleep(0.2)
-            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes", max_queue=None) as ws:
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes?curvature=1", max_queue=None) as ws:
                 t_end = time.perf_counter() + 0.5
                 while time.perf_counter() < t_end:
                     received.append(json.loads(await asyncio.wait_for(ws.recv(), 1.0)))

@@ -11,8 +11,8 @@ Each sample:
    (:func:`needleshape.interrogators.assign_peaks`); a missing peak is NaN at its grating;
 2. while a reference capture is running, the sample is averaged into the reference instead
    (:func:`needleshape.fbg.average`, which ignores lost peaks) and no shape is made;
-3. curvatures per AA (:func:`needleshape.fbg.curvatures`: shift against the reference,
-   temperature compensation, calibration); an AA with a lost peak is NaN and left out of the fit;
+3. curvatures per AA (:class:`needleshape.fbg.CurvatureDecoder`: shift against the reference,
+   temperature compensation, calibration, as one precomputed matrix); an AA with a lost peak is NaN and left out of the fit;
 4. the shape (:class:`needleshape.estimate.ShapeEstimator`, warm-started from the previous sample).
 """
 
@@ -73,6 +73,8 @@ class LiveShape:
         The sample's peaks on their gratings (NaN: lost).
     curvatures : ndarray, shape (n_aa, 2)
         Measured (omega_1, omega_2) per AA, 1/mm (NaN: lost or no reference).
+    aa_s_mm : ndarray, shape (n_aa,)
+        Arclength of each AA at this depth, mm (<= 0: outside the tissue).
     flags : tuple of str
         Names from :data:`FLAGS`.
     result : ShapeResult or None
@@ -88,6 +90,7 @@ class LiveShape:
     theta0_deg: float
     wavelengths_nm: np.ndarray
     curvatures: np.ndarray
+    aa_s_mm: np.ndarray
     flags: tuple[str, ...]
     result: object | None
     message: str = ""
@@ -173,6 +176,8 @@ class ShapePipeline:
         if np.any(fbg.lost_peaks(ref)):
             raise NeedleShapeError("reference wavelengths have lost peaks (NaN or 0 nm)")
         self.reference_nm = ref
+        # temperature compensation and calibration folded into one matrix (fbg's hot path)
+        self._decoder = fbg.CurvatureDecoder(self.needle, ref)
         if self.window_nm_setting is not None:
             self.window_nm = float(self.window_nm_setting)
         elif ref.shape[1] > 1:
@@ -222,7 +227,7 @@ class ShapePipeline:
         theta0 = self.theta0_deg if depth.theta0_deg is None else float(depth.theta0_deg)
         if theta0 != self._estimator_theta0:
             self._new_estimator(theta0)
-        curv = fbg.curvatures(self.needle, np.where(lost, np.nan, grid), self.reference_nm)
+        curv = self._decoder(grid)  # NaN rows for AAs with a lost peak
         result, message = None, ""
         try:
             result = self.estimator.update(curv, depth.depth_mm)
@@ -233,4 +238,4 @@ class ShapePipeline:
             flags.append("estimation_failed")
             message = str(exc)
         return LiveShape(index, frame.timestamp_s, frame.receipt_s, time.perf_counter(), float(depth.depth_mm), theta0,
-                         grid, curv, tuple(flags), result, message)
+                         grid, curv, self.needle.aa_s_mm(depth.depth_mm), tuple(flags), result, message)

@@ -5,8 +5,9 @@ Messages are JSON text, one per shape::
 
     {"type": "shape", "index": 1234, "time_s": 1700000000.123, "depth_mm": 90.0, "theta0_deg": 0.0,
      "tip_mm": [x, y, z], "s_mm": [...], "points_mm": [[x, y, z], ...],
-     "curvature_per_mm": [[w1, w2], ...],            # model curvature at s_mm
+     "curvature_per_mm": [[w1, w2], ...],            # model curvature at s_mm (if asked for)
      "aa_s_mm": [...], "aa_curvature_per_mm": [[w1, w2] | null, ...],   # measured, per AA
+     "aa_used": [0, 1, 2],                           # AAs in the fit (0-based)
      "kappa_c_per_mm": [...], "w_init_per_mm": [w1, w2, w3],
      "flags": ["lost_peaks", ...], "message": "", "latency_ms": 0.61}
 
@@ -17,12 +18,15 @@ and, whenever the state changes and every 0.25 s, a status message::
      "reconnects": n, "interrogator": "hyperion://...", "needle_length_mm": 200.0, "needle": "serial"}
 
 A client may ask for fewer shapes with ``/shapes?max_hz=30`` (the browser view does) and for
-more or fewer points along the needle with ``points=N`` (default 61, evenly spaced in s), and may send
+more or fewer points along the needle with ``points=N`` (default 61, evenly spaced in s), and for
+the model curvature along the needle with ``curvature=1`` (otherwise ``curvature_per_mm`` is
+empty: formatting it costs as much as the shape itself), and may send
 ``{"command": "capture_reference"}`` to start a new reference capture.
 """
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import json
 import math
@@ -41,6 +45,7 @@ DEFAULT_POINTS = 61
 MAX_POINTS = 1001
 
 
+@functools.lru_cache(maxsize=1)
 def _websockets():
     try:
         import websockets  # noqa: F401
@@ -80,33 +85,63 @@ def _arr(values, digits: int) -> str:
     return json.dumps(fix(rounded), separators=(",", ":"))
 
 
-def encode_shape(shape: LiveShape, max_points: int = DEFAULT_POINTS) -> str:
+@functools.lru_cache(maxsize=64)
+def _body_template(n_points: int, n_kc: int, n_aa: int, curvature: bool) -> str:
+    """printf template of the numeric part of a shape message (all values finite)."""
+    def vec(n, d):
+        return "[" + ",".join([f"%.{d}f"] * n) + "]"
+
+    def mat(n, k, d):
+        return "[" + ",".join([vec(k, d)] * n) + "]"
+
+    return ('"tip_mm":' + vec(3, 4) + ',"s_mm":' + vec(n_points, 3) + ',"points_mm":' + mat(n_points, 3, 4)
+            + ',"curvature_per_mm":' + (mat(n_points, 2, 8) if curvature else "[]")
+            + ',"kappa_c_per_mm":' + vec(n_kc, 8) + ',"w_init_per_mm":' + vec(3, 8)
+            + ',"aa_s_mm":' + vec(n_aa, 3) + ',"aa_curvature_per_mm":' + mat(n_aa, 2, 8))
+
+
+def encode_shape(shape: LiveShape, max_points: int = DEFAULT_POINTS, curvature: bool = True) -> str:
     """JSON text of the message of one shape (see the module docstring), with at most
-    ``max_points`` points along the needle (evenly spaced in s, tip included)."""
-    head = {"type": "shape", "index": shape.index, "time_s": shape.timestamp_s, "depth_mm": shape.depth_mm,
-            "theta0_deg": shape.theta0_deg, "flags": list(shape.flags), "message": shape.message,
-            "latency_ms": round(shape.latency_s * 1e3, 4)}
-    parts = [json.dumps(head, separators=(",", ":"))[:-1]]
-    aa = ",".join("null" if not np.all(np.isfinite(c)) else _arr(c, 8) for c in shape.curvatures)
-    parts.append(f'"aa_curvature_per_mm":[{aa}]')
+    ``max_points`` points along the needle (evenly spaced in s, tip included); ``curvature=False``
+    leaves out the model curvature along the needle (``curvature_per_mm`` is then [])."""
+    lat = shape.latency_s * 1e3
+    parts = ['{"type":"shape","index":%d,"time_s":%.6f,"depth_mm":%.4f,"theta0_deg":%.4f,"flags":%s,"message":%s,'
+             '"latency_ms":%s' % (shape.index, shape.timestamp_s, shape.depth_mm, shape.theta0_deg,
+                                  json.dumps(list(shape.flags)), json.dumps(shape.message),
+                                  "%.4f" % lat if math.isfinite(lat) else "null")]
     r = shape.result
     if r is None:
+        aa = ",".join("null" if not np.all(np.isfinite(c)) else _arr(c, 8) for c in shape.curvatures)
         parts.append('"tip_mm":null,"s_mm":[],"points_mm":[],"curvature_per_mm":[],"kappa_c_per_mm":null,'
-                     '"w_init_per_mm":null,"aa_s_mm":null')
-    else:
-        n = r.s_mm.size
-        step = max(1, int(math.ceil((n - 1) / max(1, max_points - 1))))
-        idx = np.r_[np.arange(0, n - 1, step), n - 1]
+                     f'"w_init_per_mm":null,"aa_s_mm":{_arr(shape.aa_s_mm, 3)},"aa_curvature_per_mm":[{aa}],'
+                     '"aa_used":[]')
+        return ",".join(parts) + "}"
+    n = r.s_mm.size
+    step = max(1, int(math.ceil((n - 1) / max(1, max_points - 1))))
+    idx = np.r_[np.arange(0, n - 1, step), n - 1]
+    kc = np.atleast_1d(r.kappa_c)
+    pieces = [r.tip_mm, r.s_mm[idx], r.positions_mm[idx].ravel()]
+    if curvature:
+        pieces.append(r.curvature[idx, :2].ravel())
+    pieces += [kc, r.w_init, shape.aa_s_mm, shape.curvatures.ravel()]
+    values = np.concatenate(pieces)
+    if np.isfinite(values).all():
+        # one printf of every number: several times faster than json.dumps at 1000 messages/s
+        parts.append(_body_template(idx.size, kc.size, shape.aa_s_mm.size, curvature) % tuple(values.tolist()))
+    else:  # a lost peak (NaN curvature of an AA) or a diverged fit: the slower path with nulls
+        aa = ",".join("null" if not np.all(np.isfinite(c)) else _arr(c, 8) for c in shape.curvatures)
         parts.append(f'"tip_mm":{_arr(r.tip_mm, 4)},"s_mm":{_arr(r.s_mm[idx], 3)},'
-                     f'"points_mm":{_arr(r.positions_mm[idx], 4)},"curvature_per_mm":{_arr(r.curvature[idx, :2], 8)},'
-                     f'"kappa_c_per_mm":{_arr(r.kappa_c, 8)},"w_init_per_mm":{_arr(r.w_init, 8)},'
-                     f'"aa_s_mm":{_arr(r.aa_s_mm, 3)},"aa_used":{json.dumps(r.aa_used.tolist())}')
+                     f'"points_mm":{_arr(r.positions_mm[idx], 4)},'
+                     f'"curvature_per_mm":{_arr(r.curvature[idx, :2], 8) if curvature else "[]"},'
+                     f'"kappa_c_per_mm":{_arr(kc, 8)},"w_init_per_mm":{_arr(r.w_init, 8)},'
+                     f'"aa_s_mm":{_arr(shape.aa_s_mm, 3)},"aa_curvature_per_mm":[{aa}]')
+    parts.append(f'"aa_used":{json.dumps(r.aa_used.tolist())}')
     return ",".join(parts) + "}"
 
 
-def shape_message(shape: LiveShape, max_points: int = DEFAULT_POINTS) -> dict:
+def shape_message(shape: LiveShape, max_points: int = DEFAULT_POINTS, curvature: bool = True) -> dict:
     """The message of one shape as a dict (what :func:`encode_shape` sends)."""
-    return json.loads(encode_shape(shape, max_points))
+    return json.loads(encode_shape(shape, max_points, curvature))
 
 
 class ShapeServer:
@@ -126,6 +161,10 @@ class ShapeServer:
         self._subscribers: dict = {}  # connection -> [min interval s, last sent perf_counter]
         self.sent = 0
         self.skipped = 0
+        self.latencies_s: list[float] = []
+        self._pending: list[float] = []
+        self._dirty: set = set()
+        self._flush_scheduled = False
         self.max_buffer_bytes = 4 << 20
         self.last_status: dict | None = None
         self._pages = {path: (resources.files("needleshape.web").joinpath(name).read_bytes(), ctype)
@@ -166,8 +205,9 @@ class ShapeServer:
             points = int(query.get("points", [str(DEFAULT_POINTS)])[0])
         except ValueError:
             max_hz, points = 0.0, DEFAULT_POINTS
+        curvature = query.get("curvature", ["0"])[0] not in ("0", "false", "no")
         points = min(max(points, 2), MAX_POINTS)
-        self._subscribers[connection] = [1.0 / max_hz if max_hz > 0 else 0.0, -math.inf, points]
+        self._subscribers[connection] = [1.0 / max_hz if max_hz > 0 else 0.0, -math.inf, (points, curvature)]
         try:
             if self.last_status is not None:
                 await connection.send(json.dumps(self.last_status))
@@ -184,32 +224,68 @@ class ShapeServer:
             self._subscribers.pop(connection, None)
 
     def publish(self, shape: LiveShape) -> int:
-        """Send a shape to every subscriber that is due one; returns how many got it."""
+        """Queue a shape for every subscriber that is due one; returns how many will get it.
+
+        The frames are written to the sockets once per turn of the event loop (one system call
+        for every shape computed in that turn, instead of one per shape): on a busy machine the
+        call costs more than encoding the message. :attr:`latencies_s` gets, per shape, the time
+        from the frame's receipt to that write.
+        """
         if not self._subscribers:
             return 0
-        _, broadcast, _, _ = _websockets()
         now = time.perf_counter()
-        groups: dict[int, list] = {}
+        groups: dict[tuple, list] = {}
         for c, sub in self._subscribers.items():
             if now - sub[1] >= sub[0]:
                 sub[1] = now
                 groups.setdefault(sub[2], []).append(c)
         sent = 0
-        for points, conns in groups.items():  # encode once per resolution asked for
-            ready = []
+        for (points, curvature), conns in groups.items():  # encode once per kind of message asked for
+            text = None
             for c in conns:
                 # a client that does not keep up must not make the session buffer without bound:
                 # it misses shapes until it has caught up (every shape is in the recording anyway)
                 transport = c.transport
                 if transport is not None and transport.get_write_buffer_size() > self.max_buffer_bytes:
                     self.skipped += 1
-                else:
-                    ready.append(c)
-            if ready:
-                broadcast(ready, encode_shape(shape, points))
-                sent += len(ready)
+                    continue
+                if text is None:
+                    text = encode_shape(shape, points, curvature).encode()
+                if self._queue(c, text):
+                    sent += 1
+        if sent:
+            self._pending.append(shape.receipt_s)
+            if not self._flush_scheduled:
+                self._flush_scheduled = True
+                asyncio.get_running_loop().call_soon(self._flush)
         self.sent += sent
         return sent
+
+    def _queue(self, connection, data: bytes) -> bool:
+        # what websockets.broadcast does, minus the write: frame the message into the
+        # connection's protocol buffer; _flush writes all buffered frames at once
+        from websockets.protocol import State
+
+        if connection.protocol.state is not State.OPEN:
+            return False
+        try:
+            connection.protocol.send_text(data)
+        except Exception:  # closing under our feet: it will be dropped by its handler
+            return False
+        self._dirty.add(connection)
+        return True
+
+    def _flush(self) -> None:
+        self._flush_scheduled = False
+        for connection in self._dirty:
+            try:
+                connection.send_data()
+            except Exception:
+                pass
+        self._dirty.clear()
+        now = time.perf_counter()
+        self.latencies_s.extend(now - t for t in self._pending)
+        self._pending.clear()
 
     def publish_status(self, status: dict) -> None:
         self.last_status = {"type": "status", **status}

@@ -67,7 +67,7 @@ class LiveSession:
         self.reconnects = 0
         self.processing_errors = 0
         self.connection_errors: list[str] = []
-        self.latencies_s: list[float] = []      # receipt -> published, per shape
+        self.latencies_s: list[float] = []      # receipt -> shape computed and queued for publishing
         self.last_shape: LiveShape | None = None
         self._bad_frames_done = 0
         self._client = None
@@ -179,6 +179,7 @@ class LiveSession:
         while not self._stop.is_set():
             client = self.client_factory()
             self._client = client
+            last_yield = time.perf_counter()
             try:
                 async for frame in client.stream():
                     if not self.connected:
@@ -193,9 +194,12 @@ class LiveSession:
                     self.handle_frame(frame)
                     if self._stop.is_set():
                         break
-                    # reading a buffered frame does not suspend: yield so that publishing, the
-                    # watchdog and the depth source run even while a backlog is worked off
-                    await asyncio.sleep(0)
+                    # reading a buffered frame does not suspend: while a backlog is worked off,
+                    # yield every 2 ms so that publishing, the watchdog and the depth source run
+                    now = time.perf_counter()
+                    if now - last_yield > 0.002:
+                        last_yield = now
+                        await asyncio.sleep(0)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # refused, reset, timed out, out-of-step frames: reconnect

@@ -14,7 +14,7 @@ function el(id) { return document.getElementById(id); }
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const ws = new WebSocket(`${proto}//${location.host}/shapes?max_hz=30&points=121`);
+  const ws = new WebSocket(`${proto}//${location.host}/shapes?max_hz=30&points=121&curvature=1`);
   state.ws = ws;
   ws.onopen = () => { state.connected = true; renderStatus(); };
   ws.onclose = () => { state.connected = false; renderStatus(); setTimeout(connect, 1000); };
