@@ -142,11 +142,13 @@ def phantom_scene(
     second_blob: bool = False,
     gap_z_mm: tuple[float, float] | None = None,
     spur: bool = False,
+    highlight: bool = False,
 ):
     """Bright textured phantom with a thin 10 mm grid and (optionally) the dark needle.
 
     ``gap_z_mm`` hides the needle over that range of z (glare); ``spur`` adds a short dark scratch
-    touching the needle; ``second_blob`` a dark blob well away from it.
+    touching the needle; ``second_blob`` a dark blob well away from it; ``highlight`` a specular
+    stripe along the shaft's middle.
     """
     from scipy.spatial import cKDTree
 
@@ -156,7 +158,9 @@ def phantom_scene(
         for _ in range(6)
     ]
 
-    def darken(out: np.ndarray, X: np.ndarray, Y: np.ndarray, line: np.ndarray, radius: float, keep=None) -> None:
+    def darken(
+        out: np.ndarray, X: np.ndarray, Y: np.ndarray, line: np.ndarray, radius: float, keep=None, value: float = 45.0
+    ) -> None:
         pts = np.column_stack([X.ravel(), Y.ravel()])
         lo, hi = line.min(axis=0) - 2 * radius, line.max(axis=0) + 2 * radius
         near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
@@ -167,7 +171,7 @@ def phantom_scene(
         hit &= (pts[near] - line[-1]) @ tan <= 0
         if keep is not None:
             hit &= keep(np.minimum(idx, len(line) - 1))
-        out.ravel()[near[hit]] = 45.0
+        out.ravel()[near[hit]] = value
 
     def scene(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
         out = np.full(X.shape, 195.0)
@@ -182,6 +186,8 @@ def phantom_scene(
         if gap_z_mm is not None:
             keep = lambda i: (zy[i, 0] < gap_z_mm[0]) | (zy[i, 0] > gap_z_mm[1])  # noqa: E731
         darken(out, X, Y, truth.to_plane(zy), NEEDLE_DIAMETER_MM / 2, keep)
+        if highlight:  # 0.16 mm wide, a third of the way back to the background
+            darken(out, X, Y, truth.to_plane(zy), 0.08, keep, value=150.0)
         if spur:  # a 3 mm scratch leaving the needle at 50 degrees, at z = 30 mm
             base = zy[np.argmin(np.abs(zy[:, 0] - 30.0))]
             t = np.linspace(0.0, 3.0, 200)[:, None]
@@ -478,6 +484,20 @@ def test_gaps_are_bridged_and_spurs_ignored(camera):
         imaging.needle_ground_truth(
             image, origin_px=origin, axis_deg=axis, px_per_mm=px_per_mm, camera=camera, max_gap_px=3.0
         )
+
+
+def test_specular_highlight_and_vignetting(camera):
+    image = render(phantom_scene(TRUTH, highlight=True), *FRONTAL, seed=15)
+    h, w = image.shape
+    v, u = np.mgrid[0:h, 0:w]
+    shading = 1.0 - 0.175 * (((u - w / 2) / (w / 2)) ** 2 + ((v - h / 2) / (h / 2)) ** 2)  # 35% darker corners
+    image = np.clip(image * shading, 0, 255).astype(np.uint8)
+    origin, axis = user_inputs(TRUTH, FRONTAL, camera)
+    gt = imaging.needle_ground_truth(
+        image, origin_px=origin, axis_deg=axis, px_per_mm=user_scale(TRUTH, FRONTAL, camera), camera=camera
+    )
+    rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
+    assert rms < 0.2 and tip < 0.2
 
 
 def test_no_needle_fails_clearly():
