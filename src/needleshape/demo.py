@@ -365,7 +365,7 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
 
         sm.simulate_trials(physical, tissue, sc.depth_mm, n_trials, rng, reference_nm=ref, on_trial=on_trial)
 
-    tables, csvs, kc_exp = _tables(results, scenarios, n_trials)
+    tables, csvs, kc_exp = _tables(results, scenarios)
     for name, md in tables.items():
         files.append(atomic_write_text(out / "tables" / f"{name}.md", md))
     for name, text in csvs.items():
@@ -460,16 +460,13 @@ def _error_table(results, sc: Scenario, attr: str, title: str, metrics=("tip_err
     return ev.summary_markdown(summ, metrics, title=title), ev.summary_csv(summ, extra={"scenario": sc.name})
 
 
-def _fmt(values, digits=4, sci=False) -> str:
+def _fmt_kc(values) -> str:
+    """kappa_c as the paper's Table II writes it: 0.0017 ± 3.16e-04."""
     s = ev.Stat.of(values)
-    if s.n == 0:
-        return "-"
-    if sci:
-        return f"{s.mean:.4f} ± {s.std:.2e}"
-    return f"{s.mean:.{digits}f} ± {s.std:.{digits}f}"
+    return "-" if s.n == 0 else f"{s.mean:.4f} ± {s.std:.2e}"
 
 
-def _tables(results: list[TrialResult], scenarios: Sequence[Scenario], n_trials: int):
+def _tables(results: list[TrialResult], scenarios: Sequence[Scenario]):
     tables: dict[str, str] = {}
     csvs: dict[str, str] = {}
     have = set(scenarios)
@@ -486,7 +483,7 @@ def _tables(results: list[TrialResult], scenarios: Sequence[Scenario], n_trials:
                  "| --- | " + " | ".join("---:" for _ in single) + " |"]
         rows = ["calibration," + ",".join(f"{t}_mean,{t}_std" for t in single)]
         for c in CALIBRATIONS:
-            lines.append(f"| {c} | " + " | ".join(_fmt(kc_of(Scenario(t, 90.0), c), sci=True) for t in single) + " |")
+            lines.append(f"| {c} | " + " | ".join(_fmt_kc(kc_of(Scenario(t, 90.0), c)) for t in single) + " |")
             stats = [ev.Stat.of(kc_of(Scenario(t, 90.0), c)) for t in single]
             rows.append(c + "," + ",".join(f"{s.mean:.6g},{s.std:.6g}" for s in stats))
         tables["table2_kappa_c"] = "\n".join(lines) + "\n"
@@ -518,15 +515,11 @@ def _tables(results: list[TrialResult], scenarios: Sequence[Scenario], n_trials:
     tissues = [t for t in ("soft", "hard", "soft-hard") if Scenario(t, 90.0) in have]
     if tissues:
         def th(c, t, true=False):
+            # the fitted theta0 of the model with calibration c; or the simulation's (once per trial)
             rs = [r for r in results if r.scenario == Scenario(t, 90.0) and r.method == "model"
-                  and (true or r.calibration == c)]
-            if true:
-                rs = [r for r in rs if r.calibration == CALIBRATIONS[0]]
-                vals = [math.degrees(r.trial.insertion.theta0_rad) for r in rs]
-            else:
-                vals = [r.theta0_deg for r in rs]
-            s = ev.Stat.of(vals)
-            return s
+                  and r.calibration == (CALIBRATIONS[0] if true else c)]
+            return ev.Stat.of(math.degrees(r.trial.insertion.theta0_rad) if true else r.theta0_deg for r in rs)
+
         lines = ["**Table V analog: theta0 statistics, mean (standard deviation) [deg], model**", "",
                  "| | " + " | ".join(f"{t} [°]" for t in tissues) + " |", "| --- | " + " | ".join("---:" for _ in tissues) + " |"]
         rows = ["row," + ",".join(f"{t}_mean,{t}_std" for t in tissues)]
@@ -541,18 +534,19 @@ def _tables(results: list[TrialResult], scenarios: Sequence[Scenario], n_trials:
     kc_exp: dict = {}
     depth_t = [t for t in ("soft", "hard") if sum(1 for sc in scenarios if sc.tissue == t) >= 2]
     if depth_t:
+        all_d = sorted({sc.depth_mm for sc in scenarios if sc.tissue in depth_t})
         lines = ["**kappa_c against L (Fig. 10 check), jig calibration**", "",
-                 "| tissue | " + " | ".join(f"L = {d:g} mm" for d in (60.0, 90.0, 120.0)) + " | exponent p (kc ~ L^p) | closest hypothesis |",
-                 "| --- | ---: | ---: | ---: | ---: | --- |"]
+                 "| tissue | " + " | ".join(f"L = {d:g} mm" for d in all_d) + " | exponent p (kc ~ L^p) | closest hypothesis |",
+                 "| --- | " + "---: | " * (len(all_d) + 1) + "--- |"]
         rows = ["tissue,depth_mm,kappa_c_mean,kappa_c_std,n"]
         for t in depth_t:
             ds = sorted(sc.depth_mm for sc in scenarios if sc.tissue == t)
             means = []
             cells = []
-            for d in (60.0, 90.0, 120.0):
+            for d in all_d:
                 vals = kc_of(Scenario(t, d), "jig") if d in ds else []
                 s = ev.Stat.of(vals)
-                cells.append(_fmt(vals, sci=True) if vals else "-")
+                cells.append(_fmt_kc(vals))
                 if vals:
                     means.append((d, s.mean))
                     rows.append(f"{t},{d:g},{s.mean:.6g},{s.std:.6g},{s.n}")
