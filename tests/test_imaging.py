@@ -391,7 +391,11 @@ def test_extraction_orders_the_needle_and_finds_its_width(frontal_image):
     origin, axis = user_inputs(TRUTH, FRONTAL, None)
     ext = imaging.extract_needle(frontal_image, origin_px=origin, axis_deg=axis)
     line = ext.centerline_px
-    assert line[0, 0] < 2.0 and line[-1, 0] > 400  # from the left border to the tip
+    assert -0.5 < line[0, 0] < 2.0 and line[-1, 0] > 400  # from the left border to the tip
+    assert not ext.tip_at_border
+    # the same needle cut by the right border of the image: its tip is not visible
+    cut = imaging.extract_needle(frontal_image[:, :400], origin_px=origin, axis_deg=axis)
+    assert cut.tip_at_border and 398.0 < cut.tip_px[0] <= 399.0
     assert np.all(np.hypot(*np.diff(line, axis=0).T) < 1.5)  # dense, no jumps
     assert ext.width_px == pytest.approx(NEEDLE_DIAMETER_MM * 5.5, abs=1.5)
     assert ext.mask.dtype == bool and ext.mask[int(round(line[200, 1])), int(round(line[200, 0]))]

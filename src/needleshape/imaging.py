@@ -418,6 +418,9 @@ class NeedleExtraction:
         Needle width estimated from the mask, pixels.
     contrast : float
         Median response along the centerline, grey levels.
+    tip_at_border : bool
+        The needle leaves the image at its tip end: the tip found is the image border, not the
+        needle's tip.
     """
 
     centerline_px: np.ndarray
@@ -428,6 +431,7 @@ class NeedleExtraction:
     threshold: float
     width_px: float
     contrast: float
+    tip_at_border: bool = False
 
     @property
     def tip_px(self) -> np.ndarray:
@@ -502,10 +506,15 @@ def _smooth_curve(points: np.ndarray, scale_px: float, step_px: float = 1.0) -> 
     return pts, tan
 
 
-def _sample(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``image`` at ``(u, v)`` points of any leading shape."""
+def _sample(image: np.ndarray, pts: np.ndarray, outside: float | None = None) -> np.ndarray:
+    """Bilinear samples of ``image`` at ``(u, v)`` points of any leading shape.
+
+    Points outside the image take the nearest pixel's value, or ``outside`` if given.
+    """
     flat = pts.reshape(-1, 2)
-    vals = ndimage.map_coordinates(image, [flat[:, 1], flat[:, 0]], order=1, mode="nearest")
+    mode = "nearest" if outside is None else "constant"
+    cval = 0.0 if outside is None else float(outside)
+    vals = ndimage.map_coordinates(image, [flat[:, 1], flat[:, 0]], order=1, mode=mode, cval=cval)
     return vals.reshape(pts.shape[:-1])
 
 
@@ -543,10 +552,11 @@ def _extend_end(response: np.ndarray, pts: np.ndarray, level: float, reach: floa
     def along(t: np.ndarray) -> np.ndarray:
         return np.column_stack([np.polyval(cu, t), np.polyval(cv, t)])
 
-    prof = _sample(response, along(taus))
+    # nothing beyond the image border: a needle cut by the border ends there
+    prof = _sample(response, along(taus), outside=0.0)
     outward = prof[0] >= level
     if not outward:  # already past the end: walk back onto the needle
-        prof = _sample(response, along(-taus))
+        prof = _sample(response, along(-taus), outside=0.0)
         hits = np.flatnonzero(prof >= level)
     else:
         hits = np.flatnonzero(prof < level)
@@ -728,7 +738,7 @@ def extract_needle(
         if np.hypot(*(path_uv[-1] - o)) < np.hypot(*(path_uv[0] - o)):
             path_uv = path_uv[::-1]
     # the skeleton forks and bends into the corners of a blunt end; drop about a width at each
-    # end and find the true ends along the tangent below
+    # end, and find the true ends along the line's continuation below
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path_uv, axis=0).T))])
     trim = min(width, 0.2 * s[-1])
     core = path_uv[(s >= trim) & (s <= s[-1] - trim)]
@@ -744,6 +754,11 @@ def extract_needle(
     fit = 3.0 * width
     centerline = _extend_end(response, pts, level, reach, fit)
     centerline = _extend_end(response, centerline[::-1], level, reach, fit)[::-1]
+    h, w = grey.shape
+    # bilinear sampling fades to the outside over the last half pixel; keep the ends in the image
+    centerline = np.clip(centerline, 0.0, [w - 1.0, h - 1.0])
+    tip = centerline[-1]
+    at_border = bool(min(tip[0], tip[1], w - 1 - tip[0], h - 1 - tip[1]) < 1.0)
     return NeedleExtraction(
         centerline_px=centerline,
         skeleton_path_px=path_uv,
@@ -753,6 +768,7 @@ def extract_needle(
         threshold=threshold,
         width_px=width,
         contrast=contrast,
+        tip_at_border=at_border,
     )
 
 

@@ -235,6 +235,12 @@ def _extract_needle(args) -> int:
         f"needle {ext.width_px:.1f} px wide, threshold {ext.threshold:.1f}, "
         f"{truth.frame.mm_per_px():.4f} mm/px"
     )
+    if ext.tip_at_border:
+        print(
+            "needleshape extract-needle: warning: the needle leaves the image; its tip is not visible "
+            "and the last point is the image border",
+            file=sys.stderr,
+        )
     inserted = float(np.sum(np.hypot(np.diff(truth.z_mm), np.diff(truth.y_mm))))
     if truth.behind_mm > inserted:
         print(
