@@ -363,3 +363,110 @@ def test_live_cli_rejects_bad_arguments(tmp_path, capsys):
     scen.write_text('{"keyframes": [[0, 10]], "warp": 9}')
     with pytest.raises(InputFileError, match="unknown scenario keys"):
         Scenario.from_file(scen)
+
+
+def _free_port(n: int = 1) -> int:
+    """A port p with p .. p+n-1 free at the moment of asking (for the commands that need a fixed port)."""
+    import socket
+
+    for _ in range(50):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            p = s.getsockname()[1]
+        if p + n >= 65535:
+            continue
+        try:
+            socks = []
+            for k in range(n):
+                t = socket.socket()
+                socks.append(t)
+                t.bind(("127.0.0.1", p + k))
+            return p
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    pytest.skip("no free port range")
+
+
+def test_udp_depth_source():
+    import socket
+
+    port = _free_port()
+
+    async def main():
+        src = StreamDepth(f"udp://127.0.0.1:{port}")
+        task = asyncio.create_task(src.run())
+        await asyncio.sleep(0.1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(b'{"depth_mm": 33.5}\n{"depth_mm": 34.0, "theta0_deg": 2}', ("127.0.0.1", port))
+            s.sendto(b"junk", ("127.0.0.1", port))
+        for _ in range(50):
+            await asyncio.sleep(0.02)
+            if src.messages == 2 and src.bad_messages == 1:
+                break
+        task.cancel()
+        return src
+
+    src = asyncio.run(main())
+    assert src.messages == 2 and src.bad_messages == 1
+    assert src.read(0.0) == DepthReading(34.0, 2.0, False)
+
+
+def test_zmq_publishing(needle, source):
+    zmq = pytest.importorskip("zmq")
+    from needleshape.live.server import ZmqPublisher
+
+    port = _free_port()
+    pub = ZmqPublisher(f"tcp://127.0.0.1:{port}")
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt_string(zmq.SUBSCRIBE, "")
+    sub.connect(f"tcp://127.0.0.1:{port}")
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        async with HyperionSimulator(source, rate_hz=1000) as sim:
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, FixedDepth(DEPTH), zmq=pub)
+            await session.run(0.8)
+        return session
+
+    session = asyncio.run(main())
+    got = []
+    while sub.poll(100):
+        got.append(json.loads(sub.recv_string()))
+    sub.close(linger=0)
+    shapes = [m for m in got if m["type"] == "shape"]
+    assert len(shapes) > 100 and any(m["type"] == "status" for m in got)
+    assert shapes[-1]["index"] <= session.shapes and len(shapes[-1]["points_mm"]) == 61
+
+
+def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
+    import subprocess
+    import sys
+
+    from needleshape.needle import example_needle_path
+
+    port = _free_port(3)
+    web = _free_port()
+    ref, rec = tmp_path / "ref.txt", tmp_path / "run.h5"
+    sim = subprocess.Popen([sys.executable, "-m", "needleshape", "simulate-interrogator", "--port", str(port),
+                            "--depth", "80", "--write-reference", str(ref), "--duration", "12"],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        line = sim.stdout.readline()
+        assert f"127.0.0.1:{port}" in line and f"tcp://127.0.0.1:{port + 2}" in line
+        live = subprocess.run([sys.executable, "-m", "needleshape", "live", "--interrogator", f"hyperion://127.0.0.1:{port}",
+                               "--needle", str(example_needle_path()), "--reference", str(ref),
+                               "--depth-source", f"tcp://127.0.0.1:{port + 2}", "--serve", f"127.0.0.1:{web}",
+                               "--record", str(rec), "--duration", "2"], capture_output=True, text=True, timeout=60)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    assert live.returncode == 0, live.stderr
+    assert "0 bad frames" in live.stderr and f"recorded to {rec}" in live.stderr
+    result = replay(rec)
+    assert len(result.shapes) > 1000 and result.max_tip_difference_mm < 1e-9
+    assert all(s.depth_mm == 80.0 for s in result.shapes)
+    assert fbg.read_recording(ref, 3, 3).wavelengths_nm.shape == (1, 3, 3)

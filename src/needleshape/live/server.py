@@ -85,6 +85,15 @@ def _arr(values, digits: int) -> str:
     return json.dumps(fix(rounded), separators=(",", ":"))
 
 
+@functools.lru_cache(maxsize=256)
+def _point_index(n: int, max_points: int) -> np.ndarray:
+    """Indices of at most ``max_points`` of ``n`` grid nodes, evenly spaced, last node included."""
+    step = max(1, int(math.ceil((n - 1) / max(1, max_points - 1))))
+    idx = np.r_[np.arange(0, n - 1, step), n - 1]
+    idx.setflags(write=False)
+    return idx
+
+
 @functools.lru_cache(maxsize=64)
 def _body_template(n_points: int, n_kc: int, n_aa: int, curvature: bool) -> str:
     """printf template of the numeric part of a shape message (all values finite)."""
@@ -116,9 +125,7 @@ def encode_shape(shape: LiveShape, max_points: int = DEFAULT_POINTS, curvature: 
                      f'"w_init_per_mm":null,"aa_s_mm":{_arr(shape.aa_s_mm, 3)},"aa_curvature_per_mm":[{aa}],'
                      '"aa_used":[]')
         return ",".join(parts) + "}"
-    n = r.s_mm.size
-    step = max(1, int(math.ceil((n - 1) / max(1, max_points - 1))))
-    idx = np.r_[np.arange(0, n - 1, step), n - 1]
+    idx = _point_index(r.s_mm.size, max_points)
     kc = np.atleast_1d(r.kappa_c)
     pieces = [r.tip_mm, r.s_mm[idx], r.positions_mm[idx].ravel()]
     if curvature:
