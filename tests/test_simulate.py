@@ -144,6 +144,14 @@ def test_truth_sampling():
     assert np.allclose(p[-1], r.tip_mm) and np.allclose(np.linalg.norm(np.diff(p, axis=0), axis=1), 2.0, atol=1e-3)
 
 
+def test_image_truth_of_a_needle_turning_back():
+    kappa = 0.03  # 2.7 rad over 90 mm: z is not monotonic
+    r = sm.solve_rod(NEEDLE.stiffness, L, None, tip_moment_body_nmm=(kappa * EI, 0, 0))
+    img = sm.image_truth(r, spacing_mm=1.0)
+    assert len(img) == 91 and np.allclose(img[-1], r.tip_mm[[2, 1]])
+    assert np.allclose(np.linalg.norm(np.diff(img, axis=0), axis=1), 1.0, atol=1e-3)
+
+
 def test_tissue_files(tmp_path):
     t = sm.TISSUES["soft-hard"]
     path = tmp_path / "t.json"

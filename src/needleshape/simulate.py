@@ -630,6 +630,8 @@ def image_truth(sim: RodSimulation, rng: np.random.Generator | None = None, *, s
                 noise_mm: float = 0.05) -> np.ndarray:
     """In-plane ground truth as image analysis gives it: (z, y) at uniform z, with pixel noise.
 
+    A needle that turns back in z is sampled at uniform arclength instead.
+
     The paper's camera resolves 10 mm in 55 px (0.18 mm/px); a skeleton's centre line is good to a
     fraction of a pixel, hence 0.05 mm.
 
@@ -639,12 +641,18 @@ def image_truth(sim: RodSimulation, rng: np.random.Generator | None = None, *, s
         Columns z_mm, y_mm, from z = 0 to the tip's z.
     """
     z, y = sim.positions_mm[:, 2], sim.positions_mm[:, 1]
-    zs = np.arange(0.0, z[-1], spacing_mm)
-    zs = np.append(zs, z[-1]) if z[-1] - zs[-1] > 1e-9 else zs
-    ys = np.interp(zs, z, y)
+    if np.all(np.diff(z) > 0):
+        zs = np.arange(0.0, z[-1], spacing_mm)
+        zs = np.append(zs, z[-1]) if z[-1] - zs[-1] > 1e-9 else zs
+        pts = np.column_stack([zs, np.interp(zs, z, y)])
+    else:
+        # a needle that turns back in z: the image still shows a curve; sample it along its length
+        s = np.arange(0.0, sim.depth_mm, spacing_mm)
+        s = np.append(s, sim.depth_mm) if sim.depth_mm - s[-1] > 1e-9 else s
+        pts = np.column_stack([np.interp(s, sim.s_mm, z), np.interp(s, sim.s_mm, y)])
     if rng is not None and noise_mm > 0:
-        ys = ys + rng.normal(0.0, noise_mm, size=ys.shape)
-    return np.column_stack([zs, ys])
+        pts[:, 1] += rng.normal(0.0, noise_mm, size=len(pts))
+    return pts
 
 
 def truth_3d(sim: RodSimulation, *, spacing_mm: float = 1.0) -> np.ndarray:

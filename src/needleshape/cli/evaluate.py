@@ -215,6 +215,12 @@ def _simulate(args) -> int:
                       "trial_*/shape_true.csv": "true centreline s_mm,x_mm,y_mm,z_mm",
                       "trial_*/curvature_true.csv": "true curvature along the needle"}}
     atomic_write_text(out / "simulation.json", json.dumps(meta, indent=2) + "\n")
+    if needle.diameter_mm is not None:
+        # bending strain at the surface, k d / 2: beyond ~0.5 % steel yields and the elastic rod stops holding
+        strain = max(float(np.abs(t.rod.curvature[:, :2]).max()) for t in trials) * needle.diameter_mm / 2
+        if strain > 5e-3:
+            print(f"needleshape simulate: warning: peak bending strain {100 * strain:.2f} % exceeds the elastic "
+                  "range of a steel needle; the loads are unrealistically large", file=sys.stderr)
     tips = np.array([t.rod.tip_mm for t in trials])
     print(f"simulated {args.trials} insertion(s) into {tissue.name} at {args.depth:g} mm: tip y "
           f"{tips[:, 1].mean():.3f} ± {tips[:, 1].std():.3f} mm, x {tips[:, 0].mean():.3f} ± {tips[:, 0].std():.3f} mm")
