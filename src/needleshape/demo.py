@@ -5,7 +5,7 @@ times each into soft, hard and soft-hard phantoms at L = 90 mm, and into single 
 120 mm, and compare the Lie-group model and the interpolation method with camera images. This
 module runs the same design with :mod:`needleshape.simulate` standing in for the phantoms: a
 Kirchhoff rod loaded by the tissue (no intrinsic curvature anywhere), read through the FBG forward
-model into interpolator logs, with needle files calibrated by a simulated jig and a simulated
+model into interrogator logs, with needle files calibrated by a simulated jig and a simulated
 beam-theory experiment. Every trial goes through the same files and readers as real data:
 
     log -> fbg.read_recording -> fbg.average -> fbg.curvatures -> estimate_shape / baselines
@@ -13,7 +13,9 @@ beam-theory experiment. Every trial goes through the same files and readers as r
 
 As in the paper (Section IV), the initial rotation angle theta0 is fitted to the image truth for
 each trial (and, to be fair, for each method); the simulation also knows the true theta0, so the
-demo reports the errors with it too. Numbers are computed on every run, never stored.
+demo reports the errors with it too. Soft-hard follows the paper's layered procedure through
+:mod:`needleshape.tissue` when it is available. Numbers are computed on every run, never stored.
+See ``docs/evaluation.md``.
 """
 
 from __future__ import annotations
