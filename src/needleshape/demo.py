@@ -39,6 +39,7 @@ from . import simulate as sm
 from ._io import atomic_write_bytes, atomic_write_text
 from .errors import NeedleShapeError
 from .needle import example_needle
+from .rod import rot_x
 
 __all__ = ["Scenario", "SCENARIOS", "CALIBRATIONS", "TrialResult", "DemoResult", "run_demo", "fit_theta0"]
 
@@ -170,11 +171,6 @@ class _Progress:
         self.stream.flush()
 
 
-def _rot_x(theta_rad: float) -> np.ndarray:
-    c, s = math.cos(theta_rad), math.sin(theta_rad)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
 def fit_theta0(positions_mm: np.ndarray, truth_yz: np.ndarray, *, bound_deg: float = 10.0) -> float:
     """theta0 (deg) that best fits a shape computed with theta0 = 0 to in-plane truth (eq. 10).
 
@@ -184,7 +180,7 @@ def fit_theta0(positions_mm: np.ndarray, truth_yz: np.ndarray, *, bound_deg: flo
     truth = ev.Truth(truth_yz)
 
     def rmse(th_deg: float) -> float:
-        p = positions_mm @ _rot_x(math.radians(th_deg)).T
+        p = positions_mm @ rot_x(math.radians(th_deg)).T
         return ev.compare(p, truth).rmse_mm
 
     res = minimize_scalar(rmse, bounds=(-bound_deg, bound_deg), method="bounded", options={"xatol": 1e-4})

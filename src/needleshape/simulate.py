@@ -46,6 +46,7 @@ import numpy as np
 from scipy.integrate import solve_bvp
 
 from . import fbg
+from .rod import rot_x
 from .errors import InputFileError, NeedleShapeError
 
 __all__ = [
@@ -306,11 +307,6 @@ class RodSimulation:
         return out
 
 
-def _rot_x(theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
 def _smooth_layers(tissue: Tissue, values: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Per-layer values blended across boundaries with a tanh step of width transition_mm."""
     out = np.full_like(z, values[0], dtype=float)
@@ -358,7 +354,7 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         raise NeedleShapeError(f"simulation: stiffness must be positive, got {b.tolist()}")
     ins = insertion or Insertion()
     length = float(depth_mm)
-    r0 = _rot_x(ins.theta0_rad)
+    r0 = rot_x(ins.theta0_rad)
     t0 = r0[:, 2]
     if tissue is None:
         q_layer = k_layer = f_layer = np.zeros(1)
