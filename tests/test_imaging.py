@@ -419,6 +419,33 @@ def test_ground_truth_within_the_paper_bound_after_undistortion(frontal_image, c
     # the same image without undistortion is off by more than the bound: the calibration matters
     origin_raw, axis_raw = user_inputs(TRUTH, FRONTAL, None)
     raw = imaging.needle_ground_truth(frontal_image, origin_px=origin_raw, axis_deg=axis_raw, px_per_mm=px_per_mm)
+    # the insertion point and a second axis point read off the recorded image instead
+    raw_px = project(TRUTH.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *FRONTAL)
+    recorded = imaging.needle_ground_truth(
+        frontal_image,
+        origin_px=raw_px[0],
+        axis_point_px=raw_px[1],
+        px_per_mm=px_per_mm,
+        camera=camera,
+        recorded_coords=True,
+    )
+    np.testing.assert_allclose(recorded.frame.origin_px, gt.frame.origin_px, atol=1e-6)
+    assert recorded.frame.axis_deg == pytest.approx(gt.frame.axis_deg, abs=1e-6)
+    np.testing.assert_allclose(recorded.y_mm, gt.y_mm, atol=1e-6)
+    # an axis angle read off the recorded image is taken as the direction at the insertion point
+    tangent = imaging.needle_ground_truth(
+        frontal_image,
+        origin_px=raw_px[0],
+        axis_deg=axis_raw,
+        px_per_mm=px_per_mm,
+        camera=camera,
+        recorded_coords=True,
+    )
+    assert centerline_errors(tangent.z_mm, tangent.y_mm, TRUTH)[0] < 0.2
+    with pytest.raises(InputFileError, match="need a camera"):
+        imaging.needle_ground_truth(
+            frontal_image, origin_px=origin_raw, axis_deg=0.0, px_per_mm=5.5, recorded_coords=True
+        )
     raw_rms, raw_tip = centerline_errors(raw.z_mm, raw.y_mm, TRUTH)
     print(f"same image without undistortion: centerline RMS {raw_rms:.3f} mm, tip error {raw_tip:.3f} mm")
     assert raw_rms > 0.3
@@ -661,6 +688,12 @@ def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys
     for name in ("mask", "skeleton", "overlay", "response", "image"):
         picture = cv2.imread(str(debug / f"{name}.png"), cv2.IMREAD_UNCHANGED)
         assert picture is not None and picture.shape[:2] == (SIZE[1], SIZE[0])
+    # the insertion point and a second axis point clicked in the recorded image: the same truth
+    raw_px = project(TRUTH.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *FRONTAL)
+    out2 = tmp_path / "truth2.csv"
+    args2 = args[: args.index("--origin-px")] + ["--origin-px", *map(str, raw_px[0]), "--axis-px", *map(str, raw_px[1])]
+    assert main([*args2, "--recorded-coords", "-o", str(out2)]) == 0
+    np.testing.assert_allclose(read_truth(out2).points_mm, truth.points_mm, atol=2e-4)
     # a reversed axis still gives a (short) result, with a warning
     args[args.index("--axis-deg") + 1] = str(axis + 180.0)
     assert main(args) == 0

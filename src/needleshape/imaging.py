@@ -965,7 +965,8 @@ def needle_ground_truth(
     image: np.ndarray,
     *,
     origin_px: Sequence[float],
-    axis_deg: float,
+    axis_deg: float | None = None,
+    axis_point_px: Sequence[float] | None = None,
     px_per_mm: float | None = None,
     board: tuple[int, int] | None = None,
     square_mm: float | None = None,
@@ -974,6 +975,7 @@ def needle_ground_truth(
     flip_y: bool = False,
     step_mm: float = 0.5,
     threshold: float | None = None,
+    recorded_coords: bool = False,
     source: str = "image",
     **extract_options,
 ) -> GroundTruth:
@@ -985,8 +987,11 @@ def needle_ground_truth(
         The needle image as recorded.
     origin_px : (u, v)
         Insertion point in the undistorted image (the recorded image without ``camera``), px.
-    axis_deg : float
+    axis_deg : float, optional
         Insertion direction in that image, degrees counter-clockwise from +u on screen.
+    axis_point_px : (u, v), optional
+        Instead of ``axis_deg``: a second point on the insertion axis, beyond the insertion point
+        (e.g. clicked along the needle guide). Exactly one of the two is given.
     px_per_mm : float, optional
         Scale in the needle plane, px/mm. Exactly one of ``px_per_mm`` and ``board`` is given.
     board, square_mm : optional
@@ -1001,6 +1006,10 @@ def needle_ground_truth(
         Spacing of the output points along the needle, mm.
     threshold : float, optional
         Threshold on the dark-structure response (see :func:`extract_needle`).
+    recorded_coords : bool
+        ``origin_px`` and ``axis_deg`` / ``axis_point_px`` were read off the recorded image, not the
+        undistorted one; they are undistorted with ``camera`` first (``axis_deg`` then as the
+        direction at the insertion point, since lines bend in the recorded image).
     source : str
         Name of the image for messages.
     **extract_options
@@ -1014,11 +1023,29 @@ def needle_ground_truth(
         raise InputFileError("give exactly one of --px-per-mm and --board")
     if not step_mm > 0:
         raise InputFileError(f"--step-mm {step_mm}: must be positive")
+    if (axis_deg is None) == (axis_point_px is None):
+        raise InputFileError("give exactly one of --axis-deg and --axis-px")
     grey = _grey(image, source)
     _check_origin(origin_px, grey.shape, source)
+    o = np.asarray(origin_px, dtype=float)
+    if axis_point_px is not None:
+        second = np.asarray(axis_point_px, dtype=float).reshape(2)
+        if not np.all(np.isfinite(second)) or np.hypot(*(second - o)) < 1.0:
+            raise InputFileError("--axis-px: must be a finite point at least 1 px from --origin-px")
+    else:
+        # a point a few px along the axis: where the axis leaves the insertion point
+        a = math.radians(axis_deg)
+        second = o + 5.0 * np.array([math.cos(a), -math.sin(a)])
     if camera is not None:
         camera.check_image(grey, source)
         grey = undistort_image(grey, camera)
+        if recorded_coords:
+            o, second = undistort_points(np.array([o, second]), camera)
+            _check_origin(o, grey.shape, source)
+    elif recorded_coords:
+        raise InputFileError("recorded-image coordinates need a camera calibration to be undistorted")
+    origin_px = o
+    axis_deg = math.degrees(math.atan2(-(second[1] - o[1]), second[0] - o[0]))
     if px_per_mm is not None:
         frame = plane_frame_from_scale(px_per_mm, origin_px, axis_deg, flip_y=flip_y)
     else:

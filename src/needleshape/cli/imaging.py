@@ -119,12 +119,27 @@ def register(subparsers) -> None:
         metavar=("U", "V"),
         help="insertion point in the (undistorted) image: column, row (px)",
     )
-    ext.add_argument(
+    axis = ext.add_mutually_exclusive_group(required=True)
+    axis.add_argument(
         "--axis-deg",
         type=float,
-        required=True,
+        default=None,
         metavar="A",
         help="insertion direction in the image, degrees counter-clockwise from +u (0 = right, 90 = up)",
+    )
+    axis.add_argument(
+        "--axis-px",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("U", "V"),
+        help="instead of --axis-deg: a second point on the insertion axis, towards the tip",
+    )
+    ext.add_argument(
+        "--recorded-coords",
+        action="store_true",
+        help="--origin-px and --axis-deg/--axis-px are read off the recorded image, not the undistorted one "
+        "(needs --camera)",
     )
     ext.add_argument("--flip-y", action="store_true", help="+y towards image down")
     ext.add_argument(
@@ -210,6 +225,7 @@ def _extract_needle(args) -> int:
         image,
         origin_px=args.origin_px,
         axis_deg=args.axis_deg,
+        axis_point_px=args.axis_px,
         px_per_mm=args.px_per_mm,
         board=args.board,
         square_mm=args.square,
@@ -221,6 +237,7 @@ def _extract_needle(args) -> int:
         min_area_px=args.min_area_px,
         max_gap_px=args.max_gap_px,
         bright=args.bright_needle,
+        recorded_coords=args.recorded_coords,
         source=str(args.image),
     )
     if args.debug is not None:
