@@ -46,9 +46,7 @@ def frames_of(wavelengths, t0=0.0, rate=1000.0):
 
 
 def config_for(pipeline):
-    return {"reference_samples": pipeline.reference_samples, "window_nm": None, "ds_mm": pipeline.ds_mm,
-            "theta0_deg": pipeline.theta0_deg, "kappa_c": None,
-            "initial_reference_nm": None if pipeline.reference_nm is None else pipeline.reference_nm.tolist()}
+    return pipeline.config()
 
 
 # -- pipeline ------------------------------------------------------------------------------------------
@@ -470,3 +468,30 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
     assert len(result.shapes) > 1000 and result.max_tip_difference_mm < 1e-9
     assert all(s.depth_mm == 80.0 for s in result.shapes)
     assert fbg.read_recording(ref, 3, 3).wavelengths_nm.shape == (1, 3, 3)
+
+
+def test_tissue_and_rotations_match_the_tissue_module(needle, source, tmp_path):
+    tm = pytest.importorskip("needleshape.tissue")
+    tissue = tm.preset("soft-hard-jig")
+    rotations = tm.parse_rotations("50:180")
+    wl = source.clean_wavelengths(0.0)
+    curv = fbg.curvatures(needle, wl, source.reference_nm)
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm, tissue=tissue, rotations=rotations)
+    shape = pipe.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    ref = tm.estimate_in_tissue(needle, curv, DEPTH, tissue, rotations=rotations)
+    assert np.allclose(shape.result.kappa_c, tissue.kappa_c)  # fixed at the layers' values
+    assert np.linalg.norm(shape.tip_mm - ref.tip_mm) < 1e-6
+    # the settings survive a recording: replay gives the same shapes
+    path = tmp_path / "tissue.h5"
+    rec = Recorder(path, needle, pipe.config(), n_eta=pipe.n_eta)
+    pipe2 = ShapePipeline.from_config(needle, pipe.config())
+    for i in range(5):
+        f = PeakFrame.from_channels(list(wl), 0.001 * i)
+        s = pipe2.process(f, DepthReading(DEPTH + i))
+        rec.add_sample(f, DepthReading(DEPTH + i), 0.0, False)
+        rec.add_shape(s)
+    rec.close()
+    out = replay(path)
+    assert len(out.shapes) == 5 and out.max_tip_difference_mm < 1e-9
+    with h5py.File(path) as f:
+        assert f["shapes/eta"].shape == (5, 3 + tissue.n_layers)

@@ -73,6 +73,13 @@ def register(subparsers) -> None:
                            "else the first --reference-samples samples (needle straight)")
     live.add_argument("--reference-samples", type=int, default=200, help="samples of a reference capture (default 200)")
     live.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle (default 0)")
+    live.add_argument("--tissue", default=None, metavar="TISSUE",
+                      help="layered tissue: a tissue JSON file or a preset; kappa_c fixed at its values")
+    live.add_argument("--fit-kappa-c", action="store_true", help="with --tissue: fit the reached layers' kappa_c too")
+    live.add_argument("--rotations", default=None, metavar="DEPTH:DEG[,...]|FILE",
+                      help="rotations of the needle about its axis at given depths")
+    live.add_argument("--depth-resolution", type=float, default=0.0, metavar="MM",
+                      help="round the depth to this step before fitting (default 0: exact)")
     live.add_argument("--serve", default="127.0.0.1:8765", metavar="HOST:PORT",
                       help="WebSocket/HTTP address (default 127.0.0.1:8765; 'none' to disable)")
     live.add_argument("--zmq", default=None, metavar="URL", help="also publish on a ZeroMQ PUB socket, e.g. tcp://127.0.0.1:5556")
@@ -150,16 +157,23 @@ def _live(args) -> int:
     reference = None
     if args.reference is not None:
         reference = fbg.read_recording(args.reference, needle.n_channels, needle.n_aa).mean()
+    tissue = rotations = None
+    if args.tissue is not None or args.rotations is not None:
+        from .. import tissue as tm
+
+        tissue = None if args.tissue is None else tm.load_tissue(args.tissue)
+        rotations = None if args.rotations is None else tm.load_rotations(args.rotations)
+    if args.fit_kappa_c and tissue is None:
+        raise NeedleShapeError("--fit-kappa-c needs --tissue")
     pipeline = ShapePipeline(needle, reference_nm=reference, reference_samples=args.reference_samples,
-                             theta0_deg=args.theta0)
+                             theta0_deg=args.theta0, tissue=tissue, rotations=rotations, fit_kappa_c=args.fit_kappa_c,
+                             depth_resolution_mm=args.depth_resolution)
     recorder = server = zmq = None
     if args.record is not None:
         from ..live.recording import Recorder
 
-        config = {"reference_samples": args.reference_samples, "window_nm": None, "ds_mm": pipeline.ds_mm,
-                  "theta0_deg": args.theta0, "kappa_c": None,
-                  "initial_reference_nm": None if pipeline.reference_nm is None else pipeline.reference_nm.tolist()}
-        recorder = Recorder(args.record, needle, config, inputs=[args.needle, args.reference])
+        recorder = Recorder(args.record, needle, pipeline.config(), n_eta=pipeline.n_eta,
+                            inputs=[args.needle, args.reference, args.tissue, args.rotations])
     if args.serve.lower() != "none":
         from ..live.server import ShapeServer
 

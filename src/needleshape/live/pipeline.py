@@ -131,13 +131,32 @@ class ShapePipeline:
         How far a peak may be from its grating's reference; default 0.45 x the smallest spacing
         of the gratings on one channel (capped at 4 nm).
     ds_mm, theta0_deg, kappa_c : as :class:`~needleshape.estimate.ShapeEstimator`.
+    tissue : needleshape.tissue.Tissue, optional
+        Layered tissue: kappa_c fixed at its layers' values (or fitted per reached layer with
+        ``fit_kappa_c``), omega_init fitted, as :func:`needleshape.tissue.estimate_in_tissue`.
+    rotations : needleshape.tissue.Rotations, optional
+        Rotations of the needle about its axis at given depths; shapes are returned in the
+        insertion frame (:func:`needleshape.tissue.to_insertion_frame`).
+    fit_kappa_c : bool
+        With a tissue: fit the reached layers' kappa_c too.
+    depth_resolution_mm : float
+        Round the depth to this step before fitting (0: exact). The estimator prepares each new
+        depth once (~0.2 ms, more with a tissue, whose layer boundaries are solved for); a stage
+        streaming a continuously changing depth makes every sample a new depth.
     """
 
     def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
-                 ds_mm: float = 0.5, theta0_deg: float = 0.0, kappa_c=None) -> None:
+                 ds_mm: float = 0.5, theta0_deg: float = 0.0, kappa_c=None, tissue=None, rotations=None,
+                 fit_kappa_c: bool = False, depth_resolution_mm: float = 0.0) -> None:
         if reference_samples < 1:
             raise NeedleShapeError(f"reference_samples must be >= 1, got {reference_samples}")
+        if not depth_resolution_mm >= 0:
+            raise NeedleShapeError(f"depth_resolution_mm must be >= 0, got {depth_resolution_mm}")
         self.needle = needle
+        self.tissue = tissue
+        self.rotations = rotations if rotations is not None and len(rotations) else None
+        self.fit_kappa_c = bool(fit_kappa_c)
+        self.depth_resolution_mm = float(depth_resolution_mm)
         self.reference_samples = int(reference_samples)
         self.window_nm_setting = window_nm
         self.ds_mm = ds_mm
@@ -158,7 +177,18 @@ class ShapePipeline:
         # theta0 is part of what the estimator precomputes per depth: a new one for a new theta0
         # (a rotation event), keeping the warm start
         previous = getattr(getattr(self, "estimator", None), "previous", None)
-        self.estimator = ShapeEstimator(self.needle, ds_mm=self.ds_mm, theta0_deg=theta0_deg, kappa_c=self.kappa_c)
+        kappa_c, intrinsic_for_depth = self.kappa_c, None
+        if self.tissue is not None or self.rotations is not None:
+            from .. import tissue as tm
+
+            def intrinsic_for_depth(depth_mm):
+                return tm.model_kwargs(depth_mm, self.tissue, rotations=self.rotations, theta0_deg=theta0_deg,
+                                       fit_kappa_c=self.fit_kappa_c)["intrinsic"]
+
+            if self.tissue is not None and not self.fit_kappa_c:
+                kappa_c = self.tissue.kappa_c
+        self.estimator = ShapeEstimator(self.needle, ds_mm=self.ds_mm, theta0_deg=theta0_deg, kappa_c=kappa_c,
+                                        intrinsic_for_depth=intrinsic_for_depth)
         self.estimator.previous = previous
         self._estimator_theta0 = theta0_deg
 
@@ -192,14 +222,48 @@ class ShapePipeline:
         return frame_to_grid(frame, self.needle.n_channels, self.needle.n_aa)
 
     # -- warm-up -----------------------------------------------------------------------------------------
+    @property
+    def n_eta(self) -> int:
+        """Length of eta = [omega_init, kappa_c]: 3 + the number of intrinsic-curvature parameters."""
+        return 3 + (self.tissue.n_layers if self.tissue is not None else 1)
+
+    def config(self) -> dict:
+        """Settings (JSON-ready) from which :meth:`from_config` rebuilds an identical pipeline."""
+        return {"reference_samples": self.reference_samples, "window_nm": self.window_nm_setting, "ds_mm": self.ds_mm,
+                "theta0_deg": self.theta0_deg, "kappa_c": None if self.kappa_c is None else np.atleast_1d(self.kappa_c).tolist(),
+                "tissue": None if self.tissue is None else self.tissue.to_dict(),
+                "rotations": None if self.rotations is None else self.rotations.to_text(),
+                "fit_kappa_c": self.fit_kappa_c, "depth_resolution_mm": self.depth_resolution_mm,
+                "initial_reference_nm": None if self.reference_nm is None else self.reference_nm.tolist()}
+
+    @classmethod
+    def from_config(cls, needle, config: dict) -> ShapePipeline:
+        """The pipeline of :meth:`config` (reference capture pending if it had no reference)."""
+        from .. import tissue as tm
+
+        t = config.get("tissue")
+        r = config.get("rotations")
+        ref = config.get("initial_reference_nm")
+        return cls(needle, reference_nm=None if ref is None else np.array(ref),
+                   reference_samples=config.get("reference_samples", 200), window_nm=config.get("window_nm"),
+                   ds_mm=config.get("ds_mm", 0.5), theta0_deg=config.get("theta0_deg", 0.0),
+                   kappa_c=config.get("kappa_c"), tissue=None if t is None else tm.Tissue.from_dict(t),
+                   rotations=None if not r else tm.parse_rotations(r), fit_kappa_c=config.get("fit_kappa_c", False),
+                   depth_resolution_mm=config.get("depth_resolution_mm", 0.0))
+
     def warm_up(self, depth_mm: float) -> None:
         """Run one throw-away fit so that compiled code is ready before the stream starts."""
+        saved = self.estimator
         try:
-            ShapeEstimator(self.needle, ds_mm=self.ds_mm, kappa_c=self.kappa_c).update(
-                np.zeros((self.needle.n_aa, 2)), depth_mm)
-        except NeedleShapeError:
-            ShapeEstimator(self.needle, ds_mm=self.ds_mm, kappa_c=self.kappa_c).update(
-                np.zeros((self.needle.n_aa, 2)), float(self.needle.length_mm))
+            for d in (depth_mm, float(self.needle.length_mm)):
+                self._new_estimator(self._estimator_theta0)
+                try:
+                    self.estimator.update(np.zeros((self.needle.n_aa, 2)), d)
+                    break
+                except NeedleShapeError:
+                    continue
+        finally:
+            self.estimator = saved
 
     # -- one sample --------------------------------------------------------------------------------------
     def process(self, frame: PeakFrame, depth: DepthReading, *, reconnected: bool = False) -> LiveShape | None:
@@ -229,13 +293,20 @@ class ShapePipeline:
             self._new_estimator(theta0)
         curv = self._decoder(grid)  # NaN rows for AAs with a lost peak
         result, message = None, ""
+        depth_mm = float(depth.depth_mm)
+        if self.depth_resolution_mm > 0:
+            depth_mm = round(depth_mm / self.depth_resolution_mm) * self.depth_resolution_mm
         try:
-            result = self.estimator.update(curv, depth.depth_mm)
+            result = self.estimator.update(curv, depth_mm)
+            if self.rotations is not None:
+                from ..tissue import to_insertion_frame
+
+                result = to_insertion_frame(result, self.rotations)
             message = result.message
             if not result.converged:
                 flags.append("not_converged")
         except NeedleShapeError as exc:
             flags.append("estimation_failed")
             message = str(exc)
-        return LiveShape(index, frame.timestamp_s, frame.receipt_s, time.perf_counter(), float(depth.depth_mm), theta0,
-                         grid, curv, self.needle.aa_s_mm(depth.depth_mm), tuple(flags), result, message)
+        return LiveShape(index, frame.timestamp_s, frame.receipt_s, time.perf_counter(), depth_mm, theta0,
+                         grid, curv, self.needle.aa_s_mm(depth_mm), tuple(flags), result, message)

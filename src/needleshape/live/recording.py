@@ -21,7 +21,7 @@ Layout (``n`` raw samples, ``m`` shapes, ``p`` peaks in all)::
     /shapes/index      (m,)  i8   raw sample of the shape
     /shapes/depth_mm, /shapes/theta0_deg, /shapes/latency_s (m,) f8
     /shapes/tip_mm     (m, 3) f8
-    /shapes/eta        (m, k) f8  [omega_init (1/mm), kappa_c (1/mm)]: the shape is rod.integrate(eta)
+    /shapes/eta        (m, k) f8  [omega_init (1/mm), kappa_c (1/mm) per layer]: k = 3 + layers
     /shapes/curvatures (m, n_aa, 2) f8  measured, 1/mm
     /shapes/flags      (m,)  u4   bit mask, see needleshape.live.pipeline.FLAGS
     /events            (e,)  str  JSON lines: connections, reference captures (with sample index)
@@ -71,7 +71,7 @@ class Recorder:
     inputs : paths that must not be overwritten (e.g. the needle file).
     """
 
-    def __init__(self, path, needle, config: dict, *, inputs=()) -> None:
+    def __init__(self, path, needle, config: dict, *, n_eta: int = 4, inputs=()) -> None:
         h5py = _h5py()
         self.path = check_output_path(path, inputs)
         if not self.path.parent.is_dir() and str(self.path.parent):
@@ -89,7 +89,7 @@ class Recorder:
             "raw/depth_mm": ((), "f8"), "raw/theta0_deg": ((), "f8"), "raw/depth_stale": ((), "?"),
             "raw/reconnected": ((), "?"),
             "shapes/index": ((), "i8"), "shapes/depth_mm": ((), "f8"), "shapes/theta0_deg": ((), "f8"),
-            "shapes/latency_s": ((), "f8"), "shapes/tip_mm": ((3,), "f8"), "shapes/eta": ((4,), "f8"),
+            "shapes/latency_s": ((), "f8"), "shapes/tip_mm": ((3,), "f8"), "shapes/eta": ((n_eta,), "f8"),
             "shapes/curvatures": ((n_aa, 2), "f8"), "shapes/flags": ((), "u4"),
             "references": ((n_ch, n_aa), "f8"), "references_index": ((), "i8"),
         }
@@ -100,6 +100,7 @@ class Recorder:
         self._buf: dict[str, list] = {name: [] for name in self._specs}
         self._events: list[str] = []
         self._n_peaks = 0
+        self._n_eta = n_eta
         self.samples = 0
         self.shapes = 0
         self.closed = False
@@ -125,8 +126,8 @@ class Recorder:
 
     def add_shape(self, shape: LiveShape) -> None:
         b = self._buf
-        eta = np.full(4, np.nan)
-        e = shape.eta[:4]
+        eta = np.full(self._n_eta, np.nan)
+        e = shape.eta[: self._n_eta]
         eta[: e.size] = e
         b["shapes/index"].append(shape.index)
         b["shapes/depth_mm"].append(shape.depth_mm)
@@ -251,11 +252,11 @@ def replay(path: str | os.PathLike) -> ReplayResult:
             rec_tip = f["shapes/tip_mm"][:]
         except (KeyError, ValueError, TypeError) as exc:
             raise InputFileError(f"{path}: incomplete recording ({exc})") from None
-    initial = config.get("initial_reference_nm")
-    pipeline = ShapePipeline(needle, reference_nm=None if initial is None else np.array(initial),
-                             reference_samples=config["reference_samples"], window_nm=config.get("window_nm"),
-                             ds_mm=config["ds_mm"], theta0_deg=config["theta0_deg"], kappa_c=config.get("kappa_c"))
-    if initial is None and not pipeline.capturing:
+    try:
+        pipeline = ShapePipeline.from_config(needle, config)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputFileError(f"{path}: unusable pipeline settings ({exc})") from None
+    if config.get("initial_reference_nm") is None and not pipeline.capturing:
         pipeline.capture_reference()
     captures = {e["index"]: e.get("n_samples") for e in events if e["event"] == "capture_reference"}
     shapes = []
