@@ -143,12 +143,14 @@ def phantom_scene(
     gap_z_mm: tuple[float, float] | None = None,
     spur: bool = False,
     highlight: bool = False,
+    needle_grey: float = 45.0,
+    grid_mm: float = 0.2,
 ):
     """Bright textured phantom with a thin 10 mm grid and (optionally) the dark needle.
 
     ``gap_z_mm`` hides the needle over that range of z (glare); ``spur`` adds a short dark scratch
     touching the needle; ``second_blob`` a dark blob well away from it; ``highlight`` a specular
-    stripe along the shaft's middle.
+    stripe along the shaft's middle. The background is 195 grey levels, grid lines 45 darker.
     """
     from scipy.spatial import cKDTree
 
@@ -177,15 +179,16 @@ def phantom_scene(
         out = np.full(X.shape, 195.0)
         for k, ang, ph, amp in waves:  # slow texture of the phantom
             out += amp * np.sin(k * (X * np.cos(ang) + Y * np.sin(ang)) + ph)
-        grid = (np.abs((X + 5.0) % 10.0 - 5.0) < 0.1) | (np.abs((Y + 5.0) % 10.0 - 5.0) < 0.1)
-        out[grid] -= 45.0  # 0.2 mm printed grid lines, fainter and thinner than the needle
+        g = grid_mm / 2
+        grid = (np.abs((X + 5.0) % 10.0 - 5.0) < g) | (np.abs((Y + 5.0) % 10.0 - 5.0) < g)
+        out[grid] -= 45.0  # printed grid lines, by default fainter and thinner than the needle
         if truth is None:
             return out
         zy = truth.needle_frame()
         keep = None
         if gap_z_mm is not None:
             keep = lambda i: (zy[i, 0] < gap_z_mm[0]) | (zy[i, 0] > gap_z_mm[1])  # noqa: E731
-        darken(out, X, Y, truth.to_plane(zy), NEEDLE_DIAMETER_MM / 2, keep)
+        darken(out, X, Y, truth.to_plane(zy), NEEDLE_DIAMETER_MM / 2, keep, value=needle_grey)
         if highlight:  # 0.16 mm wide, a third of the way back to the background
             darken(out, X, Y, truth.to_plane(zy), 0.08, keep, value=150.0)
         if spur:  # a 3 mm scratch leaving the needle at 50 degrees, at z = 30 mm
@@ -529,6 +532,24 @@ def test_specular_highlight_and_vignetting(camera):
     )
     rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
     assert rms < 0.2 and tip < 0.2
+
+
+def test_a_faint_needle_on_a_wide_grid_needs_the_second_threshold(camera):
+    # a needle only 65 grey levels dark on 0.5 mm grid lines 45 levels dark: Otsu's threshold
+    # catches the grid, the three-class one does not
+    image = render(phantom_scene(TRUTH, needle_grey=130.0, grid_mm=0.5), *FRONTAL, seed=4)
+    origin, axis = user_inputs(TRUTH, FRONTAL, camera)
+    gt = imaging.needle_ground_truth(
+        image, origin_px=origin, axis_deg=axis, px_per_mm=user_scale(TRUTH, FRONTAL, camera), camera=camera
+    )
+    rms, tip = centerline_errors(gt.z_mm, gt.y_mm, TRUTH)
+    assert rms < 0.2 and tip < 0.2
+    from skimage.filters import threshold_otsu
+
+    otsu = threshold_otsu(gt.extraction.response)
+    assert gt.extraction.threshold > otsu
+    with pytest.raises(InputFileError, match="is a network"):
+        imaging.extract_needle(gt.image, origin_px=origin, axis_deg=axis, threshold=otsu)
 
 
 def test_no_needle_fails_clearly():

@@ -39,7 +39,7 @@ try:  # optional dependencies: needleshape[imaging]
     from scipy import ndimage, sparse
     from scipy.interpolate import make_smoothing_spline
     from scipy.sparse import csgraph
-    from skimage.filters import threshold_otsu
+    from skimage.filters import threshold_multiotsu, threshold_otsu
     from skimage.morphology import skeletonize
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError("needleshape.imaging needs OpenCV and scikit-image: pip install needleshape[imaging]") from exc
@@ -614,8 +614,9 @@ def extract_needle(
         screen (0 = to the right, 90 = up). With it the path is ordered so that its projection on
         the axis grows; otherwise from the end nearer ``origin_px``.
     threshold : float, optional
-        Threshold on the dark-structure response (grey levels above the local background);
-        default Otsu's threshold of the response.
+        Threshold on the dark-structure response (grey levels above the local background).
+        Default: Otsu's threshold of the response, and if that does not give one needle (a dark,
+        wide grid caught with it), the upper threshold of a three-class Otsu.
     background_radius_px : int
         Radius of the black top-hat; dark structures narrower than twice it are kept, slower
         shading is removed.
@@ -656,9 +657,51 @@ def extract_needle(
     op = cv2.MORPH_TOPHAT if bright else cv2.MORPH_BLACKHAT
     response = cv2.morphologyEx(grey, op, _disk(int(background_radius_px)))
     response = cv2.GaussianBlur(response, (0, 0), 1.0)
-    if threshold is None:
-        threshold = float(threshold_otsu(response))
-    threshold = float(threshold)
+    options = dict(
+        opening_radius_px=opening_radius_px,
+        min_area_px=min_area_px,
+        max_gap_px=max_gap_px,
+        min_length_px=min_length_px,
+        min_path_fraction=min_path_fraction,
+        origin_px=origin_px,
+        axis_deg=axis_deg,
+        kind=kind,
+        source=source,
+    )
+    if threshold is not None:
+        return _needle_at_threshold(grey, response, float(threshold), **options)
+    # automatic: Otsu's threshold splits the needle from the background, unless the phantom's grid
+    # is dark and wide enough to land on the needle's side; the upper threshold of a three-class
+    # Otsu (background, grid, needle) is the second try
+    try:
+        return _needle_at_threshold(grey, response, float(threshold_otsu(response)), **options)
+    except InputFileError as first:
+        try:
+            upper = float(threshold_multiotsu(response, classes=3)[1])
+        except ValueError:  # fewer than three grey levels: nothing more to try
+            raise first from None
+        try:
+            return _needle_at_threshold(grey, response, upper, **options)
+        except InputFileError:
+            raise first from None
+
+
+def _needle_at_threshold(
+    grey: np.ndarray,
+    response: np.ndarray,
+    threshold: float,
+    *,
+    opening_radius_px: int,
+    min_area_px: int,
+    max_gap_px: float,
+    min_length_px: float,
+    min_path_fraction: float,
+    origin_px: Sequence[float] | None,
+    axis_deg: float | None,
+    kind: str,
+    source: str,
+) -> NeedleExtraction:
+    """The rest of :func:`extract_needle`, for one threshold of the response."""
     mask = (response > threshold).astype(np.uint8)
     if opening_radius_px > 0:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(int(opening_radius_px)))
