@@ -147,7 +147,7 @@ def register(subparsers) -> None:
         type=float,
         default=None,
         metavar="T",
-        help="threshold on the darkness above local background, grey levels (default: Otsu)",
+        help="threshold on the darkness above local background, grey levels (default: automatic, Otsu)",
     )
     ext.add_argument(
         "--bright-needle", action="store_true", help="the needle is brighter than the background (default: darker)"
