@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from .. import evaluate, fbg
+from .. import fbg
 from .. import tissue as tm
 from .._io import atomic_write_text, check_output_path
 from ..baselines import METHODS
@@ -104,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"needleshape fit-theta0: note: --tissue/--rotations apply to the lie-group method only; "
               f"{args.method} ignores them", file=sys.stderr)
     rows = []
+    from .. import evaluate  # scipy.interpolate: imported only when this command runs
+
     for i, (fbg_path, truth_path) in enumerate(zip(args.fbg, args.truth), start=1):
         rec = fbg.read_recording(fbg_path, needle.n_channels, needle.n_aa)
         depth = _depth(args, rec, fbg_path)
