@@ -627,10 +627,12 @@ def test_stereo_triangulates_the_needle(camera):
     truth = NeedleTruth(origin_mm=(-30.0, -3.0), axis_deg=2.0, length_mm=60.0, curvature_per_mm=0.004, behind_mm=5.0)
     plane_pose = _pose(20.0, 10.0, (0.0, 0.0, 110.0), pivot=np.array([0.0, 0.0, 0.0]))
     scene = phantom_scene(truth)
-    ends = []
+    ends, raws, clicks = [], [], []
     for pose, seed in ((plane_pose, 60), (_right_pose(*plane_pose, rotation, translation), 61)):
-        image = imaging.undistort_image(render(scene, *pose, seed=seed), camera)
-        px = imaging.undistort_points(project(truth.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *pose), camera)
+        raws.append(render(scene, *pose, seed=seed))
+        clicks.append(project(truth.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *pose))  # recorded px
+        image = imaging.undistort_image(raws[-1], camera)
+        px = imaging.undistort_points(clicks[-1], camera)
         d = px[1] - px[0]
         ends.append(imaging.extract_needle(image, origin_px=px[0], axis_deg=math.degrees(math.atan2(-d[1], d[0]))))
     points = imaging.triangulate_centerlines(ends[0].centerline_px, ends[1].centerline_px, stereo)
@@ -659,6 +661,47 @@ def test_stereo_triangulates_the_needle(camera):
     # a left centerline matched against an unrelated right one finds nothing
     with pytest.raises(InputFileError, match="fewer than 2 matching points"):
         imaging.triangulate_centerlines(ends[0].centerline_px, ends[1].centerline_px + [600.0, 0.0], stereo)
+
+    # 3D ground truth in the insertion frame, from the insertion point and an axis point clicked
+    # in both recorded images
+    gt = imaging.stereo_ground_truth(
+        raws[0],
+        raws[1],
+        stereo,
+        origin_px=(clicks[0][0], clicks[1][0]),
+        axis_point_px=(clicks[0][1], clicks[1][1]),
+        recorded_coords=True,
+    )
+    # the same frame built from the true geometry: z along the axis, y towards the left image's up
+    plane_rot = cv2.Rodrigues(plane_pose[0])[0]
+    o_true, a_true = (
+        plane_rot @ np.array([*p, 0.0]) + plane_pose[1] for p in truth.to_plane(np.array([[0.0, 0], [10, 0]]))
+    )
+    z = (a_true - o_true) / np.linalg.norm(a_true - o_true)
+    up = np.array([0.0, -1.0, 0.0])
+    y = up - (up @ z) * z
+    y /= np.linalg.norm(y)
+    expected = (true_3d - o_true) @ np.column_stack([np.cross(y, z), y, z])
+    expected = expected[expected[:, 2] >= 0]
+    xyz = np.column_stack([gt.x_mm, gt.y_mm, gt.z_mm])
+    rms3 = float(np.sqrt(np.mean(cKDTree(expected).query(xyz)[0] ** 2)))
+    tip3 = float(np.linalg.norm(gt.tip_mm - expected[-1]))
+    print(f"stereo ground truth in the insertion frame: RMS {rms3:.3f} mm, tip error {tip3:.3f} mm")
+    assert rms3 < 0.2 and tip3 < 0.3
+    assert gt.z_mm[0] == pytest.approx(0.0, abs=1e-9) and np.hypot(gt.x_mm[0], gt.y_mm[0]) < 0.2
+    assert gt.to_csv().splitlines()[0] == "x_mm,y_mm,z_mm"
+    flipped = imaging.stereo_ground_truth(
+        raws[0],
+        raws[1],
+        stereo,
+        origin_px=(clicks[0][0], clicks[1][0]),
+        axis_point_px=(clicks[0][1], clicks[1][1]),
+        recorded_coords=True,
+        flip_y=True,
+    )
+    np.testing.assert_allclose(flipped.x_mm, -gt.x_mm, atol=1e-9)
+    np.testing.assert_allclose(flipped.y_mm, -gt.y_mm, atol=1e-9)
+    np.testing.assert_allclose(flipped.z_mm, gt.z_mm, atol=1e-9)
 
 
 # --------------------------------------------------------------------------------------------

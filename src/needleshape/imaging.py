@@ -16,7 +16,8 @@ lying in the phantom (55 px per 10 mm). This module does the same with OpenCV an
    (:func:`plane_frame_from_board`, a homography); z runs along the insertion axis from the
    insertion point, +y towards image up.
 4. :func:`needle_ground_truth` - the whole chain; :meth:`GroundTruth.to_csv` writes ``z_mm,y_mm``.
-5. :func:`stereo_calibrate` / :func:`triangulate_centerlines` - 3D points from a left/right pair.
+5. :func:`stereo_calibrate`, :func:`triangulate_centerlines` and :func:`stereo_ground_truth` -
+   3D points from a left/right pair, and ``x_mm,y_mm,z_mm`` ground truth in the insertion frame.
 
 Pixel coordinates are ``(u, v)`` = (column, row) with OpenCV's convention that integer values are
 pixel centres; ``v`` grows downwards. Images are 2D grey arrays (any real dtype) or BGR arrays.
@@ -63,6 +64,8 @@ __all__ = [
     "StereoCalibration",
     "stereo_calibrate",
     "triangulate_centerlines",
+    "GroundTruth3D",
+    "stereo_ground_truth",
 ]
 
 CAMERA_FORMAT = "needleshape-camera"
@@ -982,9 +985,9 @@ class GroundTruth:
         return "z_mm,y_mm\n" + rows
 
 
-def _clip_resample(zy: np.ndarray, step_mm: float, source: str) -> np.ndarray:
-    """The part of an ordered polyline at z >= 0, resampled every ``step_mm`` of arclength."""
-    z = zy[:, 0]
+def _clip_resample(points: np.ndarray, step_mm: float, source: str, z_col: int = 0) -> np.ndarray:
+    """The part of an ordered polyline (n, d) at z >= 0, resampled every ``step_mm`` of arclength."""
+    z = points[:, z_col]
     neg = np.flatnonzero(z < 0)
     if neg.size == len(z):
         raise InputFileError(f"{source}: the needle lies entirely behind the insertion point (z < 0)")
@@ -993,15 +996,15 @@ def _clip_resample(zy: np.ndarray, step_mm: float, source: str) -> np.ndarray:
         if k == len(z) - 1:
             raise InputFileError(f"{source}: the needle's tip lies behind the insertion point (z < 0)")
         f = -z[k] / (z[k + 1] - z[k])
-        start = zy[k] + f * (zy[k + 1] - zy[k])
-        zy = np.vstack([start, zy[k + 1 :]])
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(zy, axis=0).T))])
+        start = points[k] + f * (points[k + 1] - points[k])
+        points = np.vstack([start, points[k + 1 :]])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     if s[-1] <= 0:
         raise InputFileError(f"{source}: the needle has no length beyond the insertion point")
     grid = np.arange(0.0, s[-1], step_mm)
     if s[-1] - grid[-1] > 1e-6 * step_mm:
         grid = np.append(grid, s[-1])
-    return np.column_stack([np.interp(grid, s, zy[:, 0]), np.interp(grid, s, zy[:, 1])])
+    return np.column_stack([np.interp(grid, s, points[:, j]) for j in range(points.shape[1])])
 
 
 def needle_ground_truth(
@@ -1402,3 +1405,142 @@ def triangulate_centerlines(
     p_left, p_right = stereo.projection_matrices()
     xh = cv2.triangulatePoints(p_left, p_right, left_px[keep_l].T, np.asarray(matched).T)
     return (xh[:3] / xh[3]).T
+
+
+@dataclass(frozen=True)
+class GroundTruth3D:
+    """Needle centerline in the 3D insertion frame, from a stereo pair.
+
+    The frame: origin at the insertion point, z along the insertion axis, y perpendicular to it
+    towards the left image's up, x = y × z (away from the left camera when the axis runs across
+    the image); ``flip_y`` turns x and y by 180 degrees about z.
+
+    Attributes
+    ----------
+    x_mm, y_mm, z_mm : ndarray (n,)
+        Points from the insertion point (z = 0) to the tip, ``step_mm`` apart along the needle.
+    points_camera_mm : ndarray (k, 3)
+        All triangulated centerline points, left camera frame, mm.
+    origin_camera_mm : ndarray (3,)
+        Insertion point in the left camera frame, mm.
+    axes : ndarray (3, 3)
+        Columns: the insertion frame's x, y, z axes in the left camera frame.
+    left, right : NeedleExtraction
+        The needle in each undistorted image.
+    """
+
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    z_mm: np.ndarray
+    points_camera_mm: np.ndarray
+    origin_camera_mm: np.ndarray
+    axes: np.ndarray
+    left: NeedleExtraction
+    right: NeedleExtraction
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Tip ``(x, y, z)`` in mm."""
+        return np.array([self.x_mm[-1], self.y_mm[-1], self.z_mm[-1]])
+
+    def to_csv(self) -> str:
+        """The 3D ground-truth CSV the evaluation reads: header ``x_mm,y_mm,z_mm``."""
+        rows = "".join(f"{x:.4f},{y:.4f},{z:.4f}\n" for x, y, z in zip(self.x_mm, self.y_mm, self.z_mm, strict=True))
+        return "x_mm,y_mm,z_mm\n" + rows
+
+
+def stereo_ground_truth(
+    left_image: np.ndarray,
+    right_image: np.ndarray,
+    stereo: StereoCalibration,
+    *,
+    origin_px: tuple[Sequence[float], Sequence[float]],
+    axis_point_px: tuple[Sequence[float], Sequence[float]],
+    recorded_coords: bool = False,
+    flip_y: bool = False,
+    step_mm: float = 0.5,
+    threshold: float | None = None,
+    source: tuple[str, str] = ("left image", "right image"),
+    **extract_options,
+) -> GroundTruth3D:
+    """3D needle ground truth from a stereo pair: undistort, extract, triangulate, insertion frame.
+
+    Parameters
+    ----------
+    left_image, right_image : ndarray (H, W)
+        The pair as recorded.
+    stereo : StereoCalibration
+    origin_px : ((u, v) left, (u, v) right)
+        The insertion point in each undistorted image (recorded images with ``recorded_coords``).
+    axis_point_px : ((u, v) left, (u, v) right)
+        A second point on the insertion axis, towards the tip, in each image.
+    recorded_coords : bool
+        The points were read off the recorded images; they are undistorted first.
+    flip_y : bool
+        Turn the frame by 180 degrees about z (y towards image down, x towards the camera).
+    step_mm : float
+        Spacing of the output points along the needle, mm.
+    threshold : float, optional
+        Threshold of :func:`extract_needle` for both images.
+    source : (str, str)
+        Names of the images for messages.
+    **extract_options
+        Further keywords of :func:`extract_needle`.
+
+    Returns
+    -------
+    GroundTruth3D
+    """
+    if not step_mm > 0:
+        raise InputFileError(f"--step-mm {step_mm}: must be positive")
+    cams = (stereo.left, stereo.right)
+    images, clicks, extractions = [], [], []
+    for image, cam, o, a, name in zip((left_image, right_image), cams, origin_px, axis_point_px, source, strict=True):
+        grey = _grey(image, name)
+        cam.check_image(grey, name)
+        _check_origin(o, grey.shape, name)
+        pts = np.array([o, a], dtype=float).reshape(2, 2)
+        if recorded_coords:
+            pts = undistort_points(pts, cam)
+        grey = undistort_image(grey, cam)
+        _check_origin(pts[0], grey.shape, name)
+        if np.hypot(*(pts[1] - pts[0])) < 1.0:
+            raise InputFileError(f"{name}: the axis point must lie at least 1 px from the insertion point")
+        axis_deg = math.degrees(math.atan2(-(pts[1, 1] - pts[0, 1]), pts[1, 0] - pts[0, 0]))
+        extractions.append(
+            extract_needle(
+                grey, origin_px=pts[0], axis_deg=axis_deg, threshold=threshold, source=name, **extract_options
+            )
+        )
+        images.append(grey)
+        clicks.append(pts)
+    p_left, p_right = stereo.projection_matrices()
+    xh = cv2.triangulatePoints(p_left, p_right, clicks[0].T, clicks[1].T)
+    origin, ahead = (xh[:3] / xh[3]).T
+    z = ahead - origin
+    if np.linalg.norm(z) < 1e-6:
+        raise InputFileError(f"{source[0]}: the insertion point and the axis point triangulate to the same point")
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, -1.0, 0.0])  # image up of the left camera
+    if abs(up @ z) > 0.98:
+        raise InputFileError(
+            f"{source[0]}: the insertion axis runs along the image's vertical in depth; y is undefined"
+        )
+    y = up - (up @ z) * z
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    if flip_y:
+        x, y = -x, -y
+    axes = np.column_stack([x, y, z])
+    points = triangulate_centerlines(extractions[0].centerline_px, extractions[1].centerline_px, stereo)
+    xyz = _clip_resample((points - origin) @ axes, step_mm, source[0], z_col=2)
+    return GroundTruth3D(
+        x_mm=xyz[:, 0],
+        y_mm=xyz[:, 1],
+        z_mm=xyz[:, 2],
+        points_camera_mm=points,
+        origin_camera_mm=origin,
+        axes=axes,
+        left=extractions[0],
+        right=extractions[1],
+    )
