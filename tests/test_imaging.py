@@ -606,7 +606,20 @@ def _right_pose(rvec: np.ndarray, tvec: np.ndarray, rotation: np.ndarray, transl
     return cv2.Rodrigues(rot)[0].ravel(), rotation @ tvec + translation
 
 
-def test_stereo_triangulates_the_needle(camera):
+@dataclass(frozen=True)
+class StereoScene:
+    lefts: list  # board views, left camera
+    rights: list  # the same instants, right camera
+    raws: list  # needle images, left and right, as recorded
+    clicks: list  # insertion point and a point 10 mm along the axis, recorded px, per camera
+    rotation: np.ndarray
+    translation: np.ndarray
+    truth: NeedleTruth
+    plane_pose: tuple
+
+
+@pytest.fixture(scope="module")
+def stereo_scene() -> StereoScene:
     # right camera 30 mm below the left one, converging on a point 110 mm away; the needle runs
     # across the vertical epipolar lines
     centre_r = np.array([0.0, 30.0, 0.0])
@@ -618,21 +631,30 @@ def test_stereo_triangulates_the_needle(camera):
         pose = _pose(rx, ry, c)
         lefts.append(render(checkerboard_scene(), *pose, ss=2, seed=40 + i))
         rights.append(render(checkerboard_scene(), *_right_pose(*pose, rotation, translation), ss=2, seed=50 + i))
+    truth = NeedleTruth(origin_mm=(-30.0, -3.0), axis_deg=2.0, length_mm=60.0, curvature_per_mm=0.004, behind_mm=5.0)
+    plane_pose = _pose(20.0, 10.0, (0.0, 0.0, 110.0), pivot=np.array([0.0, 0.0, 0.0]))
+    scene = phantom_scene(truth)
+    raws, clicks = [], []
+    for pose, seed in ((plane_pose, 60), (_right_pose(*plane_pose, rotation, translation), 61)):
+        raws.append(render(scene, *pose, seed=seed))
+        clicks.append(project(truth.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *pose))
+    return StereoScene(lefts, rights, raws, clicks, rotation, translation, truth, plane_pose)
+
+
+def test_stereo_triangulates_the_needle(camera, stereo_scene):
+    sc = stereo_scene
+    lefts, rights, raws, clicks = sc.lefts, sc.rights, sc.raws, sc.clicks
+    translation, truth, plane_pose = sc.translation, sc.truth, sc.plane_pose
     stereo = imaging.stereo_calibrate(lefts, rights, BOARD, SQUARE_MM, left=camera, right=camera)
-    assert stereo.rms_px < 0.3 and len(stereo.pairs) == len(board_poses)
+    assert stereo.rms_px < 0.3 and len(stereo.pairs) == len(lefts)
     np.testing.assert_allclose(stereo.translation_mm, translation, atol=0.5)
     back = imaging.StereoCalibration.from_dict(stereo.to_dict())
     np.testing.assert_array_equal(back.rotation, stereo.rotation)
 
-    truth = NeedleTruth(origin_mm=(-30.0, -3.0), axis_deg=2.0, length_mm=60.0, curvature_per_mm=0.004, behind_mm=5.0)
-    plane_pose = _pose(20.0, 10.0, (0.0, 0.0, 110.0), pivot=np.array([0.0, 0.0, 0.0]))
-    scene = phantom_scene(truth)
-    ends, raws, clicks = [], [], []
-    for pose, seed in ((plane_pose, 60), (_right_pose(*plane_pose, rotation, translation), 61)):
-        raws.append(render(scene, *pose, seed=seed))
-        clicks.append(project(truth.to_plane(np.array([[0.0, 0.0], [10.0, 0.0]])), *pose))  # recorded px
-        image = imaging.undistort_image(raws[-1], camera)
-        px = imaging.undistort_points(clicks[-1], camera)
+    ends = []
+    for raw, click in zip(raws, clicks, strict=True):
+        image = imaging.undistort_image(raw, camera)
+        px = imaging.undistort_points(click, camera)
         d = px[1] - px[0]
         ends.append(imaging.extract_needle(image, origin_px=px[0], axis_deg=math.degrees(math.atan2(-d[1], d[0]))))
     points = imaging.triangulate_centerlines(ends[0].centerline_px, ends[1].centerline_px, stereo)
@@ -831,3 +853,47 @@ def test_cli_errors_are_one_line_and_keep_outputs(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["camera-calibrate", str(blank), "--board", "9by6", "--square", "5", "-o", "c.json"])
     assert info.value.code == 2
+
+
+def test_cli_stereo(tmp_path, camera, stereo_scene, capsys):
+    from needleshape.cli import main
+    from needleshape.evaluate import read_truth
+
+    sc = stereo_scene
+    cam_json = camera.save(tmp_path / "camera.json")
+    lefts, rights = [], []
+    for i, (lv, rv) in enumerate(zip(sc.lefts, sc.rights, strict=True)):
+        lefts.append(tmp_path / f"l{i}.png")
+        rights.append(tmp_path / f"r{i}.png")
+        cv2.imwrite(str(lefts[-1]), lv)
+        cv2.imwrite(str(rights[-1]), rv)
+    stereo_json = tmp_path / "stereo.json"
+    args = ["stereo-calibrate", "--left", *map(str, lefts), "--right", *map(str, rights), "--board", "9x6"]
+    args += ["--square", "5", "--left-camera", str(cam_json), "--right-camera", str(cam_json), "-o", str(stereo_json)]
+    assert main(args) == 0
+    assert "baseline 30." in capsys.readouterr().out
+    stereo = imaging.StereoCalibration.load(stereo_json)
+    np.testing.assert_allclose(stereo.translation_mm, sc.translation, atol=0.5)
+
+    paths = [tmp_path / "left.png", tmp_path / "right.png"]
+    for path, raw in zip(paths, sc.raws, strict=True):
+        cv2.imwrite(str(path), raw)
+    (ol, ar), (orr, arr) = sc.clicks
+    out, debug = tmp_path / "truth3d.csv", tmp_path / "debug"
+    args = ["extract-needle-stereo", *map(str, paths), "--stereo", str(stereo_json), "--recorded-coords"]
+    args += ["--origin-px", *map(str, [*ol, *orr]), "--axis-px", *map(str, [*ar, *arr]), "-o", str(out)]
+    assert main([*args, "--debug", str(debug)]) == 0
+    assert "left centerline points matched" in capsys.readouterr().out
+    got = read_truth(out)
+    assert not got.in_plane and got.points_mm.shape[1] == 3
+    expected = imaging.stereo_ground_truth(
+        *sc.raws, stereo, origin_px=(ol, orr), axis_point_px=(ar, arr), recorded_coords=True
+    )
+    np.testing.assert_allclose(got.points_mm, np.column_stack([expected.x_mm, expected.y_mm, expected.z_mm]), atol=2e-4)
+    assert {p.name for p in debug.iterdir()} >= {"left_overlay.png", "right_overlay.png", "right_mask.png"}
+    # unequal image lists are refused in one line
+    code = main(
+        ["stereo-calibrate", "--left", str(lefts[0]), "--right", *map(str, rights[:2])]
+        + ["--board", "9x6", "--square", "5", "-o", str(tmp_path / "s.json")]
+    )
+    assert code == 2 and "--left has 1 images but --right has 2" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""``needleshape camera-calibrate`` and ``needleshape extract-needle``: ground truth from images.
+"""``needleshape camera-calibrate``, ``extract-needle`` (and their stereo versions): ground truth from images.
 
 Examples::
 
@@ -7,8 +7,11 @@ Examples::
         --origin-px 40 140 --axis-deg 0 -o truth.csv --debug debug/
     needleshape extract-needle needle.png --camera camera.json --board 11x7 --square 8 \\
         --board-image grid.png --origin-px 40 140 --axis-deg 0 -o truth.csv
+    needleshape stereo-calibrate --left l_*.png --right r_*.png --board 9x6 --square 5 -o stereo.json
+    needleshape extract-needle-stereo left.png right.png --stereo stereo.json \\
+        --origin-px 40 140 42 120 --axis-px 100 141 101 122 -o truth3d.csv
 
-Both need the imaging extra (``pip install needleshape[imaging]``); it is imported only when a
+All need the imaging extra (``pip install needleshape[imaging]``); it is imported only when a
 command runs, so the rest of the CLI works without it.
 """
 
@@ -51,6 +54,37 @@ def _positive(text: str) -> float:
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"{text!r}: must be a positive number")
     return value
+
+
+def _extraction_options(ext: argparse.ArgumentParser) -> None:
+    """Options of the needle extraction shared by extract-needle and extract-needle-stereo."""
+    ext.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        metavar="T",
+        help="threshold on the darkness above local background, grey levels (default: automatic, Otsu)",
+    )
+    ext.add_argument(
+        "--bright-needle", action="store_true", help="the needle is brighter than the background (default: darker)"
+    )
+    ext.add_argument(
+        "--min-area-px", type=int, default=40, metavar="N", help="dark regions smaller than this are noise (default 40)"
+    )
+    ext.add_argument(
+        "--max-gap-px",
+        type=float,
+        default=20.0,
+        metavar="D",
+        help="bridge gaps in the needle up to this long (default 20)",
+    )
+    ext.add_argument(
+        "--step-mm",
+        type=_positive,
+        default=0.5,
+        metavar="S",
+        help="spacing of the output points along the needle (default 0.5 mm)",
+    )
 
 
 def register(subparsers) -> None:
@@ -142,33 +176,7 @@ def register(subparsers) -> None:
         "(needs --camera)",
     )
     ext.add_argument("--flip-y", action="store_true", help="+y towards image down")
-    ext.add_argument(
-        "--threshold",
-        type=float,
-        default=None,
-        metavar="T",
-        help="threshold on the darkness above local background, grey levels (default: automatic, Otsu)",
-    )
-    ext.add_argument(
-        "--bright-needle", action="store_true", help="the needle is brighter than the background (default: darker)"
-    )
-    ext.add_argument(
-        "--min-area-px", type=int, default=40, metavar="N", help="dark regions smaller than this are noise (default 40)"
-    )
-    ext.add_argument(
-        "--max-gap-px",
-        type=float,
-        default=20.0,
-        metavar="D",
-        help="bridge gaps in the needle up to this long (default 20)",
-    )
-    ext.add_argument(
-        "--step-mm",
-        type=_positive,
-        default=0.5,
-        metavar="S",
-        help="spacing of the output points along the needle (default 0.5 mm)",
-    )
+    _extraction_options(ext)
     ext.add_argument(
         "-o", "--output", type=Path, required=True, metavar="TRUTH.csv", help="ground-truth CSV to write (z_mm,y_mm)"
     )
@@ -180,6 +188,127 @@ def register(subparsers) -> None:
         help="write intermediate images (mask, skeleton, overlay, ...) as PNG here",
     )
     ext.set_defaults(handler=_extract_needle)
+    _register_stereo(subparsers)
+
+
+def _register_stereo(subparsers) -> None:
+    cal = subparsers.add_parser(
+        "stereo-calibrate",
+        help="calibrate a left/right camera pair from simultaneous checkerboard images",
+        description="Fit the pose of the right camera relative to the left one from pairs of checkerboard "
+        "images recorded at the same instant (each camera's intrinsics from --left-camera/--right-camera, "
+        "or calibrated from its own images).",
+    )
+    cal.add_argument("--left", nargs="+", type=Path, required=True, metavar="IMAGE", help="left images")
+    cal.add_argument("--right", nargs="+", type=Path, required=True, metavar="IMAGE", help="right images, same order")
+    cal.add_argument(
+        "--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners per row and column"
+    )
+    cal.add_argument("--square", type=_positive, required=True, metavar="MM", help="square size, mm")
+    cal.add_argument("--left-camera", type=Path, default=None, metavar="CAMERA.json", help="left intrinsics")
+    cal.add_argument("--right-camera", type=Path, default=None, metavar="CAMERA.json", help="right intrinsics")
+    cal.add_argument("-o", "--output", type=Path, required=True, metavar="STEREO.json", help="file to write")
+    cal.set_defaults(handler=_stereo_calibrate)
+
+    ext = subparsers.add_parser(
+        "extract-needle-stereo",
+        help="3D needle centerline (ground truth x_mm,y_mm,z_mm) from a left/right image pair",
+        description="Extract the needle in both images, triangulate it and write it in the insertion frame: "
+        "z along the insertion axis, y perpendicular to it towards the left image's up, x = y cross z.",
+    )
+    ext.add_argument("left", type=Path, metavar="LEFT", help="left image")
+    ext.add_argument("right", type=Path, metavar="RIGHT", help="right image")
+    ext.add_argument("--stereo", type=Path, required=True, metavar="STEREO.json", help="from stereo-calibrate")
+    ext.add_argument(
+        "--origin-px",
+        type=float,
+        nargs=4,
+        required=True,
+        metavar=("UL", "VL", "UR", "VR"),
+        help="insertion point in the left and in the right undistorted image (px)",
+    )
+    ext.add_argument(
+        "--axis-px",
+        type=float,
+        nargs=4,
+        required=True,
+        metavar=("UL", "VL", "UR", "VR"),
+        help="a second point on the insertion axis, towards the tip, in both images (px)",
+    )
+    ext.add_argument(
+        "--recorded-coords", action="store_true", help="the points are read off the recorded (distorted) images"
+    )
+    ext.add_argument("--flip-y", action="store_true", help="turn x and y by 180 degrees about z")
+    _extraction_options(ext)
+    ext.add_argument("-o", "--output", type=Path, required=True, metavar="TRUTH.csv", help="CSV x_mm,y_mm,z_mm")
+    ext.add_argument("--debug", type=Path, default=None, metavar="DIR", help="write intermediate images as PNG here")
+    ext.set_defaults(handler=_extract_needle_stereo)
+
+
+def _stereo_calibrate(args) -> int:
+    imaging = _imaging()
+    out = check_output_path(args.output, [*args.left, *args.right, args.left_camera, args.right_camera])
+    if len(args.left) != len(args.right):
+        raise NeedleShapeError(f"--left has {len(args.left)} images but --right has {len(args.right)}")
+    left_cam = imaging.CameraCalibration.load(args.left_camera) if args.left_camera else None
+    right_cam = imaging.CameraCalibration.load(args.right_camera) if args.right_camera else None
+    stereo = imaging.stereo_calibrate(
+        [imaging.read_image(p) for p in args.left],
+        [imaging.read_image(p) for p in args.right],
+        args.board,
+        args.square,
+        left=left_cam,
+        right=right_cam,
+        names=[f"{a} + {b}" for a, b in zip(args.left, args.right, strict=True)],
+    )
+    stereo.save(out)
+    t = stereo.translation_mm
+    print(
+        f"stereo pose from {len(stereo.pairs)} of {len(args.left)} pairs: RMS reprojection error "
+        f"{stereo.rms_px:.3f} px; baseline {np.linalg.norm(t):.2f} mm (t = {t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f} mm)"
+    )
+    print(f"wrote {out}")
+    return 0
+
+
+def _extract_needle_stereo(args) -> int:
+    imaging = _imaging()
+    out = check_output_path(args.output, [args.left, args.right, args.stereo])
+    stereo = imaging.StereoCalibration.load(args.stereo)
+    o, a = args.origin_px, args.axis_px
+    truth = imaging.stereo_ground_truth(
+        imaging.read_image(args.left),
+        imaging.read_image(args.right),
+        stereo,
+        origin_px=((o[0], o[1]), (o[2], o[3])),
+        axis_point_px=((a[0], a[1]), (a[2], a[3])),
+        recorded_coords=args.recorded_coords,
+        flip_y=args.flip_y,
+        step_mm=args.step_mm,
+        threshold=args.threshold,
+        min_area_px=args.min_area_px,
+        max_gap_px=args.max_gap_px,
+        bright=args.bright_needle,
+        source=(str(args.left), str(args.right)),
+    )
+    if args.debug is not None:
+        args.debug.mkdir(parents=True, exist_ok=True)
+        for name, picture in imaging.debug_images(truth).items():
+            atomic_write_bytes(args.debug / f"{name}.png", _png(imaging, picture))
+    atomic_write_text(out, truth.to_csv())
+    tip = truth.tip_mm
+    print(
+        f"wrote {len(truth.z_mm)} points to {out}: tip at x {tip[0]:.2f} mm, y {tip[1]:.2f} mm, z {tip[2]:.2f} mm; "
+        f"{len(truth.points_camera_mm)} of {len(truth.left.centerline_px)} left centerline points matched"
+    )
+    for side, ext in (("left", truth.left), ("right", truth.right)):
+        if ext.tip_at_border:
+            print(
+                f"needleshape extract-needle-stereo: warning: the needle leaves the {side} image; its tip is not "
+                "visible there",
+                file=sys.stderr,
+            )
+    return 0
 
 
 def _png(imaging, image) -> bytes:
