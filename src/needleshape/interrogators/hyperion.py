@@ -40,6 +40,8 @@ PEAK_VERSION = 1
 # A peak frame of 16 channels x 64 peaks is ~8 kB; anything past this means the framing is lost.
 MAX_CONTENT_BYTES = 1 << 20
 MAX_MESSAGE_BYTES = 1 << 16
+# The simulator hangs up on a stream client more than this far behind (~10 min of 1 kHz frames).
+MAX_STREAM_BACKLOG_BYTES = 64 << 20
 
 
 @dataclass(frozen=True)
@@ -274,6 +276,11 @@ class HyperionSimulator(SimulatedInstrument):
         for writer in list(self._stream_writers):
             if writer.is_closing():
                 self._stream_writers.discard(writer)
+                continue
+            if writer.transport.get_write_buffer_size() > MAX_STREAM_BACKLOG_BYTES:
+                # a client that stopped reading: hang up on it rather than buffer without bound
+                self._stream_writers.discard(writer)
+                self._forget(writer)
                 continue
             writer.write(payload)
 

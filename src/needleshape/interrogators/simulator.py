@@ -78,6 +78,7 @@ class SimulatedInstrument:
         self.latest: PeakFrame | None = None
         self._servers: list[asyncio.AbstractServer] = []
         self._writers: set[asyncio.StreamWriter] = set()
+        self._stage_writers: set[asyncio.StreamWriter] = set()
         self._tasks: list[asyncio.Task] = []
         self._t0 = 0.0
         self._epoch0 = 0.0
@@ -115,6 +116,8 @@ class SimulatedInstrument:
                 pass
         self._tasks.clear()
         self._close_all_connections()
+        for writer in list(self._stage_writers):
+            writer.close()
         for server in self._servers:
             server.close()
         for server in self._servers:
@@ -194,8 +197,8 @@ class SimulatedInstrument:
 
     # -- simulated insertion stage ---------------------------------------------------------------------
     async def _handle_stage(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        if not self._accept(writer):
-            return
+        # the stage is another device: dropping the interrogator's connections leaves it alone
+        self._stage_writers.add(writer)
         depth_of = getattr(self.source, "depth_mm", None)
         try:
             while not writer.is_closing():
@@ -209,4 +212,5 @@ class SimulatedInstrument:
         except (ConnectionError, OSError):
             pass
         finally:
-            self._forget(writer)
+            self._stage_writers.discard(writer)
+            writer.close()

@@ -146,23 +146,37 @@ class Recorder:
     def add_event(self, kind: str, index: int, **detail) -> None:
         self._events.append(json.dumps({"event": kind, "index": int(index), **detail}))
 
-    def flush(self) -> None:
-        """Write the buffered rows and flush the file to disk."""
-        for name, rows in self._buf.items():
+    def take(self) -> tuple[dict, list]:
+        """Hand over the rows buffered so far (cheap: swaps the buffers), for :meth:`write`.
+
+        A session calls this in its event loop and :meth:`write` in a worker thread, so that
+        the HDF5 writes do not hold up the samples (only one thread ever touches the file).
+        """
+        rows, events = self._buf, self._events
+        self._buf = {name: [] for name in self._specs}
+        self._events = []
+        return rows, events
+
+    def write(self, taken: tuple[dict, list]) -> None:
+        """Append rows from :meth:`take` to the file and flush it to disk."""
+        rows_by_name, events = taken
+        for name, rows in rows_by_name.items():
             if not rows:
                 continue
             ds = self.file[name]
             n = ds.shape[0]
             ds.resize(n + len(rows), axis=0)
             ds[n:] = np.asarray(rows, dtype=ds.dtype)
-            rows.clear()
-        if self._events:
+        if events:
             ds = self.file["events"]
             n = ds.shape[0]
-            ds.resize(n + len(self._events), axis=0)
-            ds[n:] = self._events
-            self._events.clear()
+            ds.resize(n + len(events), axis=0)
+            ds[n:] = events
         self.file.flush()
+
+    def flush(self) -> None:
+        """Write the buffered rows and flush the file to disk."""
+        self.write(self.take())
 
     def close(self) -> Path:
         """Flush, close and move the file to its final name."""

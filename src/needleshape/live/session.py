@@ -78,6 +78,7 @@ class LiveSession:
         self._had_connection = False
         self._stop = asyncio.Event()
         self._reference_seen = pipeline.reference_nm
+        self._write: asyncio.Future | None = None
 
     # -- control ---------------------------------------------------------------------------------------
     def command(self, command: dict) -> None:
@@ -165,7 +166,7 @@ class LiveSession:
             self.server.publish(shape)
         if self.zmq is not None:
             from .server import encode_shape
-            self.zmq.publish(encode_shape(shape))
+            self.zmq.publish(encode_shape(shape, curvature=False))
         self.latencies_s.append(time.perf_counter() - shape.receipt_s)
         self.shapes += 1
         self.last_shape = shape
@@ -235,7 +236,10 @@ class LiveSession:
                 self._publish_status()
             if self.recorder is not None and now - last_flush >= 0.25:
                 last_flush = now
-                self.recorder.flush()
+                # the HDF5 writes run in a worker thread, one at a time, off the sample path;
+                # shielded so that a cancellation never leaves a write running behind close()
+                self._write = asyncio.ensure_future(asyncio.to_thread(self.recorder.write, self.recorder.take()))
+                await asyncio.shield(self._write)
 
     async def run(self, duration_s: float | None = None) -> None:
         """Run until :meth:`stop`, cancellation, or ``duration_s`` seconds."""
@@ -267,4 +271,9 @@ class LiveSession:
             if self.zmq is not None:
                 self.zmq.close()
             if self.recorder is not None:
+                if self._write is not None:
+                    try:
+                        await self._write
+                    except Exception as exc:  # a failed write must not hide the rest of the data
+                        log.warning("recording: %s", exc)
                 self.recorder.close()
