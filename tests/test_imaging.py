@@ -897,3 +897,18 @@ def test_cli_stereo(tmp_path, camera, stereo_scene, capsys):
         + ["--board", "9x6", "--square", "5", "-o", str(tmp_path / "s.json")]
     )
     assert code == 2 and "--left has 1 images but --right has 2" in capsys.readouterr().err
+
+
+def test_commands_without_the_imaging_extra_say_what_to_install(monkeypatch, tmp_path, capsys):
+    import sys
+
+    import needleshape
+    from needleshape.cli import main
+
+    monkeypatch.setitem(sys.modules, "cv2", None)  # as if opencv were not installed
+    monkeypatch.delitem(sys.modules, "needleshape.imaging")
+    monkeypatch.delattr(needleshape, "imaging")
+    args = ["extract-needle", str(tmp_path / "x.png"), "--px-per-mm", "5", "--origin-px", "1", "1", "--axis-deg", "0"]
+    assert main([*args, "-o", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pip install needleshape[imaging]" in err
