@@ -780,6 +780,16 @@ def test_cli_calibrate_then_extract(tmp_path, board_views, frontal_image, capsys
     args2 = args[: args.index("--origin-px")] + ["--origin-px", *map(str, raw_px[0]), "--axis-px", *map(str, raw_px[1])]
     assert main([*args2, "--recorded-coords", "-o", str(out2)]) == 0
     np.testing.assert_allclose(read_truth(out2).points_mm, truth.points_mm, atol=2e-4)
+    # a debug folder holding the input under a debug image's name: refused, nothing written
+    clash = tmp_path / "clash"
+    clash.mkdir()
+    (clash / "image.png").write_bytes(needle_png.read_bytes())
+    args3 = [clash / "image.png" if a == str(needle_png) else a for a in args]
+    args3[args3.index("--debug") + 1] = str(clash)
+    args3[args3.index("-o") + 1] = str(tmp_path / "truth3.csv")
+    assert main(list(map(str, args3))) == 2
+    assert "refusing to overwrite an input" in capsys.readouterr().err
+    assert sorted(p.name for p in clash.iterdir()) == ["image.png"] and not (tmp_path / "truth3.csv").exists()
     # a reversed axis still gives a (short) result, with a warning
     args[args.index("--axis-deg") + 1] = str(axis + 180.0)
     assert main(args) == 0

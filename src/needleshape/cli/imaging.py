@@ -291,10 +291,7 @@ def _extract_needle_stereo(args) -> int:
         bright=args.bright_needle,
         source=(str(args.left), str(args.right)),
     )
-    if args.debug is not None:
-        args.debug.mkdir(parents=True, exist_ok=True)
-        for name, picture in imaging.debug_images(truth).items():
-            atomic_write_bytes(args.debug / f"{name}.png", _png(imaging, picture))
+    _write_debug(imaging, args.debug, truth, [args.left, args.right, args.stereo, out])
     atomic_write_text(out, truth.to_csv())
     tip = truth.tip_mm
     print(
@@ -309,6 +306,18 @@ def _extract_needle_stereo(args) -> int:
                 file=sys.stderr,
             )
     return 0
+
+
+def _write_debug(imaging, folder: Path | None, truth, protected: list) -> None:
+    """Write the debug PNGs into ``folder`` (created if missing), never over an input or the output."""
+    if folder is None:
+        return
+    pictures = imaging.debug_images(truth)
+    for name in pictures:
+        check_output_path(folder / f"{name}.png", protected)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, picture in pictures.items():
+        atomic_write_bytes(folder / f"{name}.png", _png(imaging, picture))
 
 
 def _png(imaging, image) -> bytes:
@@ -369,10 +378,7 @@ def _extract_needle(args) -> int:
         recorded_coords=args.recorded_coords,
         source=str(args.image),
     )
-    if args.debug is not None:
-        args.debug.mkdir(parents=True, exist_ok=True)
-        for name, picture in imaging.debug_images(truth).items():
-            atomic_write_bytes(args.debug / f"{name}.png", _png(imaging, picture))
+    _write_debug(imaging, args.debug, truth, [args.image, args.camera, args.board_image, out])
     atomic_write_text(out, truth.to_csv())
     ext = truth.extraction
     tip = truth.tip_mm
