@@ -305,7 +305,11 @@ def test_session_on_malformed_frames_keeps_going(needle, source):
     async def main():
         cmd = await asyncio.start_server(serve_command, "127.0.0.1", 0)
         port = cmd.sockets[0].getsockname()[1]
-        stream = await asyncio.start_server(serve_stream, "127.0.0.1", port + 1)
+        try:
+            stream = await asyncio.start_server(serve_stream, "127.0.0.1", port + 1)
+        except OSError:
+            cmd.close()
+            pytest.skip("the port after the command port is taken")
         pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
         pipe.warm_up(DEPTH)
         session = LiveSession(lambda: HyperionClient("127.0.0.1", port), pipe, FixedDepth(DEPTH))
