@@ -306,3 +306,70 @@ def test_parse_url():
     for bad in ("ftp://x", "hyperion://", "hyperion://h:notaport"):
         with pytest.raises(NeedleShapeError):
             parse_url(bad)
+
+
+# -- the scripted insertion ------------------------------------------------------------------------------
+def test_scenario_source_peaks_decode_to_the_rod_curvatures(tmp_path):
+    from needleshape import fbg
+    from needleshape.interrogators.scenario import Scenario, ScenarioSource
+    from needleshape.needle import example_needle
+
+    needle = example_needle()
+    scen = Scenario(keyframes=((0.0, 40.0), (2.0, 100.0)), temperature_drift_nm_per_s=0.05, noise_nm=0.0)
+    src = ScenarioSource(needle, scen)
+    assert src.depth_mm(1.0) == pytest.approx(70.0) and src.depth_mm(9.0) == 100.0
+    for t in (0.0, 1.3, 5.0):
+        wl = np.array(src.peaks(t))
+        depth = src.depth_mm(t)
+        # drift moves every grating together; compensation removes it: the curvatures are the rod's
+        assert np.allclose(wl - src.clean_wavelengths(t), 0.0)
+        got = fbg.curvatures(needle, wl, src.reference_nm)
+        truth = src.aa_curvatures(depth)
+        assert np.allclose(got, truth, atol=2e-6)  # 0.5 mm depth table, linear in between
+    # free tip: no moment at s = L
+    _, sol = src.solve(80.0)
+    assert np.allclose(sol.curvature[-1], 0.0, atol=1e-9)
+    lossy = ScenarioSource(needle, Scenario.steady(90.0, lost_peak_probability=0.2, seed=4))
+    counts = np.array([[len(p) for p in lossy.peaks(i * 1e-3)] for i in range(2000)])
+    assert abs(1 - counts.sum() / (2000 * 9) - 0.2) < 0.02
+    path = tmp_path / "s.json"
+    path.write_text('{"keyframes": [[0, 30], [1, 60]], "noise_nm": 0.001, "disconnects": [[0.5, 0.2]]}')
+    loaded = Scenario.from_file(path)
+    assert loaded.keyframes == ((0.0, 30.0), (1.0, 60.0)) and loaded.disconnects == ((0.5, 0.2),)
+    path.write_text('{"keyframes": [[1, 30], [0, 60]]}')
+    with pytest.raises(NeedleShapeError, match="must not decrease"):
+        Scenario.from_file(path)
+
+
+def test_simulator_commands_move_the_needle_and_hang_up():
+    from needleshape.interrogators.scenario import Scenario, ScenarioSource
+    from needleshape.needle import example_needle
+
+    needle = example_needle()
+
+    async def main():
+        src = ScenarioSource(needle, Scenario.steady(60.0, disconnects=((0.4, 0.0),)))
+        async with HyperionSimulator(src, rate_hz=1000) as sim:
+            async with HyperionClient("127.0.0.1", sim.port) as c:
+                before = (await c.peaks()).wavelengths_nm
+                await c.command("#SimSetDepth", "120")
+                with pytest.raises(hyperion.HyperionError, match="Cannot set depth"):
+                    await c.command("#SimSetDepth", "-5")
+                await asyncio.sleep(0.01)
+                after = (await c.peaks()).wavelengths_nm
+            n = 0
+            async for _ in HyperionClient("127.0.0.1", sim.port).stream():
+                n += 1  # ends by itself at the scripted disconnect (t = 0.4 s)
+        async with SM130Simulator(ScenarioSource(needle, Scenario.steady(60.0)), rate_hz=1000) as sim:
+            async with SM130Client("127.0.0.1", sim.port) as c:
+                assert (await c.command("#SIM_SET_DEPTH 110")) == b"Depth set"
+                assert src.depth_mm(0) == 120.0
+                await c._writer.drain()
+                c._writer.write(b"#SIM_DISCONNECT 0\n")
+                with pytest.raises(asyncio.IncompleteReadError):
+                    await c._reader.readexactly(1)
+        return before, after, n
+
+    before, after, n = run(main())
+    assert not np.allclose(before, after)  # deeper: more AAs bent, peaks moved
+    assert 100 < n < 600
