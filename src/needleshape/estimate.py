@@ -122,14 +122,14 @@ class ShapeResult:
 
 # ---------------------------------------------------------------------- kernels
 @njit(cache=True, inline="always")
-def _f_aug(u, sens, w0, phi, which, k, b, fu, fs):
+def _f_aug(u, sens, w0, phi, which, k, b, bi, fu, fs):
     # u' = -B^{-1} (w x B u). Its variation is linear: du' = A du + G dw0, with
     # A = B^{-1} ([Bu]x - [w]x B) and G = B^{-1} [Bu]x (dw0 = phi_i for the kappa_c columns)
     wa = u[0] + w0[0]
     wb = u[1] + w0[1]
     wc = u[2] + w0[2]
     bu0, bu1, bu2 = b[0] * u[0], b[1] * u[1], b[2] * u[2]
-    i0, i1, i2 = 1.0 / b[0], 1.0 / b[1], 1.0 / b[2]
+    i0, i1, i2 = bi[0], bi[1], bi[2]
     fu[0] = -(wb * bu2 - wc * bu1) * i0
     fu[1] = -(wc * bu0 - wa * bu2) * i1
     fu[2] = -(wa * bu1 - wb * bu0) * i2
@@ -201,8 +201,9 @@ def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, 
     sn = np.empty((3, n))
     w0m = np.empty(3)
     w0b = np.empty(3)
+    bi = 1.0 / b
     rod._w0(phi, kc, 1, 0, w0)
-    _f_aug(u, sens, w0, phi, 1, 0, b, k1, s1)
+    _f_aug(u, sens, w0, phi, 1, 0, b, bi, k1, s1)
     jsens = 0
     for k in range(last + 1):
         rod._w0(phi, kc, 0, k, w0m)
@@ -211,23 +212,23 @@ def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, 
             ut[j] = u[j] + 0.5 * h * k1[j]
             for c in range(n):
                 st[j, c] = sens[j, c] + 0.5 * h * s1[j, c]
-        _f_aug(ut, st, w0m, phi, 0, k, b, k2, s2)
+        _f_aug(ut, st, w0m, phi, 0, k, b, bi, k2, s2)
         for j in range(3):
             ut[j] = u[j] + 0.5 * h * k2[j]
             for c in range(n):
                 st[j, c] = sens[j, c] + 0.5 * h * s2[j, c]
-        _f_aug(ut, st, w0m, phi, 0, k, b, k3, s3)
+        _f_aug(ut, st, w0m, phi, 0, k, b, bi, k3, s3)
         for j in range(3):
             ut[j] = u[j] + h * k3[j]
             for c in range(n):
                 st[j, c] = sens[j, c] + h * s3[j, c]
-        _f_aug(ut, st, w0b, phi, 1, k + 1, b, k4, s4)
+        _f_aug(ut, st, w0b, phi, 1, k + 1, b, bi, k4, s4)
         for j in range(3):
             un[j] = u[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
             for c in range(n):
                 sn[j, c] = sens[j, c] + h / 6.0 * (s1[j, c] + 2.0 * s2[j, c] + 2.0 * s3[j, c] + s4[j, c])
         # derivative at the step's end: the next step's first stage
-        _f_aug(un, sn, w0b, phi, 1, k + 1, b, k2, s2)
+        _f_aug(un, sn, w0b, phi, 1, k + 1, b, bi, k2, s2)
         while jsens < m and sens_step[jsens] == k:
             th = sens_theta[jsens]
             for comp in range(2):

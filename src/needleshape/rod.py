@@ -152,18 +152,12 @@ def _w0(phi, kc, which, k, out):
         out[2] += kc[i] * phi[i, which, k, 2]
 
 
-@njit(cache=True)
-def _f(u, w0, b, out):
-    # u' = -B^{-1} (w x B u), B diagonal
-    w0_ = u[0] + w0[0]
-    w1_ = u[1] + w0[1]
-    w2_ = u[2] + w0[2]
-    bu0 = b[0] * u[0]
-    bu1 = b[1] * u[1]
-    bu2 = b[2] * u[2]
-    out[0] = -(w1_ * bu2 - w2_ * bu1) / b[0]
-    out[1] = -(w2_ * bu0 - w0_ * bu2) / b[1]
-    out[2] = -(w0_ * bu1 - w1_ * bu0) / b[2]
+@njit(cache=True, inline="always")
+def _fs(u0, u1, u2, w0, w1, w2, b0, b1, b2, i0, i1, i2):
+    # scalar u' = -B^{-1} (w x B u) with w = u + w0: the inner loop of integrate_u
+    wa, wb, wc = u0 + w0, u1 + w1, u2 + w2
+    bu0, bu1, bu2 = b0 * u0, b1 * u1, b2 * u2
+    return -(wb * bu2 - wc * bu1) * i0, -(wc * bu0 - wa * bu2) * i1, -(wa * bu1 - wb * bu0) * i2
 
 
 @njit(cache=True)
@@ -171,34 +165,31 @@ def integrate_u(u0, kc, phi, h, n_steps, b):
     """RK4 for u on the grid; returns u and u' at the nodes, shape (n_steps+1, 3) each."""
     u = np.empty((n_steps + 1, 3))
     du = np.empty((n_steps + 1, 3))
-    w0a = np.empty(3)
     w0m = np.empty(3)
     w0b = np.empty(3)
-    k1 = np.empty(3)
-    k2 = np.empty(3)
-    k3 = np.empty(3)
-    k4 = np.empty(3)
-    tmp = np.empty(3)
-    u[0] = u0
-    _w0(phi, kc, 1, 0, w0a)
-    _f(u[0], w0a, b, k1)
+    b0, b1, b2 = b[0], b[1], b[2]
+    i0, i1, i2 = 1.0 / b0, 1.0 / b1, 1.0 / b2  # multiply, do not divide, in the inner loop
+    x0, x1, x2 = u0[0], u0[1], u0[2]
+    _w0(phi, kc, 1, 0, w0b)
+    k10, k11, k12 = _fs(x0, x1, x2, w0b[0], w0b[1], w0b[2], b0, b1, b2, i0, i1, i2)
+    hh = 0.5 * h
+    h6 = h / 6.0
     for k in range(n_steps):
         _w0(phi, kc, 0, k, w0m)
         _w0(phi, kc, 1, k + 1, w0b)
-        du[k] = k1
-        for j in range(3):
-            tmp[j] = u[k, j] + 0.5 * h * k1[j]
-        _f(tmp, w0m, b, k2)
-        for j in range(3):
-            tmp[j] = u[k, j] + 0.5 * h * k2[j]
-        _f(tmp, w0m, b, k3)
-        for j in range(3):
-            tmp[j] = u[k, j] + h * k3[j]
-        _f(tmp, w0b, b, k4)
-        for j in range(3):
-            u[k + 1, j] = u[k, j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-        _f(u[k + 1], w0b, b, k1)
-    du[n_steps] = k1
+        u[k, 0], u[k, 1], u[k, 2] = x0, x1, x2
+        du[k, 0], du[k, 1], du[k, 2] = k10, k11, k12
+        m0, m1, m2 = w0m[0], w0m[1], w0m[2]
+        k20, k21, k22 = _fs(x0 + hh * k10, x1 + hh * k11, x2 + hh * k12, m0, m1, m2, b0, b1, b2, i0, i1, i2)
+        k30, k31, k32 = _fs(x0 + hh * k20, x1 + hh * k21, x2 + hh * k22, m0, m1, m2, b0, b1, b2, i0, i1, i2)
+        k40, k41, k42 = _fs(x0 + h * k30, x1 + h * k31, x2 + h * k32, w0b[0], w0b[1], w0b[2],
+                            b0, b1, b2, i0, i1, i2)
+        x0 += h6 * (k10 + 2.0 * k20 + 2.0 * k30 + k40)
+        x1 += h6 * (k11 + 2.0 * k21 + 2.0 * k31 + k41)
+        x2 += h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
+        k10, k11, k12 = _fs(x0, x1, x2, w0b[0], w0b[1], w0b[2], b0, b1, b2, i0, i1, i2)
+    u[n_steps, 0], u[n_steps, 1], u[n_steps, 2] = x0, x1, x2
+    du[n_steps, 0], du[n_steps, 1], du[n_steps, 2] = k10, k11, k12
     return u, du
 
 
