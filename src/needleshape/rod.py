@@ -161,39 +161,6 @@ def _fs(u0, u1, u2, w0, w1, w2, b0, b1, b2, i0, i1, i2):
 
 
 @njit(cache=True)
-def integrate_u(u0, kc, phi, h, n_steps, b):
-    """RK4 for u on the grid; returns u and u' at the nodes, shape (n_steps+1, 3) each."""
-    u = np.empty((n_steps + 1, 3))
-    du = np.empty((n_steps + 1, 3))
-    w0m = np.empty(3)
-    w0b = np.empty(3)
-    b0, b1, b2 = b[0], b[1], b[2]
-    i0, i1, i2 = 1.0 / b0, 1.0 / b1, 1.0 / b2  # multiply, do not divide, in the inner loop
-    x0, x1, x2 = u0[0], u0[1], u0[2]
-    _w0(phi, kc, 1, 0, w0b)
-    k10, k11, k12 = _fs(x0, x1, x2, w0b[0], w0b[1], w0b[2], b0, b1, b2, i0, i1, i2)
-    hh = 0.5 * h
-    h6 = h / 6.0
-    for k in range(n_steps):
-        _w0(phi, kc, 0, k, w0m)
-        _w0(phi, kc, 1, k + 1, w0b)
-        u[k, 0], u[k, 1], u[k, 2] = x0, x1, x2
-        du[k, 0], du[k, 1], du[k, 2] = k10, k11, k12
-        m0, m1, m2 = w0m[0], w0m[1], w0m[2]
-        k20, k21, k22 = _fs(x0 + hh * k10, x1 + hh * k11, x2 + hh * k12, m0, m1, m2, b0, b1, b2, i0, i1, i2)
-        k30, k31, k32 = _fs(x0 + hh * k20, x1 + hh * k21, x2 + hh * k22, m0, m1, m2, b0, b1, b2, i0, i1, i2)
-        k40, k41, k42 = _fs(x0 + h * k30, x1 + h * k31, x2 + h * k32, w0b[0], w0b[1], w0b[2],
-                            b0, b1, b2, i0, i1, i2)
-        x0 += h6 * (k10 + 2.0 * k20 + 2.0 * k30 + k40)
-        x1 += h6 * (k11 + 2.0 * k21 + 2.0 * k31 + k41)
-        x2 += h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
-        k10, k11, k12 = _fs(x0, x1, x2, w0b[0], w0b[1], w0b[2], b0, b1, b2, i0, i1, i2)
-    u[n_steps, 0], u[n_steps, 1], u[n_steps, 2] = x0, x1, x2
-    du[n_steps, 0], du[n_steps, 1], du[n_steps, 2] = k10, k11, k12
-    return u, du
-
-
-@njit(cache=True)
 def _hermite(theta, h, ya, yb, da, db):
     t2 = theta * theta
     t3 = t2 * theta
@@ -225,52 +192,6 @@ def _expm_so3(v, out):
     out[2, 2] = 1.0 - bb * (x * x + y * y)
 
 
-@njit(cache=True)
-def shape_kernel(u, du, kc, phi, h, n_steps, r0):
-    """Curvature, frames and positions at the nodes from u, u' (see the module docstring)."""
-    n1 = n_steps + 1
-    w = np.empty((n1, 3))
-    w0n = np.empty((n1, 3))
-    frames = np.empty((n1, 3, 3))
-    pos = np.zeros((n1, 3))
-    g1 = np.empty(3)
-    g2 = np.empty(3)
-    w0g = np.empty(3)
-    omega = np.empty(3)
-    e = np.empty((3, 3))
-    tmp = np.empty(3)
-    for k in range(n1):
-        _w0(phi, kc, 1, k, tmp)
-        for j in range(3):
-            w0n[k, j] = tmp[j]
-            w[k, j] = u[k, j] + tmp[j]
-    frames[0] = r0
-    c = math.sqrt(3.0) / 12.0 * h * h
-    for k in range(n_steps):
-        _w0(phi, kc, 2, k, w0g)
-        for j in range(3):
-            g1[j] = _hermite(GAUSS_1, h, u[k, j], u[k + 1, j], du[k, j], du[k + 1, j]) + w0g[j]
-        _w0(phi, kc, 3, k, w0g)
-        for j in range(3):
-            g2[j] = _hermite(GAUSS_2, h, u[k, j], u[k + 1, j], du[k, j], du[k + 1, j]) + w0g[j]
-        omega[0] = 0.5 * h * (g1[0] + g2[0]) + c * (g1[1] * g2[2] - g1[2] * g2[1])
-        omega[1] = 0.5 * h * (g1[1] + g2[1]) + c * (g1[2] * g2[0] - g1[0] * g2[2])
-        omega[2] = 0.5 * h * (g1[2] + g2[2]) + c * (g1[0] * g2[1] - g1[1] * g2[0])
-        _expm_so3(omega, e)
-        for i in range(3):
-            for j in range(3):
-                frames[k + 1, i, j] = (frames[k, i, 0] * e[0, j] + frames[k, i, 1] * e[1, j]
-                                       + frames[k, i, 2] * e[2, j])
-        # r' = t = R e3, t' = R (w x e3) = R [w1, -w0, 0]: end-point corrected trapezoid (4th order)
-        for i in range(3):
-            ta = frames[k, i, 2]
-            tb = frames[k + 1, i, 2]
-            dta = frames[k, i, 0] * w[k, 1] - frames[k, i, 1] * w[k, 0]
-            dtb = frames[k + 1, i, 0] * w[k + 1, 1] - frames[k + 1, i, 1] * w[k + 1, 0]
-            pos[k + 1, i] = pos[k, i] + 0.5 * h * (ta + tb) + h * h / 12.0 * (dta - dtb)
-    return w, w0n, frames, pos
-
-
 def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
     kc = np.atleast_1d(np.asarray(kappa_c, dtype=float)).reshape(-1)
     if kc.size != intrinsic.n_params:
@@ -280,14 +201,78 @@ def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
 
 @njit(cache=True)
 def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
-    """u, then curvature, frames and positions: one compiled call for the whole rod."""
-    w00 = np.empty(3)
-    _w0(phi, kc, 1, 0, w00)
-    u0 = np.empty(3)
+    """Curvature, frames and positions at the nodes, in one pass over the grid.
+
+    Each step advances u by RK4, then the frame by the Magnus step (omega at the Gauss points from
+    the cubic Hermite of u through both ends, plus the exact omega_0) and the position by the
+    corrected trapezoid. One pass lets the two dependency chains overlap.
+    """
+    n1 = n_steps + 1
+    w = np.empty((n1, 3))
+    w0n = np.empty((n1, 3))
+    frames = np.empty((n1, 3, 3))
+    pos = np.zeros((n1, 3))
+    wa = np.empty(3)
+    wm = np.empty(3)
+    wb = np.empty(3)
+    g = np.empty(3)
+    omega = np.empty(3)
+    e = np.empty((3, 3))
+    b0, b1, b2 = b[0], b[1], b[2]
+    i0, i1, i2 = 1.0 / b0, 1.0 / b1, 1.0 / b2
+    _w0(phi, kc, 1, 0, wa)
+    x0, x1, x2 = w_init[0] - wa[0], w_init[1] - wa[1], w_init[2] - wa[2]
+    k10, k11, k12 = _fs(x0, x1, x2, wa[0], wa[1], wa[2], b0, b1, b2, i0, i1, i2)
     for j in range(3):
-        u0[j] = w_init[j] - w00[j]
-    u, du = integrate_u(u0, kc, phi, h, n_steps, b)
-    return shape_kernel(u, du, kc, phi, h, n_steps, r0)
+        w0n[0, j] = wa[j]
+        w[0, j] = w_init[j]
+        for i in range(3):
+            frames[0, i, j] = r0[i, j]
+    hh = 0.5 * h
+    h6 = h / 6.0
+    c = math.sqrt(3.0) / 12.0 * h * h
+    for k in range(n_steps):
+        _w0(phi, kc, 0, k, wm)
+        _w0(phi, kc, 1, k + 1, wb)
+        m0, m1, m2 = wm[0], wm[1], wm[2]
+        k20, k21, k22 = _fs(x0 + hh * k10, x1 + hh * k11, x2 + hh * k12, m0, m1, m2, b0, b1, b2, i0, i1, i2)
+        k30, k31, k32 = _fs(x0 + hh * k20, x1 + hh * k21, x2 + hh * k22, m0, m1, m2, b0, b1, b2, i0, i1, i2)
+        k40, k41, k42 = _fs(x0 + h * k30, x1 + h * k31, x2 + h * k32, wb[0], wb[1], wb[2], b0, b1, b2, i0, i1, i2)
+        y0 = x0 + h6 * (k10 + 2.0 * k20 + 2.0 * k30 + k40)
+        y1 = x1 + h6 * (k11 + 2.0 * k21 + 2.0 * k31 + k41)
+        y2 = x2 + h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
+        n0, n1_, n2 = _fs(y0, y1, y2, wb[0], wb[1], wb[2], b0, b1, b2, i0, i1, i2)
+        w0n[k + 1, 0], w0n[k + 1, 1], w0n[k + 1, 2] = wb[0], wb[1], wb[2]
+        w[k + 1, 0], w[k + 1, 1], w[k + 1, 2] = y0 + wb[0], y1 + wb[1], y2 + wb[2]
+        # omega at the two Gauss points of the step
+        _w0(phi, kc, 2, k, g)
+        p0 = _hermite(GAUSS_1, h, x0, y0, k10, n0) + g[0]
+        p1 = _hermite(GAUSS_1, h, x1, y1, k11, n1_) + g[1]
+        p2 = _hermite(GAUSS_1, h, x2, y2, k12, n2) + g[2]
+        _w0(phi, kc, 3, k, g)
+        q0 = _hermite(GAUSS_2, h, x0, y0, k10, n0) + g[0]
+        q1 = _hermite(GAUSS_2, h, x1, y1, k11, n1_) + g[1]
+        q2 = _hermite(GAUSS_2, h, x2, y2, k12, n2) + g[2]
+        # fourth-order Magnus: Omega = h/2 (w_g1 + w_g2) + sqrt(3) h^2 / 12 (w_g1 x w_g2)
+        omega[0] = hh * (p0 + q0) + c * (p1 * q2 - p2 * q1)
+        omega[1] = hh * (p1 + q1) + c * (p2 * q0 - p0 * q2)
+        omega[2] = hh * (p2 + q2) + c * (p0 * q1 - p1 * q0)
+        _expm_so3(omega, e)
+        for i in range(3):
+            f0, f1, f2 = frames[k, i, 0], frames[k, i, 1], frames[k, i, 2]
+            frames[k + 1, i, 0] = f0 * e[0, 0] + f1 * e[1, 0] + f2 * e[2, 0]
+            frames[k + 1, i, 1] = f0 * e[0, 1] + f1 * e[1, 1] + f2 * e[2, 1]
+            frames[k + 1, i, 2] = f0 * e[0, 2] + f1 * e[1, 2] + f2 * e[2, 2]
+        # r' = t = R e3, t' = R (w x e3) = R [w2, -w1, 0]: end-point corrected trapezoid (4th order)
+        for i in range(3):
+            ta = frames[k, i, 2]
+            tb = frames[k + 1, i, 2]
+            dta = frames[k, i, 0] * w[k, 1] - frames[k, i, 1] * w[k, 0]
+            dtb = frames[k + 1, i, 0] * w[k + 1, 1] - frames[k + 1, i, 1] * w[k + 1, 0]
+            pos[k + 1, i] = pos[k, i] + hh * (ta + tb) + h * h / 12.0 * (dta - dtb)
+        x0, x1, x2 = y0, y1, y2
+        k10, k11, k12 = n0, n1_, n2
+    return w, w0n, frames, pos
 
 
 def solve_on_grid(w_init: np.ndarray, kappa_c: np.ndarray, grid: Grid, stiffness: np.ndarray,
