@@ -456,18 +456,19 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
     if kappa.shape != (needle.n_aa, 2):
         raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
     meas = kappa[setup.order]
-    good = np.isfinite(meas).all(axis=1)
     step, theta, phi_sens, sqrtw, aa, aa_s = setup.step, setup.theta, setup.phi_sens, setup.sqrtw, setup.order, setup.aa_s
     note = ""
-    if not good.all():
+    if not np.isfinite(meas).all():  # the rare path: some AA lost a peak
+        good = np.isfinite(meas).all(axis=1)
         if not good.any():
             raise EstimationError(f"no usable active area at depth {setup.depth_mm} mm: every inserted AA has a lost peak")
         note = f"AA {', '.join(str(i + 1) for i in aa[~good])} left out (lost peak)"
         meas, step, theta, sqrtw, aa, aa_s = meas[good], step[good], theta[good], sqrtw[good], aa[good], aa_s[good]
         phi_sens = np.ascontiguousarray(phi_sens[:, good])
-    meas = np.ascontiguousarray(meas)
     lo, hi, free = setup.lo, setup.hi, setup.free
-    if x0 is None:
+    if cache is not None and cache[0] is x0:
+        x = x0  # our own previous solution: already checked
+    elif x0 is None:
         mean = meas.mean(axis=0)
         x = np.full(3 + setup.n_params, abs(mean[0]) + 1e-4)
         x[:3] = mean[0], mean[1], 0.0
@@ -476,7 +477,7 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
         if x.shape != (3 + setup.n_params,) or not np.isfinite(x).all():
             raise EstimationError(f"x0 must be {3 + setup.n_params} finite numbers")
     prior = PRIOR_WEIGHT if 2 * aa.size < free.size else 0.0
-    if prior:
+    if prior != 0.0:
         note = "; ".join(filter(None, [note, f"only {aa.size} AA(s) for {free.size} parameters: weak prior towards the start"]))
     grid, sg = setup.grid, setup.shape_grid
     new_cache = None
