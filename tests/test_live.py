@@ -499,3 +499,50 @@ def test_tissue_and_rotations_match_the_tissue_module(needle, source, tmp_path):
     assert len(out.shapes) == 5 and out.max_tip_difference_mm < 1e-9
     with h5py.File(path) as f:
         assert f["shapes/eta"].shape == (5, 3 + tissue.n_layers)
+
+
+def test_reference_captured_at_start_and_on_command_then_insertion(needle, tmp_path):
+    """No reference given: the first samples (needle outside the tissue, straight) are averaged; a
+    client asks for a new capture over the WebSocket; then the stage pushes the needle in."""
+    src = ScenarioSource(needle, Scenario.steady(5.0, noise_nm=2e-4, temperature_drift_nm_per_s=0.01, seed=2))
+    path = tmp_path / "capture.h5"
+    statuses = []
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_samples=150)
+        pipe.warm_up(DEPTH)
+        server = ShapeServer("127.0.0.1", 0)
+        async with HyperionSimulator(src, rate_hz=1000, stage_port=0) as sim:
+            depth = StreamDepth(f"tcp://127.0.0.1:{sim.stage_port}")
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, depth, server=server,
+                                  recorder=Recorder(path, needle, pipe.config(), n_eta=pipe.n_eta))
+            task = asyncio.create_task(session.run(2.2))
+            await asyncio.sleep(0.5)
+            first_reference = pipe.reference_nm.copy()
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes?max_hz=5", max_queue=None) as ws:
+                await ws.send(json.dumps({"command": "capture_reference", "n_samples": 100}))
+                for _ in range(40):
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 2.0))
+                    if msg["type"] == "status":
+                        statuses.append(msg["reference"])
+                    if "capturing" in statuses and statuses[-1] == "ready":
+                        break
+            sim.set_depth(DEPTH)
+            await task
+        return session, first_reference
+
+    session, first_reference = asyncio.run(main())
+    assert statuses.count("capturing") >= 1 and statuses[-1] == "ready"
+    # the drift (0.01 nm/s) between the two captures shows that the second one replaced the first
+    change = np.abs(session.pipeline.reference_nm - first_reference)
+    assert 1e-3 < change.min() and change.max() < 0.03
+    last = session.last_shape
+    assert last.depth_mm == DEPTH and not last.flags
+    truth = src.solve(DEPTH)[1].tip_mm
+    assert np.linalg.norm(last.tip_mm - truth) < 0.3  # a reference from noisy, drifting samples
+    with h5py.File(path) as f:
+        events = [json.loads(e) for e in f["events"].asstr()[:]]
+        assert f["references"].shape[0] == 2
+    assert [e["event"] for e in events].count("reference_ready") == 2
+    assert any(e["event"] == "capture_reference" and e["n_samples"] == 100 for e in events)
+    assert replay(path).max_tip_difference_mm < 1e-9

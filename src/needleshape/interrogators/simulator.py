@@ -79,6 +79,7 @@ class SimulatedInstrument:
         self._servers: list[asyncio.AbstractServer] = []
         self._writers: set[asyncio.StreamWriter] = set()
         self._stage_writers: set[asyncio.StreamWriter] = set()
+        self._stage_tasks: set[asyncio.Task] = set()
         self._tasks: list[asyncio.Task] = []
         self._t0 = 0.0
         self._epoch0 = 0.0
@@ -118,6 +119,14 @@ class SimulatedInstrument:
         self._close_all_connections()
         for writer in list(self._stage_writers):
             writer.close()
+        stage_tasks = list(self._stage_tasks)
+        for task in stage_tasks:
+            task.cancel()
+        for task in stage_tasks:
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
         for server in self._servers:
             server.close()
         for server in self._servers:
@@ -199,6 +208,7 @@ class SimulatedInstrument:
     async def _handle_stage(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         # the stage is another device: dropping the interrogator's connections leaves it alone
         self._stage_writers.add(writer)
+        self._stage_tasks.add(asyncio.current_task())
         depth_of = getattr(self.source, "depth_mm", None)
         try:
             while not writer.is_closing():
@@ -213,4 +223,5 @@ class SimulatedInstrument:
             pass
         finally:
             self._stage_writers.discard(writer)
+            self._stage_tasks.discard(asyncio.current_task())
             writer.close()
