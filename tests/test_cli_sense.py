@@ -120,3 +120,22 @@ def test_console_script_and_usage_errors():
     assert r.returncode == 0, r.stderr
     result = json.loads(r.stdout)
     assert result["median_us"] > 0 and result["p99_us"] >= result["median_us"]
+
+
+def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
+    needle, rec, ref = default_example()
+    lines = open(rec).read().splitlines()
+    # CH2 AA3 (value 6 of 9, channel-major) lost in every sample, as interrogators report it: 0 nm
+    bad = []
+    for line in lines:
+        stamp, values = line.split(": ")
+        vals = values.split(", ")
+        vals[5] = "0"
+        bad.append(f"{stamp}: {', '.join(vals)}")
+    f = tmp_path / "lost.txt"
+    f.write_text("\n".join(bad) + "\n")
+    pj = tmp_path / "p.json"
+    code, out, err = run(["sense", needle, str(f), "--reference", ref, "--depth", "90", "--params-json", str(pj)], capsys)
+    assert code == 0
+    assert "AA 3 left out (lost peak)" in err
+    assert json.loads(pj.read_text())["aa_used"] == [1, 2]

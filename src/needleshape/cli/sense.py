@@ -101,8 +101,9 @@ def run(args: argparse.Namespace) -> int:
             from ..tissue import to_insertion_frame
 
             res = to_insertion_frame(res, args.rotations)  # the fit ran in the needle's turned frame
-        if args.method == "lie-group" and not res.converged:
-            print(f"needleshape sense: warning: sample {i + 1}: the fit {res.message}", file=sys.stderr)
+        if res.message not in ("converged", "no fit"):  # lost peaks, too few AAs, no convergence
+            where = f"sample {i + 1}: " if args.each else ""
+            print(f"needleshape sense: warning: {where}{res.message}", file=sys.stderr)
         previous = res
         results.append(res)
     for note in needle.assumptions:
