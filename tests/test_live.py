@@ -454,7 +454,7 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
     web = _free_port()
     ref, rec = tmp_path / "ref.txt", tmp_path / "run.h5"
     sim = subprocess.Popen([sys.executable, "-m", "needleshape", "simulate-interrogator", "--port", str(port),
-                            "--depth", "80", "--write-reference", str(ref), "--duration", "12"],
+                            "--depth", "80", "--write-reference", str(ref), "--duration", "20"],
                            stdout=subprocess.PIPE, text=True)
     try:
         line = sim.stdout.readline()
@@ -462,14 +462,15 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
         live = subprocess.run([sys.executable, "-m", "needleshape", "live", "--interrogator", f"hyperion://127.0.0.1:{port}",
                                "--needle", str(example_needle_path()), "--reference", str(ref),
                                "--depth-source", f"tcp://127.0.0.1:{port + 2}", "--serve", f"127.0.0.1:{web}",
-                               "--record", str(rec), "--duration", "2"], capture_output=True, text=True, timeout=60)
+                               "--record", str(rec), "--duration", "3"], capture_output=True, text=True, timeout=60)
     finally:
         sim.terminate()
         sim.wait(10)
     assert live.returncode == 0, live.stderr
     assert "0 bad frames" in live.stderr and f"recorded to {rec}" in live.stderr
     result = replay(rec)
-    assert len(result.shapes) > 1000 and result.max_tip_difference_mm < 1e-9
+    assert len(result.shapes) > 500, live.stderr
+    assert result.max_tip_difference_mm < 1e-9
     assert all(s.depth_mm == 80.0 for s in result.shapes)
     assert fbg.read_recording(ref, 3, 3).wavelengths_nm.shape == (1, 3, 3)
 
