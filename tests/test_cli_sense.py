@@ -32,6 +32,8 @@ def test_sense_on_the_bundled_example(tmp_path, capsys):
     assert params["converged"] and params["aa_used"] == [1, 2, 3]
     # the example was generated with kc = 0.0017 1/mm and theta0 = 1.3 deg
     assert params["kappa_c_per_mm"][0] == pytest.approx(0.0017, rel=0.05)
+    unc = params["uncertainty"]  # 3 AAs: 6 components for 4 parameters, so sigma comes from the residuals
+    assert unc["sigma_estimated_from_residuals"] and all(v >= 0 for v in unc["tip_std_mm"])
 
 
 def test_each_sample_and_methods(tmp_path, capsys):

@@ -172,3 +172,33 @@ def test_bad_shapes_and_all_lost():
         estimate.estimate_shape(n, np.full((3, 2), np.nan), 90.0)
     with pytest.raises(EstimationError, match="solver"):
         estimate.estimate_shape(n, np.zeros((3, 2)), 90.0, solver="magic")
+
+
+def test_uncertainty_matches_monte_carlo(needle_0004):
+    # the linearised covariance of the tip against the spread of fits to noisy data
+    eta = np.array([0.002, 0.0005, 0.0, 0.002])
+    clean = measured(needle_0004, eta, 120.0)
+    sigma = 2e-5
+    rng = np.random.default_rng(11)
+    tips, unc = [], None
+    for i in range(150):
+        res = estimate.estimate_shape(needle_0004, clean + sigma * rng.standard_normal(clean.shape), 120.0,
+                                      x0=eta)
+        tips.append(res.tip_mm)
+        if unc is None:
+            unc = res.uncertainty(sigma_per_mm=sigma)
+    spread = np.std(tips, axis=0)
+    np.testing.assert_allclose(unc.tip_std_mm[:2], spread[:2], rtol=0.25)
+    assert unc.positions_std_mm[0].max() == 0.0  # the insertion point is fixed
+    est = res.uncertainty()  # sigma from the residuals: same order as the truth
+    assert est.sigma_estimated and 0.3 * sigma < est.sigma_per_mm < 2.0 * sigma
+
+
+def test_uncertainty_needs_a_fit_or_a_sigma(needle_0004):
+    k = measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 40.0)  # 2 AAs: 4 components, 4 parameters
+    res = estimate.estimate_shape(needle_0004, k, 40.0)
+    with pytest.raises(EstimationError, match="give sigma_per_mm"):
+        res.uncertainty()
+    assert np.all(np.isfinite(res.uncertainty(sigma_per_mm=1e-5).tip_std_mm))
+    with pytest.raises(EstimationError, match="fits nothing"):
+        interpolation_shape(needle_0004, k, 40.0).uncertainty()

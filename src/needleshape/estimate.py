@@ -97,11 +97,38 @@ class ShapeResult:
     theta0_rad: float = 0.0
     message: str = ""
     intrinsic_curvature: np.ndarray | None = field(default=None, repr=False)
+    _fit: tuple | None = field(default=None, repr=False)  # what uncertainty() needs to linearise
 
     @property
     def tip_mm(self) -> np.ndarray:
         """Tip position [x, y, z] in mm."""
         return self.positions_mm[-1]
+
+    def uncertainty(self, sigma_per_mm: float | None = None) -> "ShapeUncertainty":
+        """Linearised (Gauss-Newton) uncertainty of eta and of the shape.
+
+        Parameters
+        ----------
+        sigma_per_mm : float, optional
+            Standard deviation of a measured curvature component at an AA of weight 1 (1/mm); the
+            weights are taken as relative inverse variances. Default: estimated from the residuals,
+            sqrt(2 cost / (2 m - n_free)), which needs more curvature components than free
+            parameters (else give it: e.g. 1 pm of interrogator noise through the calibration).
+
+        Returns
+        -------
+        ShapeUncertainty
+            Covariance of eta, and of every point of the shape by linear propagation (central
+            differences of the rod solution in eta).
+
+        Notes
+        -----
+        A linearisation around the fit: it is honest for small noise and says nothing of model
+        error (tissue that does not follow the intrinsic curvature of eq. 2).
+        """
+        if self._fit is None:
+            raise EstimationError(f"the {self.method} method fits nothing: no uncertainty to propagate")
+        return _uncertainty(self, sigma_per_mm)
 
     def params(self) -> dict:
         """JSON-ready summary (the CLI's ``--params-json``)."""
@@ -118,6 +145,81 @@ class ShapeResult:
             "tip_mm": self.tip_mm.tolist(),
             "message": self.message,
         }
+
+
+@dataclass(frozen=True, eq=False)
+class ShapeUncertainty:
+    """Linearised uncertainty of one fit (see :meth:`ShapeResult.uncertainty`).
+
+    Attributes
+    ----------
+    sigma_per_mm : float
+        Curvature noise of a unit-weight AA used (1/mm).
+    sigma_estimated : bool
+        True when it was estimated from the residuals.
+    eta_covariance : ndarray, shape (3 + n_params, 3 + n_params)
+        Covariance of eta; rows and columns of fixed parameters are 0.
+    positions_covariance : ndarray, shape (N+1, 3, 3)
+        Covariance of each point of the shape (mm^2).
+    """
+
+    sigma_per_mm: float
+    sigma_estimated: bool
+    eta_covariance: np.ndarray
+    positions_covariance: np.ndarray
+
+    @property
+    def eta_std(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.eta_covariance))
+
+    @property
+    def positions_std_mm(self) -> np.ndarray:
+        """Standard deviation of x, y, z of each point, shape (N+1, 3)."""
+        return np.sqrt(np.einsum("kii->ki", self.positions_covariance))
+
+    @property
+    def tip_std_mm(self) -> np.ndarray:
+        """Standard deviation of the tip's x, y, z (mm)."""
+        return self.positions_std_mm[-1]
+
+
+def _uncertainty(res: "ShapeResult", sigma_per_mm: float | None) -> ShapeUncertainty:
+    setup, step, theta, phi_sens, sqrtw, prior = res._fit
+    grid, sg = setup.grid, setup.shape_grid
+    free = setup.free
+    x = res.eta
+    m2 = 2 * step.size
+    r = np.empty(m2)
+    jac = np.empty((m2, x.size))
+    residual_jacobian(x, grid.phi, grid.h, grid.n_steps, setup.stiffness, step, theta, phi_sens,
+                      np.ascontiguousarray(res.measured), sqrtw, r, jac)
+    jf = jac[:, free]
+    info = jf.T @ jf + prior**2 * np.eye(free.size)
+    estimated = sigma_per_mm is None
+    if estimated:
+        dof = m2 - free.size
+        if dof <= 0:
+            raise EstimationError(
+                f"{m2} curvature components for {free.size} free parameters: the noise cannot be estimated "
+                "from the residuals; give sigma_per_mm")
+        sigma_per_mm = math.sqrt(2.0 * res.cost / dof)
+    elif not (math.isfinite(sigma_per_mm) and sigma_per_mm >= 0):
+        raise EstimationError(f"sigma_per_mm must be a non-negative number, got {sigma_per_mm}")
+    cov_free = sigma_per_mm**2 * np.linalg.pinv(info)
+    cov = np.zeros((x.size, x.size))
+    cov[np.ix_(free, free)] = cov_free
+    # d positions / d eta by central differences of the (smooth, nearly linear) rod solution
+    dpos = np.empty((free.size, sg.n_steps + 1, 3))
+    for i, c in enumerate(free):
+        hstep = 1e-6 * max(abs(x[c]), 1e-3)
+        xp, xm = x.copy(), x.copy()
+        xp[c] += hstep
+        xm[c] -= hstep
+        pp = rod.solve_kernel(xp[:3].copy(), xp[3:].copy(), sg.phi, sg.h, sg.n_steps, setup.stiffness, setup.r0)[3]
+        pm = rod.solve_kernel(xm[:3].copy(), xm[3:].copy(), sg.phi, sg.h, sg.n_steps, setup.stiffness, setup.r0)[3]
+        dpos[i] = (pp - pm) / (2 * hstep)
+    pcov = np.einsum("ika,ij,jkb->kab", dpos, cov_free, dpos)
+    return ShapeUncertainty(float(sigma_per_mm), estimated, cov, pcov)
 
 
 # ---------------------------------------------------------------------- kernels
@@ -501,7 +603,8 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
     if note:
         msg += f"; {note}"
     result = ShapeResult("lie-group", setup.depth_mm, sg.s_mm, pos, frames, w, x[:3], x[3:], x, r,
-                         float(cost), int(it), bool(ok), aa, aa_s, meas, setup.theta0_rad, msg, w0n)
+                         float(cost), int(it), bool(ok), aa, aa_s, meas, setup.theta0_rad, msg, w0n,
+                         (setup, step, theta, phi_sens, sqrtw, prior))
     return result, new_cache
 
 

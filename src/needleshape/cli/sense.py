@@ -29,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
     p.add_argument("--each", action="store_true", help="one shape per sample instead of the average of all samples")
     p.add_argument("-o", "--output", metavar="SHAPE.csv", help="write the shape here (default: stdout)")
-    p.add_argument("--params-json", metavar="FILE", help="write kappa_c, w_init, cost, AAs used as JSON")
+    p.add_argument("--params-json", metavar="FILE", help="write kappa_c, w_init, cost, AAs used, uncertainty as JSON")
+    p.add_argument("--sigma", type=float, metavar="PER_MM",
+                   help="curvature noise (1/mm) for the uncertainty in --params-json (default: from the residuals)")
     from .tissue import add_model_options
 
     add_model_options(p)  # --tissue, --rotations, --fit-kappa-c
@@ -111,13 +113,33 @@ def run(args: argparse.Namespace) -> int:
 
     text = _shape_csv(results, each=args.each)
     if pjson is not None:
-        payload = [r.params() for r in results] if args.each else results[0].params()
+        payload = [_params(r, args.sigma) for r in results]
+        payload = payload if args.each else payload[0]
         atomic_write_text(pjson, json.dumps(payload, indent=2) + "\n")
     if out is not None:
         atomic_write_text(out, text)
     else:
         sys.stdout.write(text)
     return 0
+
+
+def _params(result, sigma) -> dict:
+    out = result.params()
+    if result.method != "lie-group":
+        return out
+    try:
+        unc = result.uncertainty(sigma)
+    except NeedleShapeError as exc:
+        out["uncertainty"] = f"not estimated: {exc}"
+        return out
+    out["uncertainty"] = {
+        "sigma_per_mm": unc.sigma_per_mm,
+        "sigma_estimated_from_residuals": unc.sigma_estimated,
+        "eta_std": unc.eta_std.tolist(),
+        "tip_std_mm": unc.tip_std_mm.tolist(),
+        "note": "linearised around the fit; model error is not included",
+    }
+    return out
 
 
 def _depths(args, rec: fbg.Recording, n: int) -> list[float]:
