@@ -66,7 +66,7 @@ def _subscriber(url: str, duration_s: float, conn) -> None:
             while time.perf_counter() < t_end:
                 try:
                     msg = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     continue
                 except websockets.ConnectionClosed:  # the session ended
                     break

@@ -16,11 +16,11 @@ if not os.path.exists(CHROMIUM):
 async_api = pytest.importorskip("playwright.async_api")
 pytest.importorskip("websockets")
 
-from needleshape.interrogators import HyperionClient, HyperionSimulator  # noqa: E402
-from needleshape.interrogators.scenario import Scenario, ScenarioSource  # noqa: E402
-from needleshape.live import LiveSession, ShapePipeline, StreamDepth  # noqa: E402
-from needleshape.live.server import ShapeServer  # noqa: E402
-from needleshape.needle import example_needle  # noqa: E402
+from needleshape.interrogators import HyperionClient, HyperionSimulator
+from needleshape.interrogators.scenario import Scenario, ScenarioSource
+from needleshape.live import LiveSession, ShapePipeline, StreamDepth
+from needleshape.live.server import ShapeServer
+from needleshape.needle import example_needle
 
 pytestmark = pytest.mark.browser
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",

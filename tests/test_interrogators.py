@@ -19,10 +19,11 @@ from needleshape.interrogators import (
     SM130Simulator,
     assign_peaks,
     frame_to_grid,
+    hyperion,
     open_client,
     parse_url,
+    sm130,
 )
-from needleshape.interrogators import hyperion, sm130
 
 BASE = np.array([[1530.0, 1540.0, 1550.0], [1531.0, 1541.0, 1551.0], [1532.0, 1542.0, 1552.0]])
 
@@ -57,7 +58,7 @@ def test_hyperion_request_layout_matches_luna():
 def test_hyperion_peak_content_round_trip_and_layout():
     frame = PeakFrame.from_channels([BASE[0], BASE[1][:2], np.array([])], 1700000000.123456789, "42")
     content = hyperion.encode_peaks(frame, 42)
-    length, version, _, serial, sec, ns = struct.unpack("<HHIQII", content[:24])
+    length, _version, _, serial, sec, ns = struct.unpack("<HHIQII", content[:24])
     assert length == 24 + 2 * 3 and serial == 42 and sec == 1700000000
     assert abs(ns - 123456789) < 1000  # float64 time stamp: sub-microsecond
     assert np.frombuffer(content[24:30], "<i2").tolist() == [3, 2, 0]

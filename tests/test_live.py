@@ -16,17 +16,30 @@ import pytest
 from needleshape import fbg
 from needleshape.cli import main as cli_main
 from needleshape.errors import InputFileError, NeedleShapeError
-from needleshape.interrogators import HyperionClient, HyperionSimulator, PeakFrame, SM130Client, SM130Simulator
-from needleshape.interrogators import hyperion
+from needleshape.interrogators import (
+    HyperionClient,
+    HyperionSimulator,
+    PeakFrame,
+    SM130Client,
+    SM130Simulator,
+    hyperion,
+)
 from needleshape.interrogators.scenario import Scenario, ScenarioSource
-from needleshape.live import DepthReading, FixedDepth, LiveSession, ScheduleDepth, ShapePipeline, StreamDepth
+from needleshape.live import (
+    DepthReading,
+    FixedDepth,
+    LiveSession,
+    ScheduleDepth,
+    ShapePipeline,
+    StreamDepth,
+)
 from needleshape.needle import example_needle
 
 h5py = pytest.importorskip("h5py")
 websockets = pytest.importorskip("websockets")
 
-from needleshape.live.recording import Recorder, replay  # noqa: E402
-from needleshape.live.server import ShapeServer  # noqa: E402
+from needleshape.live.recording import Recorder, replay
+from needleshape.live.server import ShapeServer
 
 DEPTH = 90.0
 
@@ -274,7 +287,7 @@ def test_session_marks_stale_stream_and_silent_depth_source(needle, source):
         stage.close()
         return session, depth, stale_depth, stale
 
-    session, depth, stale_depth, (stale, connected) = asyncio.run(main())
+    _, depth, stale_depth, (stale, connected) = asyncio.run(main())
     assert depth.messages == 2 and depth.bad_messages == 1
     assert "depth_stale" in stale_depth.flags and stale_depth.depth_mm == 90.0  # held, flagged
     assert stale and connected  # still connected, but marked stale
@@ -462,7 +475,7 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
         live = subprocess.run([sys.executable, "-m", "needleshape", "live", "--interrogator", f"hyperion://127.0.0.1:{port}",
                                "--needle", str(example_needle_path()), "--reference", str(ref),
                                "--depth-source", f"tcp://127.0.0.1:{port + 2}", "--serve", f"127.0.0.1:{web}",
-                               "--record", str(rec), "--duration", "3"], capture_output=True, text=True, timeout=60)
+                               "--record", str(rec), "--duration", "3"], check=False, capture_output=True, text=True, timeout=60)
     finally:
         sim.terminate()
         sim.wait(10)

@@ -144,7 +144,13 @@ def _simulate_interrogator(args) -> int:
 def _live(args) -> int:
     from .. import fbg
     from ..interrogators import open_client, parse_url
-    from ..live import FixedDepth, LiveSession, ScheduleDepth, ShapePipeline, StreamDepth
+    from ..live import (
+        FixedDepth,
+        LiveSession,
+        ScheduleDepth,
+        ShapePipeline,
+        StreamDepth,
+    )
 
     needle = _load_needle(args.needle)
     parse_url(args.interrogator)

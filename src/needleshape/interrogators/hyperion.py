@@ -343,7 +343,7 @@ class HyperionSimulator(SimulatedInstrument):
             return
         try:
             while True:
-                options, _reserved, cmd_len, arg_len = _HEADER.unpack(await reader.readexactly(_HEADER.size))
+                _options, _reserved, cmd_len, arg_len = _HEADER.unpack(await reader.readexactly(_HEADER.size))
                 if cmd_len > MAX_MESSAGE_BYTES or arg_len > MAX_MESSAGE_BYTES:
                     break  # not a Hyperion client: hang up as the instrument would
                 command = (await reader.readexactly(cmd_len)).decode("ascii", "replace")

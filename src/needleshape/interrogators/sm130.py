@@ -236,7 +236,7 @@ class SM130Simulator(SimulatedInstrument):
                         event.clear()
                         try:
                             await asyncio.wait_for(event.wait(), 0.1)
-                        except asyncio.TimeoutError:
+                        except TimeoutError:
                             pass
                     reply = self._data(buffer.popleft())
                 elif cmd == "#GET_UNBUFFERED_DATA":

@@ -255,7 +255,7 @@ class LiveSession:
             else:
                 try:
                     await asyncio.wait_for(self._stop.wait(), duration_s)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
         finally:
             self._stop.set()
