@@ -1,6 +1,6 @@
 """The browser view in a real headless browser (Debian's chromium driven by Playwright): the page
-loads from the live session, connects to its WebSocket, and its drawn tip moves when the simulated
-needle is inserted further."""
+loads from the live session, connects to its WebSocket, its drawn tip moves when the simulated
+needle is inserted further, and it shows the instrument going away and coming back."""
 
 from __future__ import annotations
 
@@ -69,15 +69,21 @@ def test_page_connects_and_tip_moves_with_insertion(tmp_path):
                         " return Array.from(document.getElementById('yz').getContext('2d')"
                         ".getImageData(Math.round(x), Math.round(y), 1, 1).data); })()")
                     await page.screenshot(path=str(tmp_path / "view.png"))
+                    # the instrument goes away: the page says so, then recovers
+                    sim.drop_connections(1.5)
+                    await _wait_for(page, "document.getElementById('stale').textContent === 'STALE' && "
+                                          "document.getElementById('conn').textContent === 'interrogator disconnected'")
+                    await _wait_for(page, "document.getElementById('stale').textContent === 'live'")
+                    recovered = await page.inner_text("#conn")
                     await browser.close()
             finally:
                 session.stop()
                 await task
-        return first, second, text_first, text_second, conn, live, pixel, errors
+        return first, second, text_first, text_second, conn, live, pixel, errors, recovered
 
-    first, second, text_first, text_second, conn, live, pixel, errors = asyncio.run(main())
+    first, second, text_first, text_second, conn, live, pixel, errors, recovered = asyncio.run(main())
     assert errors == []
-    assert conn == "interrogator connected" and live == "live"
+    assert conn == "interrogator connected" and live == "live" and recovered == "interrogator connected"
     z1 = float(text_first.split(",")[2])
     z2 = float(text_second.split(",")[2])
     assert 59 < z1 < 60.5 and 119 < z2 < 120.5  # the tip readout follows the depth
