@@ -560,3 +560,26 @@ def test_reference_captured_at_start_and_on_command_then_insertion(needle, tmp_p
     assert [e["event"] for e in events].count("reference_ready") == 2
     assert any(e["event"] == "capture_reference" and e["n_samples"] == 100 for e in events)
     assert replay(path).max_tip_difference_mm < 1e-9
+
+
+def test_silent_link_is_reopened(needle, source):
+    """An instrument that stops sending without closing (a pulled cable) is reconnected."""
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        async with HyperionSimulator(source, rate_hz=1000) as sim:
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, FixedDepth(DEPTH),
+                                  reconnect_after_s=0.6)
+            task = asyncio.create_task(session.run(2.0))
+            await asyncio.sleep(0.4)
+            sim.streaming = False  # the instrument goes quiet but keeps the connection open
+            await asyncio.sleep(0.9)
+            quiet = session.shapes
+            await task
+        return session, quiet
+
+    session, quiet = asyncio.run(main())
+    # the new connection enables streaming again (the client always does), so shapes resume
+    assert session.reconnects == 1 and session.shapes > quiet + 300
+    assert any("no data" in e for e in session.connection_errors)

@@ -156,6 +156,7 @@ class HyperionClient:
         self.bad_frames = 0
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
+        self._stream_writer: asyncio.StreamWriter | None = None
         self._lock = asyncio.Lock()
 
     async def connect(self) -> None:
@@ -172,6 +173,13 @@ class HyperionClient:
             except (ConnectionError, OSError):
                 pass
         self._reader = self._writer = None
+
+    def abort(self) -> None:
+        """Close both connections now: a :meth:`stream` waiting for data ends (a link that went
+        silent without closing, e.g. a pulled cable, never ends by itself)."""
+        for writer in (self._writer, self._stream_writer):
+            if writer is not None:
+                writer.close()
 
     async def __aenter__(self) -> HyperionClient:
         await self.connect()
@@ -225,6 +233,7 @@ class HyperionClient:
         """
         await self.enable_streaming(True)
         reader, writer = await asyncio.wait_for(asyncio.open_connection(self.host, self.stream_port), self.timeout_s)
+        self._stream_writer = writer
         try:
             while True:
                 try:
@@ -239,6 +248,7 @@ class HyperionClient:
                 except InterrogatorProtocolError:
                     self.bad_frames += 1
         finally:
+            self._stream_writer = None
             writer.close()
 
 

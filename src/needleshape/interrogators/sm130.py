@@ -142,6 +142,11 @@ class SM130Client:
                 pass
         self._reader = self._writer = None
 
+    def abort(self) -> None:
+        """Close the connection now (a :meth:`stream` waiting for a reply ends)."""
+        if self._writer is not None:
+            self._writer.close()
+
     async def __aenter__(self) -> SM130Client:
         await self.connect()
         return self

@@ -3,7 +3,8 @@
 - The interrogator link is reopened with exponential backoff (0.1 s doubling to 2 s) whenever
   it drops or sends a frame whose framing is lost; clients are told (status ``connected``), and
   the first shape after a reconnection is flagged ``reconnected``.
-- No frame for ``stale_after_s`` (0.5 s) -> status ``stale``.
+- No frame for ``stale_after_s`` (0.5 s) -> status ``stale``; for ``reconnect_after_s`` (3 s) ->
+  the link is closed and reopened (a link that died without closing never ends by itself).
 - Every received frame is recorded, with the depth used, before it is processed; every shape
   after. A frame that breaks the processing is counted (``processing_errors``), never fatal.
 - The processing runs in the event loop right where the frame is read: the shape costs well under
@@ -40,6 +41,9 @@ class LiveSession:
     zmq : ZmqPublisher, optional
     stale_after_s : float
         Silence of the interrogator after which the output is marked stale, s.
+    reconnect_after_s : float
+        Silence after which the link is closed and reopened, s: a link that died without closing
+        (a pulled cable) would otherwise wait forever.
     on_shape : callable(LiveShape), optional
         Called after each shape is published (tests, benchmarks).
     describe : str
@@ -47,7 +51,7 @@ class LiveSession:
     """
 
     def __init__(self, client_factory: Callable, pipeline: ShapePipeline, depth_source, *, recorder=None, server=None,
-                 zmq=None, stale_after_s: float = 0.5, on_shape: Callable[[LiveShape], None] | None = None,
+                 zmq=None, stale_after_s: float = 0.5, reconnect_after_s: float = 3.0, on_shape: Callable[[LiveShape], None] | None = None,
                  describe: str = "") -> None:
         self.client_factory = client_factory
         self.pipeline = pipeline
@@ -56,6 +60,7 @@ class LiveSession:
         self.server = server
         self.zmq = zmq
         self.stale_after_s = float(stale_after_s)
+        self.reconnect_after_s = float(reconnect_after_s)
         self.on_shape = on_shape
         self.describe = describe
         if server is not None and server.on_command is None:
@@ -231,6 +236,13 @@ class LiveSession:
                 self.stale = True
                 self._event("stale", silent_s=round(now - self._last_frame, 3))
                 self._publish_status()
+            client = self._client
+            if (self.connected and client is not None and now - self._last_frame > self.reconnect_after_s
+                    and hasattr(client, "abort")):
+                self._event("silent", silent_s=round(now - self._last_frame, 3))
+                self.connection_errors.append(f"no data for {now - self._last_frame:.1f} s")
+                self._last_frame = now  # once per silence
+                client.abort()
             if now - last_status >= 0.25:
                 last_status = now
                 self._publish_status()
