@@ -133,13 +133,12 @@ def run(rate_hz: float, duration_s: float, record: bool, subscriber: bool) -> di
         sub.join(5)
     tmp.cleanup()
     ts = np.array(timestamps)
-    # receipt -> written to the subscribers' sockets when there is one, else -> shape queued
-    if subscriber and server.latencies_s:  # the subscriber stayed to the end: its shapes are the last ones
-        lat = np.full(ts.size, np.nan)
-        n = min(ts.size, len(server.latencies_s))
-        lat[ts.size - n:] = np.array(server.latencies_s[-n:]) * 1e3
-    else:
-        lat = np.array(session.latencies_s) * 1e3
+    # receipt -> written to the subscriber's socket when there is one, else -> shape queued; both
+    # keep the latest shapes only, so align them with the end of the run
+    source = server.latencies_s if subscriber and server.latencies_s else session.latencies_s
+    lat = np.full(ts.size, np.nan)
+    n = min(ts.size, len(source))
+    lat[ts.size - n:] = np.array(list(source)[-n:]) * 1e3
     wall = np.array(published_wall)
     # measure after the warm-up (connection set-up, first status, caches)
     keep = ts >= ts[0] + warmup_s

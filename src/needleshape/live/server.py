@@ -27,6 +27,7 @@ empty: formatting it costs as much as the shape itself), and may send
 from __future__ import annotations
 
 import asyncio
+import collections
 import functools
 import json
 import math
@@ -168,7 +169,7 @@ class ShapeServer:
         self._subscribers: dict = {}  # connection -> [min interval s, last sent perf_counter]
         self.sent = 0
         self.skipped = 0
-        self.latencies_s: list[float] = []
+        self.latencies_s: collections.deque[float] = collections.deque(maxlen=600_000)  # last 10 min at 1 kHz
         self._pending: list[float] = []
         self._dirty: set = set()
         self._flush_scheduled = False

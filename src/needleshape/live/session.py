@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import time
 from collections.abc import Callable
@@ -25,6 +26,9 @@ from ..interrogators.frame import PeakFrame
 from .pipeline import DepthReading, LiveShape, ShapePipeline
 
 log = logging.getLogger(__name__)
+
+#: Latencies kept for statistics (10 min at 1 kHz); older ones are forgotten, memory stays bounded.
+LATENCY_WINDOW = 600_000
 
 
 class LiveSession:
@@ -72,7 +76,8 @@ class LiveSession:
         self.reconnects = 0
         self.processing_errors = 0
         self.connection_errors: list[str] = []
-        self.latencies_s: list[float] = []      # receipt -> shape computed and queued for publishing
+        # receipt -> shape computed and queued for publishing, of the last LATENCY_WINDOW shapes
+        self.latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
         self.last_shape: LiveShape | None = None
         self._bad_frames_done = 0
         self._client = None
