@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import io
 import math
+import signal
 import sys
 from pathlib import Path
 
@@ -98,6 +99,16 @@ def register(subparsers) -> None:
     rep.set_defaults(handler=_replay)
 
 
+def _on_signals(callback) -> None:
+    """Call ``callback`` on SIGINT and SIGTERM (where the event loop supports it)."""
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, callback)
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread, or Windows
+            pass
+
+
 # -- simulate-interrogator -----------------------------------------------------------------------------
 def _simulate_interrogator(args) -> int:
     from .. import fbg
@@ -127,12 +138,16 @@ def _simulate_interrogator(args) -> int:
         raise NeedleShapeError(f"{args.protocol}: {exc}") from None
 
     async def main():
+        stop = asyncio.Event()
+        _on_signals(stop.set)
         await sim.start()
         extra = f", peak stream on {sim.stream_port}" if args.protocol == "hyperion" else ""
         stage_txt = f", insertion stage on tcp://{args.host}:{sim.stage_port}" if sim.stage_port is not None else ""
         print(f"simulated {args.protocol} on {args.host}:{sim.port}{extra}{stage_txt}; Ctrl-C to stop", flush=True)
         try:
-            await asyncio.sleep(args.duration if args.duration is not None else math.inf)
+            await asyncio.wait_for(stop.wait(), args.duration)
+        except asyncio.TimeoutError:
+            pass
         finally:
             await sim.stop()
 
@@ -195,6 +210,7 @@ def _live(args) -> int:
                           server=server, zmq=zmq, stale_after_s=args.stale_after, describe=args.interrogator)
 
     async def main():
+        _on_signals(session.stop)  # Ctrl-C or SIGTERM: stop cleanly, the recording is closed
         task = asyncio.create_task(session.run(args.duration))
         await asyncio.sleep(0.2)
         if server is not None and not task.done():

@@ -79,7 +79,7 @@ class SimulatedInstrument:
         self._servers: list[asyncio.AbstractServer] = []
         self._writers: set[asyncio.StreamWriter] = set()
         self._stage_writers: set[asyncio.StreamWriter] = set()
-        self._stage_tasks: set[asyncio.Task] = set()
+        self._handlers: set[asyncio.Task] = set()
         self._tasks: list[asyncio.Task] = []
         self._t0 = 0.0
         self._epoch0 = 0.0
@@ -119,13 +119,15 @@ class SimulatedInstrument:
         self._close_all_connections()
         for writer in list(self._stage_writers):
             writer.close()
-        stage_tasks = list(self._stage_tasks)
-        for task in stage_tasks:
+        # connection handlers still waiting for their clients: end them here rather than leave
+        # them to be cancelled (and reported) when the event loop closes
+        handlers = list(self._handlers)
+        for task in handlers:
             task.cancel()
-        for task in stage_tasks:
+        for task in handlers:
             try:
                 await task
-            except asyncio.CancelledError:
+            except (asyncio.CancelledError, Exception):
                 pass
         for server in self._servers:
             server.close()
@@ -174,12 +176,20 @@ class SimulatedInstrument:
             await asyncio.sleep(max(0.0, k * period - self.elapsed_s()))
 
     # -- connections and faults ------------------------------------------------------------------------
+    def _track(self) -> None:
+        task = asyncio.current_task()
+        if task is not None:
+            self._handlers.add(task)
+            task.add_done_callback(self._handlers.discard)
+
     def _accept(self, writer: asyncio.StreamWriter) -> bool:
-        """Register a new connection; refuse it (close at once) while the instrument is 'down'."""
+        """Register a new connection (from its handler); refuse it (close at once) while the
+        instrument is 'down'."""
         if self.elapsed_s() < self._down_until:
             writer.close()
             return False
         self._writers.add(writer)
+        self._track()
         return True
 
     def _forget(self, writer: asyncio.StreamWriter) -> None:
@@ -208,7 +218,7 @@ class SimulatedInstrument:
     async def _handle_stage(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         # the stage is another device: dropping the interrogator's connections leaves it alone
         self._stage_writers.add(writer)
-        self._stage_tasks.add(asyncio.current_task())
+        self._track()
         depth_of = getattr(self.source, "depth_mm", None)
         try:
             while not writer.is_closing():
@@ -223,5 +233,4 @@ class SimulatedInstrument:
             pass
         finally:
             self._stage_writers.discard(writer)
-            self._stage_tasks.discard(asyncio.current_task())
             writer.close()
