@@ -269,8 +269,24 @@ class HyperionSimulator(SimulatedInstrument):
         self._stream_writers: set[asyncio.StreamWriter] = set()
 
     async def _start_protocol_servers(self) -> None:
-        self.port = await self._serve(self._handle_command, self.port)
-        self.stream_port = await self._serve(self._handle_stream, self.port + 1)
+        if self.port != 0:
+            self.port = await self._serve(self._handle_command, self.port)
+            self.stream_port = await self._serve(self._handle_stream, self.port + 1)
+            return
+        # any free port: the one after it must be free too (the stream), else try another
+        for _ in range(50):
+            command = await asyncio.start_server(self._handle_command, self.host, 0)
+            port = command.sockets[0].getsockname()[1]
+            try:
+                stream = await asyncio.start_server(self._handle_stream, self.host, port + 1)
+            except OSError:
+                command.close()
+                await command.wait_closed()
+                continue
+            self._servers += [command, stream]
+            self.port, self.stream_port = port, port + 1
+            return
+        raise OSError(f"no free pair of consecutive ports on {self.host}")
 
     def _on_samples(self, frames: list[PeakFrame]) -> None:
         if not (self.streaming and self._stream_writers):
