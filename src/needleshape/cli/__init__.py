@@ -25,7 +25,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="needleshape", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="needleshape", description="Needle shape from FBG curvature measurements (Kim et al.). "
+                     "Conventions: docs/conventions.md; each COMMAND has its own --help.")
     from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"needleshape {__version__}")
