@@ -458,14 +458,28 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
 
 
 @njit(cache=True)
-def _fit_and_shape(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
-                   max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, shape_phi, shape_h, shape_n, r0):
-    """The whole hot path in one compiled call: the fit, then the rod at the output step."""
+def _fit_and_shape(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, kappa, order,
+                   sqrtw, max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, shape_phi, shape_h, shape_n, r0):
+    """The whole hot path in one compiled call: gather the AAs' curvatures, fit, solve the rod.
+
+    Returns status -1 (and nothing else of use) when a gathered curvature is not finite: the caller
+    then leaves that AA out and calls again.
+    """
+    m = order.size
+    meas = np.empty((m, 2))
+    for i in range(m):
+        for c in range(2):
+            v = kappa[order[i], c]
+            if not math.isfinite(v):
+                e1 = np.empty(0)
+                e2 = np.empty((0, 0))
+                return (x0, e1, 0.0, 0, -1, e1, e2, e2, e2, np.empty((0, 3, 3)), e2, meas)
+            meas[i, c] = v
     x, r, cost, it, status, pred, jac = _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta,
                                             phi_sens, meas, sqrtw, max_iter, xtol, ftol, use_cache, pred_cache,
                                             jac_cache)
     w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), shape_phi, shape_h, shape_n, b, r0)
-    return x, r, cost, it, status, pred, jac, w, w0n, frames, pos
+    return x, r, cost, it, status, pred, jac, w, w0n, frames, pos, meas
 
 
 # ---------------------------------------------------------------------- problem set-up
@@ -554,51 +568,67 @@ _NO_CACHE = (np.empty(0), np.empty((0, 0)))
 def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xtol: float, ftol: float,
            cache: tuple | None = None) -> tuple[ShapeResult, tuple | None]:
     """One fit; ``cache`` = (x, pred, jac) of the previous fit on the same setup (streams)."""
-    kappa = np.asarray(curvatures, dtype=float)
+    kappa = np.ascontiguousarray(curvatures, dtype=float)
     if kappa.shape != (needle.n_aa, 2):
         raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
-    meas = kappa[setup.order]
-    step, theta, phi_sens, sqrtw, aa, aa_s = setup.step, setup.theta, setup.phi_sens, setup.sqrtw, setup.order, setup.aa_s
+    if solver not in ("numba", "scipy"):
+        raise EstimationError(f"unknown solver {solver!r} (numba or scipy)")
+    aa, step, theta, phi_sens, sqrtw, aa_s = setup.order, setup.step, setup.theta, setup.phi_sens, setup.sqrtw, setup.aa_s
     note = ""
-    if not np.isfinite(meas).all():  # the rare path: some AA lost a peak
-        good = np.isfinite(meas).all(axis=1)
-        if not good.any():
-            raise EstimationError(f"no usable active area at depth {setup.depth_mm} mm: every inserted AA has a lost peak")
-        note = f"AA {', '.join(str(i + 1) for i in aa[~good])} left out (lost peak)"
-        meas, step, theta, sqrtw, aa, aa_s = meas[good], step[good], theta[good], sqrtw[good], aa[good], aa_s[good]
-        phi_sens = np.ascontiguousarray(phi_sens[:, good])
-    lo, hi, free = setup.lo, setup.hi, setup.free
-    if cache is not None and cache[0] is x0:
+    cached = cache is not None and cache[0] is x0
+    if cached:
         x = x0  # our own previous solution: already checked
     elif x0 is None:
-        mean = meas.mean(axis=0)
-        x = np.full(3 + setup.n_params, abs(mean[0]) + 1e-4)
-        x[:3] = mean[0], mean[1], 0.0
+        x = None  # from the measurements, below
     else:
         x = np.asarray(x0, dtype=float)
         if x.shape != (3 + setup.n_params,) or not np.isfinite(x).all():
             raise EstimationError(f"x0 must be {3 + setup.n_params} finite numbers")
+    lo, hi, free = setup.lo, setup.hi, setup.free
+    grid, sg = setup.grid, setup.shape_grid
+
+    def run(x, aa, step, theta, phi_sens, sqrtw, prior, use):
+        pc, jc = (cache[1], cache[2]) if use else _NO_CACHE
+        return _fit_and_shape(x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness, step, theta,
+                              phi_sens, kappa, aa, sqrtw, max_iter, xtol, ftol, use, pc, jc, sg.phi, sg.h,
+                              sg.n_steps, setup.r0)
+
     prior = PRIOR_WEIGHT if 2 * aa.size < free.size else 0.0
+    out = None
+    if solver == "numba" and x is not None:
+        # the common case, a warm start: straight to the compiled kernel, which checks the curvatures
+        out = run(x, aa, step, theta, phi_sens, sqrtw, prior, cached)
+        if out[4] == -1:
+            out = None  # a lost peak: the general path below leaves that AA out
+    if out is None:
+        good = np.isfinite(kappa[aa]).all(axis=1)
+        if not good.any():
+            raise EstimationError(f"no usable active area at depth {setup.depth_mm} mm: every inserted AA has a lost peak")
+        if not good.all():
+            note = f"AA {', '.join(str(i + 1) for i in aa[~good])} left out (lost peak)"
+            aa, step, theta, sqrtw, aa_s = aa[good], step[good], theta[good], sqrtw[good], aa_s[good]
+            phi_sens = np.ascontiguousarray(phi_sens[:, good])
+            prior = PRIOR_WEIGHT if 2 * aa.size < free.size else 0.0
+        if x is None:
+            mean = kappa[aa].mean(axis=0)
+            x = np.full(3 + setup.n_params, abs(mean[0]) + 1e-4)
+            x[:3] = mean[0], mean[1], 0.0
+        if solver == "numba":
+            out = run(x, aa, step, theta, phi_sens, sqrtw, prior, cached and not note)
     if prior != 0.0:
         note = "; ".join(filter(None, [note, f"only {aa.size} AA(s) for {free.size} parameters: weak prior towards the start"]))
-    grid, sg = setup.grid, setup.shape_grid
     new_cache = None
-    if solver == "numba":
-        use = cache is not None and not note and cache[0] is x0
-        pc, jc = (cache[1], cache[2]) if use else _NO_CACHE
-        x, r, cost, it, status, pred, jac, w, w0n, frames, pos = _fit_and_shape(
-            x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness, step, theta, phi_sens, meas,
-            sqrtw, max_iter, xtol, ftol, use, pc, jc, sg.phi, sg.h, sg.n_steps, setup.r0)
+    if out is not None:
+        x, r, cost, it, status, pred, jac, w, w0n, frames, pos, meas = out
         ok = status == 1
-        if not note:
+        if aa is setup.order:  # the full set of AAs: the next sample may start from this fit
             new_cache = (x, pred, jac)
-    elif solver == "scipy":
+    else:
+        meas = np.ascontiguousarray(kappa[aa])
         x, r, cost, it, ok = _scipy_solve(np.clip(x, lo, hi), free, lo, hi, prior, grid, setup.stiffness, step, theta,
                                           phi_sens, meas, sqrtw, max_iter, xtol, ftol)
         w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), sg.phi, sg.h, sg.n_steps,
                                                setup.stiffness, setup.r0)
-    else:
-        raise EstimationError(f"unknown solver {solver!r} (numba or scipy)")
     msg = "converged" if ok else "did not converge"
     if note:
         msg += f"; {note}"

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from ._io import atomic_write_text
 from .errors import RecordingError
@@ -178,20 +179,42 @@ class CurvatureDecoder:
 
     def __call__(self, wavelengths_nm: np.ndarray) -> np.ndarray:
         """Curvatures (n_aa, 2) in 1/mm of one sample (n_channels, n_aa); NaN rows for lost peaks."""
-        needle = self.needle
         w = np.asarray(wavelengths_nm, dtype=float).reshape(-1)
         if w.size != self._ref_flat.size:
+            needle = self.needle
             raise RecordingError(
                 f"sample: {w.size} wavelengths, expected {self._ref_flat.size} "
                 f"({needle.n_channels} channels x {needle.n_aa} AAs)")
-        bad = ~((w >= self._lo) & (w <= self._hi))  # also catches NaN
-        d = w - self._ref_flat
-        if bad.any():
-            d = np.where(bad, 0.0, d)
-            out = (self.matrix @ d).reshape(needle.n_aa, 2)
-            out[bad.reshape(needle.n_channels, needle.n_aa).any(axis=0)] = np.nan
-            return out
-        return (self.matrix @ d).reshape(needle.n_aa, 2)
+        return _decode(w, self._ref_flat, self.matrix, self.needle.n_aa, self._lo, self._hi)
+
+
+@njit(cache=True)
+def _decode(w, ref, matrix, n_aa, lo, hi):
+    # one compiled pass: this runs on every sample of a live stream (a few numpy calls cost 5 us)
+    n = w.size
+    n_channels = n // n_aa
+    d = np.empty(n)
+    lost = np.zeros(n_aa, dtype=np.bool_)
+    for i in range(n):
+        v = w[i]
+        if v >= lo and v <= hi:  # False for NaN too
+            d[i] = v - ref[i]
+        else:
+            d[i] = 0.0
+            lost[i % n_aa] = True  # channel-major: index c * n_aa + a
+    out = np.empty((n_aa, 2))
+    for a in range(n_aa):
+        for comp in range(2):
+            row = 2 * a + comp
+            if lost[a]:
+                out[a, comp] = np.nan
+                continue
+            acc = 0.0
+            for c in range(n_channels):
+                j = c * n_aa + a  # the block matrix is zero outside AA a's own gratings
+                acc += matrix[row, j] * d[j]
+            out[a, comp] = acc
+    return out
 
 
 def curvatures(needle, wavelengths_nm: np.ndarray, reference_nm: np.ndarray | None = None) -> np.ndarray:
