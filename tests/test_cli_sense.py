@@ -9,7 +9,6 @@ import pytest
 from needleshape import fbg, rod
 from needleshape.cli import main
 from needleshape.cli.sense import default_example
-from needleshape.needle import Needle
 
 
 def run(argv, capsys):
