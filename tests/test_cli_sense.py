@@ -140,3 +140,17 @@ def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
     assert code == 0
     assert "AA 3 left out (lost peak)" in err
     assert json.loads(pj.read_text())["aa_used"] == [1, 2]
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--ds", "0"], "--ds"),
+    (["--ds", "nan"], "--ds"),
+    (["--depth", "-1"], "--depth"),
+    (["-o", "/nonexistent-folder/shape.csv"], "output folder"),
+])
+def test_bad_options_fail_before_any_work(capsys, extra, message):
+    needle, rec, ref = default_example()
+    args = ["sense", needle, rec, "--reference", ref, "--depth", "90", *extra]
+    code, out, err = run(args, capsys)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and message in err

@@ -11,14 +11,19 @@ from .errors import NeedleShapeError
 
 
 def check_output_path(output: str | os.PathLike, inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
-    """Refuse an output path that is one of the inputs; return it as a Path.
+    """Check an output path before any work: its folder exists, it is not a folder, not an input.
 
     Raises
     ------
     NeedleShapeError
-        If ``output`` resolves to the same file as any input.
+        If the folder is missing, ``output`` is a folder, or it is the same file as an input.
     """
     out = Path(output)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise NeedleShapeError(f"{out}: output folder {parent} does not exist")
+    if out.is_dir():
+        raise NeedleShapeError(f"{out}: is a folder, not an output file")
     for item in inputs:
         if item is None:
             continue

@@ -313,9 +313,9 @@ def _write_debug(imaging, folder: Path | None, truth, protected: list) -> None:
     if folder is None:
         return
     pictures = imaging.debug_images(truth)
+    folder.mkdir(parents=True, exist_ok=True)  # the folder the user asked for, before its files are checked
     for name in pictures:
         check_output_path(folder / f"{name}.png", protected)
-    folder.mkdir(parents=True, exist_ok=True)
     for name, picture in pictures.items():
         atomic_write_bytes(folder / f"{name}.png", _png(imaging, picture))
 

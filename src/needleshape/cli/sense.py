@@ -60,6 +60,12 @@ def _model_kwargs(args, needle, depth_mm: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
+
+    if not (math.isfinite(args.ds) and args.ds > 0):
+        raise NeedleShapeError(f"--ds: the integration step must be > 0 mm, got {args.ds}")
+    if args.depth is not None and not (math.isfinite(args.depth) and args.depth > 0):
+        raise DepthError(f"--depth: the insertion depth must be > 0 mm, got {args.depth}")
     needle = Needle.from_file(args.needle)
     inputs = [args.needle, args.fbg, args.reference]
     out = check_output_path(args.output, inputs) if args.output else None
