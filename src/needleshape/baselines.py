@@ -39,17 +39,16 @@ class _Profile:
 
 def _inputs(needle, curvatures, depth_mm, weights):
     # the same checks and AA selection as the model, so every method rejects the same bad input
-    setup = estimate._setup(needle, depth_mm, ds_mm=0.5, fit_ds_mm=None, intrinsic=rod.SingleLayer(depth_mm),
-                            weights=weights, bounds=None, kappa_c=None, theta0_deg=0.0)
+    order, aa_s, w = estimate.select_aas(needle, depth_mm, weights)
     kappa = np.asarray(curvatures, dtype=float)
     if kappa.shape != (needle.n_aa, 2):
         raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
-    meas = kappa[setup.order]
+    meas = kappa[order]
     good = np.isfinite(meas).all(axis=1)
     if not good.any():
         raise EstimationError(f"no usable active area at depth {depth_mm} mm: every inserted AA has a lost peak")
-    note = "" if good.all() else f"AA {', '.join(str(i + 1) for i in setup.order[~good])} left out (lost peak)"
-    return setup.order[good], setup.aa_s[good], meas[good], setup.sqrtw[good] ** 2, note
+    note = "" if good.all() else f"AA {', '.join(str(i + 1) for i in order[~good])} left out (lost peak)"
+    return order[good], aa_s[good], meas[good], w[good], note
 
 
 def _shape(method, needle, profile: _Profile, depth_mm, ds_mm, theta0_deg, aa, aa_s, meas, note) -> estimate.ShapeResult:

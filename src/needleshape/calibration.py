@@ -478,7 +478,7 @@ class MatrixFit:
 
 def _compensated_basis(n_channels: int, central_core_channel: int | None) -> np.ndarray:
     """Orthonormal basis (n_cal, r) of the shifts temperature compensation can produce."""
-    p = fbg.compensate_temperature(np.eye(n_channels)[:, :, None], central_core_channel)[:, :, 0].T
+    p = fbg.compensation_matrix(n_channels, central_core_channel)
     u, s, _ = np.linalg.svd(p, full_matrices=False)
     return u[:, s > 1e-9 * s[0]]
 

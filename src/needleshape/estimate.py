@@ -505,8 +505,25 @@ class _Setup:
     theta0_rad: float
 
 
-def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, intrinsic, weights, bounds,
-           kappa_c, theta0_deg: float) -> _Setup:
+def select_aas(needle, depth_mm: float, weights=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The AAs a fit at ``depth_mm`` uses: inserted and of weight > 0, sorted by arclength.
+
+    Returns
+    -------
+    index : ndarray of int
+        0-based AA indices.
+    s_mm : ndarray
+        Their arclengths.
+    weight : ndarray
+        Their weights (the given ones, else the needle's, else 1).
+
+    Raises
+    ------
+    DepthError
+        Depth not > 0, beyond the needle, or no AA inserted.
+    EstimationError
+        Bad weights, or every inserted AA has weight 0.
+    """
     if not (isinstance(depth_mm, (int, float, np.floating)) and math.isfinite(depth_mm) and depth_mm > 0):
         raise DepthError(f"insertion depth must be > 0 mm, got {depth_mm}")
     if depth_mm > needle.length_mm:
@@ -526,16 +543,21 @@ def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, in
     usable = inserted & (w > 0)
     if not usable.any():
         raise EstimationError(f"every inserted AA has weight 0 at depth {depth_mm} mm")
+    idx = np.flatnonzero(usable)
+    s = needle.aa_s_mm(depth_mm)[idx]
+    order = np.argsort(s, kind="stable")
+    return idx[order], s[order], w[idx[order]]
+
+
+def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, intrinsic, weights, bounds,
+           kappa_c, theta0_deg: float) -> _Setup:
+    idx, s, w = select_aas(needle, depth_mm, weights)
     if not (math.isfinite(ds_mm) and ds_mm > 0):
         raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
     intrinsic = rod.SingleLayer(depth_mm) if intrinsic is None else intrinsic
     fit_ds = ds_mm if fit_ds_mm is None else min(fit_ds_mm, depth_mm / 2)
     shape_grid = rod.make_grid(depth_mm, ds_mm, intrinsic)
     grid = shape_grid if fit_ds == ds_mm else rod.make_grid(depth_mm, fit_ds, intrinsic)
-    idx = np.flatnonzero(usable)
-    s = needle.aa_s_mm(depth_mm)[idx]
-    order = np.argsort(s, kind="stable")
-    idx, s = idx[order], s[order]
     step = np.minimum((s / grid.h).astype(np.int64), grid.n_steps - 1)
     theta = s / grid.h - step
     phi_sens = np.ascontiguousarray(np.asarray(intrinsic.basis(s), float))
@@ -558,7 +580,7 @@ def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, in
         lo[3:] = hi[3:] = kc
         free = np.arange(3)
     theta0_rad = math.radians(theta0_deg)
-    return _Setup(float(depth_mm), grid, shape_grid, p, idx, s, step, theta, phi_sens, np.sqrt(w[idx]),
+    return _Setup(float(depth_mm), grid, shape_grid, p, idx, s, step, theta, phi_sens, np.sqrt(w),
                   lo, hi, free, np.ascontiguousarray(needle.stiffness), rod.rot_x(theta0_rad), theta0_rad)
 
 

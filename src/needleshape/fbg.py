@@ -131,6 +131,14 @@ def compensate_temperature(shifts_nm: np.ndarray, central_core_channel: int | No
     return d.copy()
 
 
+def compensation_matrix(n_channels: int, central_core_channel: int | None = None) -> np.ndarray:
+    """:func:`compensate_temperature` of one AA as a matrix P, shape (n_cal, n_channels).
+
+    The compensated shifts of an AA are ``P @ shifts``; calibration matrices act on them.
+    """
+    return compensate_temperature(np.eye(n_channels)[:, :, None], central_core_channel)[:, :, 0].T
+
+
 def _check_sample(needle, arr: np.ndarray, what: str) -> np.ndarray:
     a = np.asarray(arr, dtype=float)
     if a.size != needle.n_channels * needle.n_aa:
@@ -152,24 +160,26 @@ class CurvatureDecoder:
     needle : Needle
     reference_nm : ndarray, shape (n_channels, n_aa), optional
         Unstrained wavelengths; defaults to the needle's reference wavelengths.
+    reference_source : str
+        Where the reference came from (a path), for error messages.
     """
 
-    def __init__(self, needle, reference_nm: np.ndarray | None = None) -> None:
+    def __init__(self, needle, reference_nm: np.ndarray | None = None, reference_source: str = "reference") -> None:
         if not needle.calibrated:
             raise RecordingError(f"{needle.source}: the needle has no calibration matrices; calibrate it first")
         if reference_nm is None:
             if needle.reference_wavelengths_nm is None:
                 raise RecordingError(f"{needle.source}: no reference wavelengths (give a reference recording)")
             reference_nm = needle.reference_wavelengths_nm
-        ref = _check_sample(needle, reference_nm, "reference")
+            reference_source = needle.source
+        ref = _check_sample(needle, reference_nm, reference_source)
         if np.any(lost_peaks(ref)):
             bad = [f"CH{c + 1}_AA{a + 1}" for c, a in zip(*np.nonzero(lost_peaks(ref)))]
-            raise RecordingError(f"reference: lost peaks (0 nm / NaN) at {', '.join(bad)}")
+            raise RecordingError(f"{reference_source}: lost peaks (0 nm / NaN) in the reference at {', '.join(bad)}")
         self.needle = needle
         self.reference_nm = ref
         n_c, n_a = needle.n_channels, needle.n_aa
-        # P: compensation as a linear map on one AA's channels, (n_cal, n_channels)
-        p = compensate_temperature(np.eye(n_c)[:, :, None], needle.central_core_channel)[:, :, 0].T
+        p = compensation_matrix(n_c, needle.central_core_channel)
         k = np.zeros((n_a, 2, n_c, n_a))
         for a in range(n_a):
             k[a, :, :, a] = needle.calibration[a] @ p * 1e-3  # 1/m -> 1/mm
@@ -256,8 +266,7 @@ def wavelengths_for_curvatures(needle, curvature_per_mm: np.ndarray, reference_n
     kappa = np.asarray(curvature_per_mm, dtype=float).reshape(needle.n_aa, 2) * 1e3
     ref = _check_sample(needle, reference_nm, "reference")
     n = needle.n_channels
-    # compensation as a linear map P (n_cal x n_channels)
-    p = compensate_temperature(np.eye(n)[:, :, None], needle.central_core_channel)[:, :, 0].T
+    p = compensation_matrix(n, needle.central_core_channel)
     temp = np.broadcast_to(np.asarray(temperature_shift_nm, dtype=float), (needle.n_aa,))
     out = np.empty((n, needle.n_aa))
     for a in range(needle.n_aa):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import sys
 
 import numpy as np
@@ -60,8 +61,6 @@ def _model_kwargs(args, needle, depth_mm: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    import math
-
     if not (math.isfinite(args.ds) and args.ds > 0):
         raise NeedleShapeError(f"--ds: the integration step must be > 0 mm, got {args.ds}")
     if args.depth is not None and not (math.isfinite(args.depth) and args.depth > 0):
@@ -72,16 +71,13 @@ def run(args: argparse.Namespace) -> int:
     pjson = check_output_path(args.params_json, inputs) if args.params_json else None
     rec = fbg.read_recording(args.fbg, needle.n_channels, needle.n_aa)
     if args.reference:
-        ref_rec = fbg.read_recording(args.reference, needle.n_channels, needle.n_aa)
-        reference = ref_rec.mean()
-        if np.isnan(reference).any():
-            bad = [f"CH{c + 1}_AA{a + 1}" for c, a in zip(*np.nonzero(np.isnan(reference)))]
-            raise NeedleShapeError(f"{args.reference}: peaks lost in every sample at {', '.join(bad)}")
+        # a grating lost in every sample averages to NaN, which the decoder refuses, naming it
+        reference = fbg.read_recording(args.reference, needle.n_channels, needle.n_aa).mean()
+    elif needle.reference_wavelengths_nm is None:
+        raise NeedleShapeError(f"{args.needle}: the needle file has no reference wavelengths; give --reference REF")
     else:
-        if needle.reference_wavelengths_nm is None:
-            raise NeedleShapeError(f"{args.needle}: the needle file has no reference wavelengths; give --reference REF")
-        reference = needle.reference_wavelengths_nm
-    decode = fbg.CurvatureDecoder(needle, reference)
+        reference = None  # the needle file's own
+    decode = fbg.CurvatureDecoder(needle, reference, reference_source=args.reference or args.needle)
 
     if args.each:
         samples = list(rec.wavelengths_nm)
