@@ -465,8 +465,9 @@ def test_cli_wrong_method_and_bad_options(tmp_path, capsys):
     assert code == 2 and "a jig manifest; use 'calibrate jig'" in err and not out.exists()
     code, _, err = _run(capsys, "jig", man, "--needle", example_needle_path(), "-o", out, "--angles", "x")
     assert code == 2 and "angle convention 'x'" in err and not out.exists()
-    code, _, err = _run(capsys, "jig", man, "--needle", example_needle_path(), "-o", out, "--plot", tmp_path / "nope")
-    assert code == 2 and "plot folder does not exist" in err and not out.exists()
+    code, _, err = _run(capsys, "jig", man, "--needle", example_needle_path(), "-o", out,
+                        "--plot", tmp_path / "nope" / "deeper")  # one level is created, not a tree
+    assert code == 2 and "does not exist" in err and not out.exists() and not (tmp_path / "nope").exists()
     code, _, err = _run(capsys, "jig", man, "--needle", example_needle_path(), "-o", man)
     assert code == 2 and "refusing to overwrite" in err
     code, _, err = _run(capsys, "validate", man, "--needle", example_needle_path(), "--csv", man)

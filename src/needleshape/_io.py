@@ -1,60 +1,310 @@
-"""Small file helpers shared by every writer: atomic writes, never clobbering an input."""
+"""Output safety shared by every writer: check outputs before any work, write atomically.
+
+The rules (docs/conventions.md, "Output files"):
+
+- **Checked up front.** :func:`check_outputs` runs before a command computes anything. It refuses
+  an output that is an input (same path after resolving symlinks, or the same inode: a hard link),
+  two outputs that are the same file (or a file inside an output folder that is replaced whole),
+  an input inside an output folder that is replaced whole, and a folder that cannot be written
+  (read-only, procfs, ...): it tries to create a hidden probe file there.
+- **Special files are refused, never written into or replaced.** An output that exists as a FIFO,
+  a character or block device, a socket or a symlink is an error: writing into it may block or
+  leave nothing on disk, and replacing it destroys it. Omit ``-o`` to write to stdout instead.
+- **Missing folders: one rule.** The folder that holds an output file must exist. An output that is
+  itself a folder (``demo -o DIR``, ``--plot DIR``) is created if missing, one level only: its
+  parent must exist. A typo in a path is an error, not a new tree of folders.
+- **Atomic, durable writes.** A file is written to a hidden ``.<name>.<pid>.tmp`` beside the target,
+  fsynced, renamed into place, and the folder fsynced. An error or a signal leaves the old file
+  untouched. A ``SIGKILL`` can leave the hidden file behind; the next write to the same target
+  removes leftovers whose process is gone.
+- **Folders as a whole.** :func:`atomic_folder` builds a folder in a hidden sibling and swaps it
+  into place at the end, so the folder is either the previous run or the new one, never a mix. It
+  only replaces a folder that needleshape wrote (it holds a ``.needleshape`` marker) or an empty one.
+"""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
 import os
-import tempfile
-from collections.abc import Iterable
+import re
+import shutil
+import stat
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import NeedleShapeError
+from .errors import OutputError
+
+__all__ = ["check_outputs", "check_output_path", "atomic_write_text", "atomic_write_bytes", "atomic_folder",
+           "clean_stale", "MARKER"]
+
+PathLike = str | os.PathLike
+
+#: The file that marks a folder written by :func:`atomic_folder` (so a rerun may replace it).
+MARKER = ".needleshape"
+
+_TMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)(?:-\d+)?\.(?P<kind>tmp|old)$")
 
 
-def check_output_path(output: str | os.PathLike, inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
-    """Check an output path before any work: its folder exists, it is not a folder, not an input.
+def _folder_of(path: Path) -> Path:
+    return path.parent if str(path.parent) else Path(".")
+
+
+def _kind(mode: int) -> str | None:
+    """The name of a special file type, or None for a regular file or a folder."""
+    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symlink")):
+        if test(mode):
+            return name
+    return None
+
+
+def _refuse_special(path: Path) -> os.stat_result | None:
+    """lstat of ``path`` (None if it does not exist); refuses special files and symlinks."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot check the output ({exc.strerror})") from None
+    kind = _kind(st.st_mode)
+    if kind is not None:
+        raise OutputError(f"{path}: is {kind}; needleshape writes only regular files and never replaces a "
+                          "special file (omit -o to write to stdout)")
+    return st
+
+
+def _probe(folder: Path) -> None:
+    """Refuse a folder that cannot take a new file (read-only, procfs, not a folder)."""
+    if not folder.is_dir():
+        raise OutputError(f"{folder}: output folder does not exist" if not folder.exists()
+                          else f"{folder}: not a folder")
+    probe = folder / f".needleshape-probe.{os.getpid()}.tmp"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return  # our own probe from a moment ago: the folder takes files
+    except OSError as exc:
+        raise OutputError(f"{folder}: output folder is not writable ({exc.strerror})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def _identity(path: Path) -> tuple[Path, tuple[int, int] | None]:
+    """Resolved path and (device, inode) when the path exists."""
+    resolved = path.resolve(strict=False)
+    try:
+        st = os.stat(path)
+    except OSError:
+        return resolved, None
+    return resolved, (st.st_dev, st.st_ino)
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+def check_outputs(inputs: Sequence[PathLike | None], outputs: Sequence[PathLike | None], *,
+                  folders: Sequence[PathLike | None] = (), records: Sequence[PathLike | None] = ()) -> None:
+    """Check every output of a command against its inputs and each other, before any work.
+
+    Parameters
+    ----------
+    inputs : paths
+        Files the command reads (``None`` and paths that do not exist are skipped: there is nothing
+        to destroy; folders are skipped too).
+    outputs : paths
+        Files the command writes.
+    folders : paths
+        Output folders that receive files and are created if missing (one level); files in them
+        must be listed in ``outputs`` to be checked. Existing files beside them are kept.
+    records : paths
+        Output folders replaced whole (:func:`atomic_folder`): no input may lie inside one, and it
+        must be new, empty or a folder needleshape wrote.
 
     Raises
     ------
-    NeedleShapeError
-        If the folder is missing, ``output`` is a folder, or it is the same file as an input.
+    OutputError
+        Naming the output and what is wrong with it.
     """
-    out = Path(output)
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise NeedleShapeError(f"{out}: output folder {parent} does not exist")
-    if out.is_dir():
-        raise NeedleShapeError(f"{out}: is a folder, not an output file")
-    for item in inputs:
-        if item is None:
+    files = [Path(p) for p in outputs if p is not None]
+    dirs = [Path(p) for p in folders if p is not None]
+    recs = [Path(p) for p in records if p is not None]
+    ins = []
+    for p in inputs:
+        if p is None or not isinstance(p, (str, os.PathLike)):
             continue
-        p = Path(item)
-        if p.exists() and out.exists() and os.path.samefile(p, out):
-            raise NeedleShapeError(f"{out}: refusing to overwrite an input file")
-    return out
+        p = Path(p)
+        try:
+            if p.is_dir() or not os.path.lexists(p):
+                continue
+        except OSError:  # e.g. a name too long to be a file: not a file, nothing to protect
+            continue
+        ins.append((p, *_identity(p)))
+
+    seen: dict[Path, Path] = {}
+    probed: set[Path] = set()
+    created = {d.resolve(strict=False) for d in dirs + recs}
+
+    def probe(folder: Path) -> None:
+        key = folder.resolve(strict=False)
+        if key not in probed:
+            probed.add(key)
+            _probe(folder)
+
+    for d in dirs + recs:
+        if d.is_symlink() and d in recs:
+            raise OutputError(f"{d}: is a symlink; give the folder itself")
+        if d.exists() and not d.is_dir():
+            raise OutputError(f"{d}: exists and is not a folder")
+        key = d.resolve(strict=False)
+        if key in seen:
+            raise OutputError(f"{d}: given as two different outputs ({seen[key]} and {d})")
+        seen[key] = d
+        if d.is_dir() and d in dirs:
+            probe(d)  # files go straight into it
+        parent = _folder_of(d)
+        if not parent.is_dir():
+            raise OutputError(f"{d}: output folder {parent} does not exist (only the last folder is created)")
+        probe(parent)
+    for r in recs:
+        key = r.resolve(strict=False)
+        for p, rp, _ in ins:
+            if _inside(rp, key):
+                raise OutputError(f"{r}: output folder holds the input {p} and would be replaced; "
+                                  "refusing to overwrite an input")
+        _check_replaceable(r)
+
+    for out in files:
+        st = _refuse_special(out)
+        if st is not None and stat.S_ISDIR(st.st_mode):
+            raise OutputError(f"{out}: is a folder, not an output file")
+        rp, ident = _identity(out)
+        if rp in seen:
+            raise OutputError(f"{out}: given as two different outputs ({seen[rp]} and {out})")
+        for other, o in seen.items():
+            if o in recs and _inside(rp, other):
+                raise OutputError(f"{out}: lies inside the output folder {o}, which is replaced whole")
+        seen[rp] = out
+        for p, ip, iid in ins:
+            if rp == ip or (ident is not None and ident == iid):
+                raise OutputError(f"{out}: is the input {p}; refusing to overwrite an input file")
+        parent = _folder_of(out)
+        if parent.resolve(strict=False) in created and not parent.exists():
+            continue  # created by the command (checked above)
+        if not parent.is_dir():
+            raise OutputError(f"{out}: output folder {parent} does not exist")
+        probe(parent)
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder, then rename.
+def check_output_path(output: PathLike, inputs: Iterable[PathLike | None] = ()) -> Path:
+    """One output file against ``inputs`` (see :func:`check_outputs`); returns it as a Path."""
+    check_outputs(list(inputs), [output])
+    return Path(output)
 
-    An exception while writing leaves an existing ``path`` untouched.
+
+# ------------------------------------------------------------------------------------------- stale
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale(folder: PathLike, name: str) -> None:
+    """Remove leftovers of interrupted writes of ``folder/name`` whose process is gone.
+
+    A leftover ``.name.<pid>.old`` folder with no ``name`` beside it is the previous record of an
+    :func:`atomic_folder` swap cut short between its two renames: it is put back, not removed.
     """
+    folder = Path(folder)
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return
+    for entry in entries:
+        m = _TMP.match(entry.name)
+        if m is None or m["name"] != name or _alive(int(m["pid"])):
+            continue
+        path = Path(entry.path)
+        try:
+            if m["kind"] == "old" and not os.path.lexists(folder / name):
+                os.rename(path, folder / name)
+            elif entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink()
+        except OSError:
+            pass  # another run got there first, or the folder is read-only: harmless
+
+
+def _tmp_name(folder: Path, name: str, kind: str = "tmp") -> Path:
+    base = f".{name}.{os.getpid()}"
+    path = folder / f"{base}.{kind}"
+    n = 0
+    while os.path.lexists(path):  # a second write of the same target by this process (threads)
+        n += 1
+        path = folder / f"{base}-{n}.{kind}"
+    return path
+
+
+def _fsync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems do not sync folders
+        pass
+    finally:
+        os.close(fd)
+
+
+# ------------------------------------------------------------------------------------------- files
+def atomic_write_text(path: PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; see :func:`atomic_write_bytes`."""
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Bytes version of :func:`atomic_write_text`."""
+def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a hidden ``.<name>.<pid>.tmp`` beside it, fsync, rename.
+
+    An exception (or a signal) while writing leaves an existing ``path`` untouched. An existing
+    special file or symlink at ``path`` is refused, never replaced.
+
+    Raises
+    ------
+    OutputError
+        If the folder is missing or ``path`` is a special file.
+    """
     path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
+    parent = _folder_of(path)
     if not parent.is_dir():
-        raise NeedleShapeError(f"{path}: output folder {parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+        raise OutputError(f"{path}: output folder {parent} does not exist")
+    st = _refuse_special(path)
+    if st is not None and stat.S_ISDIR(st.st_mode):
+        raise OutputError(f"{path}: is a folder, not an output file")
+    clean_stale(parent, path.name)
+    tmp = _tmp_name(parent, path.name)
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 & ~umask)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write in {parent} ({exc.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-        # mkstemp makes the file private; give it the mode a plain open() would have
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -62,4 +312,96 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
         except FileNotFoundError:
             pass
         raise
+    _fsync_folder(parent)
     return path
+
+
+# ------------------------------------------------------------------------------------------- folders
+def _check_replaceable(path: Path) -> None:
+    """A record folder may be new, empty, or one needleshape wrote (it holds :data:`MARKER`)."""
+    if not path.is_dir():
+        return
+    try:
+        names = os.listdir(path)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot read the output folder ({exc.strerror})") from None
+    if names and MARKER not in names:
+        raise OutputError(f"{path}: exists, is not empty and was not written by needleshape (no {MARKER} file); "
+                          "give a new or empty folder, so that nothing of yours is replaced")
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _fsync_tree(root: Path) -> None:
+    for folder, _, names in os.walk(root):
+        for name in names:
+            try:
+                fd = os.open(os.path.join(folder, name), os.O_RDONLY)
+            except OSError:
+                continue
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _fsync_folder(Path(folder))
+
+
+@contextmanager
+def atomic_folder(path: PathLike, *, what: str = "needleshape") -> Iterator[Path]:
+    """Build an output folder in a hidden sibling and swap it into place on success.
+
+    Yields the staging folder ``.<name>.<pid>.tmp`` (write everything there). On success the folder
+    gets a :data:`MARKER` file naming ``what``, is fsynced and replaces ``path`` in one atomic
+    exchange (Linux; elsewhere two renames, and a crash between them is undone by the next run).
+    On an exception, or Ctrl-C, the staging folder is removed and ``path`` is as it was.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` exists and is not an empty folder or one needleshape wrote.
+    """
+    path = Path(path)
+    parent = _folder_of(path)
+    if not parent.is_dir():
+        raise OutputError(f"{path}: output folder {parent} does not exist (only the last folder is created)")
+    if os.path.islink(path) or (path.exists() and not path.is_dir()):
+        raise OutputError(f"{path}: exists and is not a folder")
+    clean_stale(parent, path.name)
+    _check_replaceable(path)
+    staging = _tmp_name(parent, path.name)
+    try:
+        staging.mkdir()
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot create a folder in {parent} ({exc.strerror})") from None
+    try:
+        yield staging
+        (staging / MARKER).write_text(f"written by {what}; a rerun replaces this folder whole\n")
+        _fsync_tree(staging)
+        if not path.exists():
+            os.rename(staging, path)  # also onto an empty folder made meanwhile
+        elif _exchange(staging, path):
+            shutil.rmtree(staging, ignore_errors=True)  # the previous record, now at the staging name
+        else:
+            old = _tmp_name(parent, path.name, "old")
+            os.rename(path, old)
+            os.rename(staging, path)
+            shutil.rmtree(old, ignore_errors=True)
+        _fsync_folder(parent)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)  # the unfinished record (or, after the swap, the old one)
+        raise

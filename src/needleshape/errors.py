@@ -29,3 +29,7 @@ class EstimationError(NeedleShapeError):
 
 class InputFileError(NeedleShapeError):
     """Any other input file (tissue, ground truth, manifest, image, ...) is unusable."""
+
+
+class OutputError(NeedleShapeError):
+    """An output cannot be written safely: it is an input, a special file, given twice, or unwritable."""

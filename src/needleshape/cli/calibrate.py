@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import calibration as cal
-from .._io import atomic_write_text, check_output_path
-from ..errors import CalibrationError, NeedleShapeError
+from .._io import atomic_write_text, check_outputs
+from ..errors import CalibrationError
 from ..needle import Needle
 
 
@@ -70,20 +70,17 @@ def _warn(args, message: str) -> None:
     print(f"needleshape calibrate {args.calibrate_command}: warning: {message}", file=sys.stderr)
 
 
-def _outputs(args, *paths) -> None:
-    """Refuse outputs equal to an input, and two outputs that are the same file, before any work."""
-    inputs = [args.manifest, args.needle, getattr(args, "compare", None)]
-    seen: set[Path] = set()
-    for p in paths:
-        if p is None:
-            continue
-        check_output_path(p, inputs)
-        parent = p.parent if str(p.parent) else Path(".")
-        if not parent.is_dir():
-            raise NeedleShapeError(f"{p}: output folder {parent} does not exist")
-        if p.resolve() in seen:
-            raise NeedleShapeError(f"{p}: given as two different outputs")
-        seen.add(p.resolve())
+def _outputs(args, *paths, plot_name: str | None = None) -> cal.Manifest:
+    """Read the manifest and check every output against every input, before any work.
+
+    The inputs are the manifest, the needle files and every recording the manifest lists. The
+    plot folder is created if missing (one level, as for every output folder).
+    """
+    manifest = cal.read_manifest(args.manifest)
+    inputs = [args.manifest, args.needle, getattr(args, "compare", None), *(row.path for row in manifest.rows)]
+    plots = [args.plot / plot_name] if args.plot is not None else []
+    check_outputs(inputs, [*paths, *plots], folders=[args.plot])
+    return manifest
 
 
 def _aa_weights(text: str | None):
@@ -96,21 +93,16 @@ def _aa_weights(text: str | None):
 
 
 def _plot(args, measurements, needle: Needle, name: str) -> Path:
-    folder = args.plot
-    if not folder.is_dir():
-        raise NeedleShapeError(f"{folder}: plot folder does not exist")
-    return cal.plot_shifts(measurements, needle, folder / name)
+    args.plot.mkdir(exist_ok=True)  # checked up front: its parent exists and takes files
+    return cal.plot_shifts(measurements, needle, args.plot / name)
 
 
 def _fit(args) -> int:
     method = args.calibrate_command
-    _outputs(args, args.output, args.report, args.csv)
-    if args.plot is not None and not args.plot.is_dir():
-        raise NeedleShapeError(f"{args.plot}: plot folder does not exist")
+    manifest = _outputs(args, args.output, args.report, args.csv, plot_name=f"calibration_{method}_shifts.png")
     needle = Needle.from_file(args.needle)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        manifest = cal.read_manifest(args.manifest)
         if manifest.kind != method:
             raise CalibrationError(f"{args.manifest}: a {manifest.kind} manifest; use 'calibrate {manifest.kind}'")
         result = cal.calibrate(manifest, needle, convention=args.angles, aa_weights=_aa_weights(args.aa_weights))
@@ -155,9 +147,7 @@ def _csv(reports) -> str:
 
 
 def _validate(args) -> int:
-    _outputs(args, args.csv)
-    if args.plot is not None and not args.plot.is_dir():
-        raise NeedleShapeError(f"{args.plot}: plot folder does not exist")
+    manifest = _outputs(args, args.csv, plot_name=f"validation_shifts_{args.needle.stem}.png")
     needle = Needle.from_file(args.needle)
     other = Needle.from_file(args.compare) if args.compare is not None else None
     if other is not None and (other.n_channels, other.n_aa) != (needle.n_channels, needle.n_aa):
@@ -165,7 +155,6 @@ def _validate(args) -> int:
                                f"{args.needle} has {needle.n_channels} x {needle.n_aa}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        manifest = cal.read_manifest(args.manifest)
         measurements = cal.load_measurements(manifest, needle, (args.on,), args.angles)
         if not measurements:
             raise CalibrationError(f"{args.manifest}: no {args.on} rows")
