@@ -21,7 +21,7 @@ def test_recovers_eta_from_model_data(needle_0004):
     res = estimate.estimate_shape(needle_0004, measured(needle_0004, eta, 120.0), 120.0)
     assert res.converged
     np.testing.assert_allclose(res.eta, eta, rtol=2e-4, atol=2e-8)  # np.interp at 0.01 mm limits this
-    assert res.aa_used.tolist() == [0, 1, 2, 3]
+    assert res.aa_used.tolist() == [1, 2, 3, 4] and res.aa_index.tolist() == [0, 1, 2, 3]
     assert res.cost < 1e-16
 
 
@@ -81,14 +81,14 @@ def test_weights_scale_residuals_linearly(needle_0004):
     k = measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 120.0) + 1e-5 * rng.standard_normal((4, 2))
     w = np.array([0.1, 0.2, 0.3, 0.4])
     res = estimate.estimate_shape(needle_0004, k, 120.0, weights=w)
-    sol_pred = (res.residuals.reshape(-1, 2) / np.sqrt(w[res.aa_used])[:, None]) + res.measured
+    sol_pred = (res.residuals.reshape(-1, 2) / np.sqrt(w[res.aa_index])[:, None]) + res.measured
     # the unweighted prediction equals the model's curvature at the AAs
     s = res.aa_s_mm
     model = np.stack([np.interp(s, res.s_mm, res.curvature[:, j]) for j in range(2)], axis=1)
     np.testing.assert_allclose(sol_pred, model, atol=1e-7)
     # zero weight removes an AA
     res0 = estimate.estimate_shape(needle_0004, k, 120.0, weights=[0, 1, 1, 1])
-    assert 0 not in res0.aa_used
+    assert 0 not in res0.aa_index and 1 not in res0.aa_used
 
 
 def test_warm_start_and_stream(needle_0004):
@@ -126,13 +126,13 @@ def test_lost_peak_aa_is_left_out(needle_0004):
     k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), 120.0)
     k[2] = np.nan
     res = estimate.estimate_shape(needle_0004, k, 120.0)
-    assert 2 not in res.aa_used and "AA 3 left out" in res.message
+    assert 3 not in res.aa_used and "AA 3 left out" in res.message
 
 
 def test_one_aa_is_underdetermined_but_regularised(needle_0004):
     k = measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 20.0)
     res = estimate.estimate_shape(needle_0004, k, 20.0)
-    assert res.aa_used.tolist() == [3] and "prior" in res.message
+    assert res.aa_used.tolist() == [4] and "prior" in res.message
     assert np.all(np.isfinite(res.positions_mm))
 
 

@@ -89,7 +89,7 @@ def test_lost_peak_leaves_its_aa_out_and_is_flagged(needle, source):
     shape = pipe.process(PeakFrame.from_channels(peaks, 0.0), DepthReading(DEPTH))
     assert "lost_peaks" in shape.flags
     assert np.isnan(shape.wavelengths_nm[2, 1]) and np.isnan(shape.curvatures[1]).all()
-    assert 1 not in shape.result.aa_used.tolist() and shape.result.aa_used.size == 2
+    assert 1 not in shape.result.aa_index.tolist() and shape.result.aa_used.size == 2
     full = pipe.process(PeakFrame.from_channels(list(wl), 0.001), DepthReading(DEPTH))
     assert full.flags == () and full.result.aa_used.size == 3
 
@@ -358,7 +358,7 @@ def test_sm130_session_with_lost_peaks(needle):
     for s in lost:
         complete = np.isfinite(s.curvatures).all(axis=1)
         if complete.any():  # an AA left is enough for a shape
-            assert s.result is not None and set(s.result.aa_used.tolist()) == set(np.flatnonzero(complete).tolist())
+            assert s.result is not None and set(s.result.aa_index.tolist()) == set(np.flatnonzero(complete).tolist())
         else:
             assert s.result is None and "estimation_failed" in s.flags
     truth = src.solve(DEPTH)[1].tip_mm

@@ -55,7 +55,9 @@ def test_location_keys_of_both_spellings(jig_dir):
 def test_weights_and_multicore(shared_data):
     w = Needle.from_file(shared_data / "needles" / "needle_params_2022-10-10_Jig-Calibration_all_weights.json")
     assert w.n_channels == 2 and w.calibration.shape == (4, 2, 2)
-    np.testing.assert_allclose(w.weights.sum(), 1.0, atol=1e-9)
+    # the lab's weights (summing to 1 in this file) are read in the lab's convention, (w / sum w)^2
+    lab = np.array([0.396476763225053, 0.377702305364081, 0.097712380157397, 0.12810855125347])
+    np.testing.assert_allclose(w.weights, (lab / lab.sum()) ** 2, rtol=1e-12)
     mcf = Needle.from_file(shared_data / "needles" /
                            "needle_params_7CH-4AA-0001-MCF-even_2023-03-29_Jig-Calibration_clinically-relevant-2_weighted.json")
     assert mcf.central_core_channel == 4 and mcf.n_cal == 3

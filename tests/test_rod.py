@@ -95,8 +95,6 @@ def test_signs_follow_the_conventions():
 
 def test_sensor_positions_off_grid_use_exact_interpolation(needle_0004):
     # w between nodes (Hermite of u plus exact w0) agrees with a fine-grid solution
-    from needleshape.estimate import residual_jacobian
-
     b = needle_0004.stiffness
     grid = rod.make_grid(90.0, 2.0, rod.SingleLayer(90.0))
     s = np.array([11.3, 47.77, 79.05])
@@ -105,8 +103,8 @@ def test_sensor_positions_off_grid_use_exact_interpolation(needle_0004):
     eta = np.array([0.003, -0.001, 0.002, 0.002])
     r = np.empty(6)
     jac = np.empty((6, 4))
-    residual_jacobian(eta, grid.phi, grid.h, grid.n_steps, b, step, theta, rod.SingleLayer(90.0).basis(s),
-                      np.zeros((3, 2)), np.ones(3), r, jac)
+    rod.curvature_and_jacobian(eta, grid.phi, grid.h, grid.n_steps, b, step, theta, rod.SingleLayer(90.0).basis(s),
+                               r, jac)
     fine = reference_solution(eta[:3], eta[3], 90.0, b).sol(s)[:2].T
     np.testing.assert_allclose(r.reshape(3, 2), fine, atol=1e-10)
 

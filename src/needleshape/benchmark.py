@@ -1,9 +1,10 @@
-"""The core benchmark: one full update, wavelengths -> curvatures -> fitted eta -> 3D shape.
+"""The core benchmark: one full update, wavelengths -> curvatures -> 3D shape.
 
 A stream of samples of a 90 mm insertion (the bundled 3-AA needle, or the lab's 4-AA needle
 3CH-4AA-0004 when given), each sample perturbed by 1 pm interrogator noise, goes through
-:class:`~needleshape.fbg.CurvatureDecoder` and :class:`~needleshape.estimate.ShapeEstimator`
-(warm-started, as in a live stream). Times are per update, after warm-up (compilation excluded).
+:class:`~needleshape.fbg.CurvatureDecoder` and the method's stream
+(:func:`needleshape.methods.estimator`: warm-started for the lie-group fit, as in a live stream).
+Times are per update, after warm-up (compilation excluded).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import time
 
 import numpy as np
 
-from . import estimate, fbg, rod
+from . import fbg, methods, rod
 from .needle import Needle, example_needle
 
 
@@ -33,8 +34,8 @@ def machine() -> str:
 
 
 def run(needle: Needle | None = None, *, depth_mm: float = 90.0, ds_mm: float = 0.5, n: int = 20000,
-        warmup: int = 500, seed: int = 0) -> dict:
-    """Time ``n`` full updates; returns median, p99 and more (microseconds)."""
+        warmup: int = 500, seed: int = 0, method: str = methods.DEFAULT_METHOD) -> dict:
+    """Time ``n`` full updates of ``method``; returns median, p99 and more (microseconds)."""
     needle = example_needle() if needle is None else needle
     rng = np.random.default_rng(seed)
     ref = 1530.0 + 10.0 * np.arange(needle.n_channels * needle.n_aa, dtype=float).reshape(needle.n_channels, needle.n_aa) / needle.n_aa
@@ -45,7 +46,7 @@ def run(needle: Needle | None = None, *, depth_mm: float = 90.0, ds_mm: float = 
     clean = fbg.wavelengths_for_curvatures(needle, kappa, ref)
     samples = clean[None] + 1e-3 * rng.standard_normal((n + warmup, needle.n_channels, needle.n_aa))
     decode = fbg.CurvatureDecoder(needle, ref)
-    est = estimate.ShapeEstimator(needle, ds_mm=ds_mm)
+    est = methods.estimator(method, needle, ds_mm=ds_mm)
     times = np.empty(n)
     iters = np.empty(n)
     for i in range(n + warmup):
@@ -57,7 +58,8 @@ def run(needle: Needle | None = None, *, depth_mm: float = 90.0, ds_mm: float = 
             iters[i - warmup] = res.iterations
     us = times * 1e6
     return {
-        "benchmark": "full update (wavelengths -> curvatures -> eta -> shape)",
+        "benchmark": "full update (wavelengths -> curvatures -> shape)",
+        "method": method,
         "needle": needle.serial,
         "aas_used": int(res.aa_used.size),
         "depth_mm": depth_mm,
@@ -74,10 +76,10 @@ def run(needle: Needle | None = None, *, depth_mm: float = 90.0, ds_mm: float = 
 
 
 def format_result(r: dict) -> str:
-    return (f"{r['benchmark']}\n  needle {r['needle']} ({r['aas_used']} AAs inserted), L = {r['depth_mm']} mm, "
+    return (f"{r['benchmark']}, method {r['method']}\n  needle {r['needle']} ({r['aas_used']} AAs inserted), L = {r['depth_mm']} mm, "
             f"ds = {r['ds_mm']} mm, {r['n']} updates\n"
             f"  median {r['median_us']:.1f} us   p99 {r['p99_us']:.1f} us   mean {r['mean_us']:.1f} us   "
-            f"min {r['min_us']:.1f} us   ({r['mean_iterations']:.2f} LM iterations per update)\n"
+            f"min {r['min_us']:.1f} us   ({r['mean_iterations']:.2f} iterations per update)\n"
             f"  machine: {r['machine']}")
 
 

@@ -68,14 +68,21 @@ class ShapeResult:
         0.5 * sum(residuals**2).
     iterations : int
     converged : bool
-    aa_used : ndarray of int
-        0-based indices of the AAs in the fit (inserted, no lost peak, weight > 0).
+    aa_index : ndarray of int
+        0-based indices of the AAs in the fit (inserted, no lost peak, weight > 0), in arclength
+        order; :attr:`aa_used` gives their 1-based numbers.
     aa_s_mm : ndarray, shape (m,)
         Their arclengths.
     measured : ndarray, shape (m, 2)
         The curvatures fitted, 1/mm.
     theta0_rad : float
     message : str
+    intrinsic_curvature : ndarray, shape (N+1, 3), optional
+        omega_0(s), 1/mm.
+    tip_radius95_mm : float
+        Radius of the sphere about the reported tip that holds the true tip with 95 % probability,
+        counting calibration error, interrogator noise and model-form error (mm); NaN when the
+        method computes none.
     """
 
     method: str
@@ -91,18 +98,24 @@ class ShapeResult:
     cost: float
     iterations: int
     converged: bool
-    aa_used: np.ndarray
+    aa_index: np.ndarray
     aa_s_mm: np.ndarray
     measured: np.ndarray
     theta0_rad: float = 0.0
     message: str = ""
     intrinsic_curvature: np.ndarray | None = field(default=None, repr=False)
     _fit: tuple | None = field(default=None, repr=False)  # what uncertainty() needs to linearise
+    tip_radius95_mm: float = math.nan
 
     @property
     def tip_mm(self) -> np.ndarray:
         """Tip position [x, y, z] in mm."""
         return self.positions_mm[-1]
+
+    @property
+    def aa_used(self) -> np.ndarray:
+        """1-based numbers of the AAs in the fit (as the needle file numbers them), arclength order."""
+        return self.aa_index + 1
 
     def uncertainty(self, sigma_per_mm: float | None = None) -> "ShapeUncertainty":
         """Linearised (Gauss-Newton) uncertainty of eta and of the shape.
@@ -141,8 +154,9 @@ class ShapeResult:
             "cost": self.cost,
             "iterations": self.iterations,
             "converged": self.converged,
-            "aa_used": [int(i) + 1 for i in self.aa_used],
+            "aa_used": [int(i) for i in self.aa_used],
             "tip_mm": self.tip_mm.tolist(),
+            "tip_radius95_mm": self.tip_radius95_mm if math.isfinite(self.tip_radius95_mm) else None,
             "message": self.message,
         }
 
@@ -223,133 +237,21 @@ def _uncertainty(res: "ShapeResult", sigma_per_mm: float | None) -> ShapeUncerta
 
 
 # ---------------------------------------------------------------------- kernels
-@njit(cache=True, inline="always")
-def _f_aug(u, sens, w0, phi, which, k, b, bi, fu, fs):
-    # u' = -B^{-1} (w x B u). Its variation is linear: du' = A du + G dw0, with
-    # A = B^{-1} ([Bu]x - [w]x B) and G = B^{-1} [Bu]x (dw0 = phi_i for the kappa_c columns)
-    wa = u[0] + w0[0]
-    wb = u[1] + w0[1]
-    wc = u[2] + w0[2]
-    bu0, bu1, bu2 = b[0] * u[0], b[1] * u[1], b[2] * u[2]
-    i0, i1, i2 = bi[0], bi[1], bi[2]
-    fu[0] = -(wb * bu2 - wc * bu1) * i0
-    fu[1] = -(wc * bu0 - wa * bu2) * i1
-    fu[2] = -(wa * bu1 - wb * bu0) * i2
-    # G = B^{-1} [Bu]x
-    g01, g02 = -bu2 * i0, bu1 * i0
-    g10, g12 = bu2 * i1, -bu0 * i1
-    g20, g21 = -bu1 * i2, bu0 * i2
-    # A = G - B^{-1} [w]x B
-    a00 = 0.0
-    a01 = g01 + wc * b[1] * i0
-    a02 = g02 - wb * b[2] * i0
-    a10 = g10 - wc * b[0] * i1
-    a11 = 0.0
-    a12 = g12 + wa * b[2] * i1
-    a20 = g20 + wb * b[0] * i2
-    a21 = g21 - wa * b[1] * i2
-    a22 = 0.0
-    n = sens.shape[1]
-    for c in range(n):
-        d0, d1, d2 = sens[0, c], sens[1, c], sens[2, c]
-        f0 = a00 * d0 + a01 * d1 + a02 * d2
-        f1 = a10 * d0 + a11 * d1 + a12 * d2
-        f2 = a20 * d0 + a21 * d1 + a22 * d2
-        if c >= 3:
-            p0 = phi[c - 3, which, k, 0]
-            p1 = phi[c - 3, which, k, 1]
-            p2 = phi[c - 3, which, k, 2]
-            f0 += g01 * p1 + g02 * p2
-            f1 += g10 * p0 + g12 * p2
-            f2 += g20 * p0 + g21 * p1
-        fs[0, c] = f0
-        fs[1, c] = f1
-        fs[2, c] = f2
-
-
 @njit(cache=True)
 def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac):
     """Weighted residuals (2m,) and their exact Jacobian (2m, 3+P) into ``r`` and ``jac``.
 
-    Sensors must be sorted by ``sens_step``; integration stops after the deepest sensor's step.
+    The rod gives omega_{1,2} at the sensors and d omega / d eta
+    (:func:`needleshape.rod.curvature_and_jacobian`); the fit weights them, residual of AA j
+    component c at row 2 j + c. Sensors must be sorted by ``sens_step``.
     """
-    p = eta.size - 3
+    rod.curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, r, jac)
     n = eta.size
-    kc = eta[3:]
-    u = np.empty(3)
-    sens = np.zeros((3, n))
-    w0 = np.empty(3)
-    for j in range(3):
-        w0[j] = 0.0
-        for i in range(p):
-            w0[j] += kc[i] * phi[i, 1, 0, j]
-        u[j] = eta[j] - w0[j]
-        sens[j, j] = 1.0
-        for i in range(p):
-            sens[j, 3 + i] = -phi[i, 1, 0, j]
-    m = sens_step.size
-    last = sens_step[m - 1] if m > 0 else -1
-    k1 = np.empty(3)
-    k2 = np.empty(3)
-    k3 = np.empty(3)
-    k4 = np.empty(3)
-    s1 = np.empty((3, n))
-    s2 = np.empty((3, n))
-    s3 = np.empty((3, n))
-    s4 = np.empty((3, n))
-    ut = np.empty(3)
-    st = np.empty((3, n))
-    un = np.empty(3)
-    sn = np.empty((3, n))
-    w0m = np.empty(3)
-    w0b = np.empty(3)
-    bi = 1.0 / b
-    rod._w0(phi, kc, 1, 0, w0)
-    _f_aug(u, sens, w0, phi, 1, 0, b, bi, k1, s1)
-    jsens = 0
-    for k in range(last + 1):
-        rod._w0(phi, kc, 0, k, w0m)
-        rod._w0(phi, kc, 1, k + 1, w0b)
-        for j in range(3):
-            ut[j] = u[j] + 0.5 * h * k1[j]
-            for c in range(n):
-                st[j, c] = sens[j, c] + 0.5 * h * s1[j, c]
-        _f_aug(ut, st, w0m, phi, 0, k, b, bi, k2, s2)
-        for j in range(3):
-            ut[j] = u[j] + 0.5 * h * k2[j]
-            for c in range(n):
-                st[j, c] = sens[j, c] + 0.5 * h * s2[j, c]
-        _f_aug(ut, st, w0m, phi, 0, k, b, bi, k3, s3)
-        for j in range(3):
-            ut[j] = u[j] + h * k3[j]
-            for c in range(n):
-                st[j, c] = sens[j, c] + h * s3[j, c]
-        _f_aug(ut, st, w0b, phi, 1, k + 1, b, bi, k4, s4)
-        for j in range(3):
-            un[j] = u[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-            for c in range(n):
-                sn[j, c] = sens[j, c] + h / 6.0 * (s1[j, c] + 2.0 * s2[j, c] + 2.0 * s3[j, c] + s4[j, c])
-        # derivative at the step's end: the next step's first stage
-        _f_aug(un, sn, w0b, phi, 1, k + 1, b, bi, k2, s2)
-        while jsens < m and sens_step[jsens] == k:
-            th = sens_theta[jsens]
-            for comp in range(2):
-                val = rod._hermite(th, h, u[comp], un[comp], k1[comp], k2[comp])
-                for i in range(p):
-                    val += kc[i] * phi_sens[i, jsens, comp]
-                r[2 * jsens + comp] = sqrtw[jsens] * (val - meas[jsens, comp])
-                for c in range(n):
-                    d = rod._hermite(th, h, sens[comp, c], sn[comp, c], s1[comp, c], s2[comp, c])
-                    if c >= 3:
-                        d += phi_sens[c - 3, jsens, comp]
-                    jac[2 * jsens + comp, c] = sqrtw[jsens] * d
-            jsens += 1
-        for j in range(3):
-            u[j] = un[j]
-            k1[j] = k2[j]
-            for c in range(n):
-                sens[j, c] = sn[j, c]
-                s1[j, c] = s2[j, c]
+    for q in range(r.size):
+        w = sqrtw[q // 2]
+        r[q] = w * (r[q] - meas[q // 2, q % 2])
+        for c in range(n):
+            jac[q, c] = w * jac[q, c]
 
 
 @njit(cache=True)

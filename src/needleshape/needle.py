@@ -77,7 +77,9 @@ class Needle:
         (omega_1, omega_2) in **1/m** (the lab's unit). ``n_cal`` is ``n_channels`` or, with a
         central core, ``n_channels - 1``.
     weights : ndarray, shape (n_aa,), or None
-        Per-AA weights of the fit (eq. 9), applied to the squared residuals.
+        Per-AA weights of the fit (eq. 9), applied to the squared residuals. A lab-format file's
+        ``weights`` w_j mean (w_j / sum w)^2 on the squared residual (the lab's code): they are
+        converted on loading (:func:`lab_to_fit_weights`) and written back as they were.
     reference_wavelengths_nm : ndarray, shape (n_channels, n_aa), or None
         Unstrained wavelengths, if the file has them.
     central_core_channel : int or None
@@ -235,6 +237,7 @@ class Needle:
             assumptions.append("no calibration matrices in the file: curvatures cannot be computed until it is calibrated")
         weights = None
         zero_weights = None
+        lab_weights = None
         if d.get("weights"):
             weights = np.array(by_location(d["weights"], "'weights'"), dtype=float)
             if np.all(weights == 0):
@@ -242,6 +245,12 @@ class Needle:
                 assumptions.append("all weights are 0 in the file: treated as equal weights")
                 zero_weights = d["weights"]
                 weights = None
+            elif np.all(np.isfinite(weights)) and np.all(weights >= 0):
+                # the lab's convention (docs/conventions.md): AA j's squared residual is weighted by
+                # (w_j / sum w)^2; needleshape weights it by its own w_j, so convert, keeping the
+                # file's values to write back unchanged
+                lab_weights = dict(d["weights"])
+                weights = lab_to_fit_weights(weights)
         ref = d.get("Reference Wavelengths")
         material = {k: d.get(k) for k in ("diameter", "Emod", "pratio")}
         if any(v is None for v in material.values()):
@@ -266,7 +275,7 @@ class Needle:
                 calibrated=calibrated,
                 assumptions=tuple(assumptions),
                 extra={"jhu": extra, "jhu_location_keys": list(d.get("Calibration Matrices", {}) or {}),
-                       "jhu_keys": list(d), "jhu_zero_weights": zero_weights},
+                       "jhu_keys": list(d), "jhu_zero_weights": zero_weights, "jhu_weights": lab_weights},
                 source=source,
             )
         except (TypeError, ValueError) as exc:
@@ -288,8 +297,13 @@ class Needle:
         out["Sensor Locations"] = {str(i + 1): float(x) for i, x in enumerate(loc)}
         if self.calibrated:
             out["Calibration Matrices"] = {k: self.calibration[i].tolist() for i, k in enumerate(keys)}
+        lab = self.extra.get("jhu_weights")
         if self.weights is not None:
-            out["weights"] = {k: float(self.weights[i]) for i, k in enumerate(keys)}
+            if lab is not None and len(lab) == self.n_aa and np.array_equal(
+                    lab_to_fit_weights(np.array(list(lab.values()), dtype=float)), self.weights):
+                out["weights"] = dict(lab)  # the file's own values, key for key
+            else:
+                out["weights"] = dict(zip(keys, fit_to_lab_weights(self.weights).tolist()))
         elif self.extra.get("jhu_zero_weights") is not None:
             out["weights"] = dict(self.extra["jhu_zero_weights"])
         if self.reference_wavelengths_nm is not None:
@@ -404,6 +418,28 @@ class Needle:
         """A copy with new calibration matrices (and optionally weights)."""
         return replace(self, calibration=np.asarray(calibration, float), calibrated=True,
                        weights=self.weights if weights is None else np.asarray(weights, float))
+
+
+def lab_to_fit_weights(lab_weights: np.ndarray) -> np.ndarray:
+    """The lab's per-AA weights w_j as needleshape's weights of the squared residuals: (w_j / sum w)^2.
+
+    Parameters
+    ----------
+    lab_weights : ndarray, shape (n_aa,)
+        The ``weights`` of a lab-format file (>= 0, not all 0).
+
+    Returns
+    -------
+    ndarray, shape (n_aa,)
+    """
+    w = np.asarray(lab_weights, dtype=float)
+    return (w / w.sum()) ** 2
+
+
+def fit_to_lab_weights(weights: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`lab_to_fit_weights` up to the scale, which no fit sees: sqrt(w) / sum sqrt(w)."""
+    r = np.sqrt(np.asarray(weights, dtype=float))
+    return r / r.sum()
 
 
 def example_needle_path() -> Path:

@@ -19,7 +19,10 @@ Numerics (all fourth order, on a uniform grid of N = round(L / ds) steps):
 - R by the fourth-order Magnus integrator with two Gauss points and the exponential map on SO(3)
   (Rodrigues), so R stays orthonormal to rounding error;
 - r by the end-point corrected trapezoid rule, using t' = R (omega x e_3);
-- omega between nodes (at sensors) by cubic Hermite interpolation of u plus the exact omega_0.
+- omega between nodes (at sensors) by cubic Hermite interpolation of u plus the exact omega_0;
+- its derivative in [omega_init, kappa_c] (:func:`curvature_and_jacobian`, what a fit needs) from
+  the variational equations of (6), integrated with the same stages, so it is exact for the
+  discrete model.
 
 The intrinsic curvature is linear in its parameters: omega_0(s) = sum_i kappa_c[i] * phi_i(s),
 with basis functions phi_i(s) in R^3 supplied by an *intrinsic* object (``n_params`` and
@@ -190,6 +193,155 @@ def _expm_so3(v, out):
     out[2, 0] = -a * y + bb * x * z
     out[2, 1] = a * x + bb * y * z
     out[2, 2] = 1.0 - bb * (x * x + y * y)
+
+
+# ---------------------------------------------------------------------- sensitivities
+@njit(cache=True, inline="always")
+def _f_aug(u, sens, w0, phi, which, k, b, bi, fu, fs):
+    # u' = -B^{-1} (w x B u). Its variation is linear: du' = A du + G dw0, with
+    # A = B^{-1} ([Bu]x - [w]x B) and G = B^{-1} [Bu]x (dw0 = phi_i for the kappa_c columns)
+    wa = u[0] + w0[0]
+    wb = u[1] + w0[1]
+    wc = u[2] + w0[2]
+    bu0, bu1, bu2 = b[0] * u[0], b[1] * u[1], b[2] * u[2]
+    i0, i1, i2 = bi[0], bi[1], bi[2]
+    fu[0] = -(wb * bu2 - wc * bu1) * i0
+    fu[1] = -(wc * bu0 - wa * bu2) * i1
+    fu[2] = -(wa * bu1 - wb * bu0) * i2
+    # G = B^{-1} [Bu]x
+    g01, g02 = -bu2 * i0, bu1 * i0
+    g10, g12 = bu2 * i1, -bu0 * i1
+    g20, g21 = -bu1 * i2, bu0 * i2
+    # A = G - B^{-1} [w]x B
+    a00 = 0.0
+    a01 = g01 + wc * b[1] * i0
+    a02 = g02 - wb * b[2] * i0
+    a10 = g10 - wc * b[0] * i1
+    a11 = 0.0
+    a12 = g12 + wa * b[2] * i1
+    a20 = g20 + wb * b[0] * i2
+    a21 = g21 - wa * b[1] * i2
+    a22 = 0.0
+    n = sens.shape[1]
+    for c in range(n):
+        d0, d1, d2 = sens[0, c], sens[1, c], sens[2, c]
+        f0 = a00 * d0 + a01 * d1 + a02 * d2
+        f1 = a10 * d0 + a11 * d1 + a12 * d2
+        f2 = a20 * d0 + a21 * d1 + a22 * d2
+        if c >= 3:
+            p0 = phi[c - 3, which, k, 0]
+            p1 = phi[c - 3, which, k, 1]
+            p2 = phi[c - 3, which, k, 2]
+            f0 += g01 * p1 + g02 * p2
+            f1 += g10 * p0 + g12 * p2
+            f2 += g20 * p0 + g21 * p1
+        fs[0, c] = f0
+        fs[1, c] = f1
+        fs[2, c] = f2
+
+
+@njit(cache=True)
+def curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, omega, jac):
+    """omega_{1,2} at the sensors and its exact derivative in eta = [omega_init, kappa_c].
+
+    The variational equations of (6) are integrated with the same Runge-Kutta stages as u itself,
+    so the Jacobian is exact for the discrete model; integration stops after the deepest sensor.
+
+    Parameters
+    ----------
+    eta : ndarray, shape (3 + P,)
+        [omega_init (1/mm), kappa_c].
+    phi, h, n_steps : a :class:`Grid`'s ``phi``, ``h`` and ``n_steps``.
+    b : ndarray, shape (3,)
+        Stiffness [EI, EI, GJ].
+    sens_step : ndarray of int, shape (m,)
+        Grid step holding each sensor (sorted, non-decreasing).
+    sens_theta : ndarray, shape (m,)
+        Its position within the step, in [0, 1].
+    phi_sens : ndarray, shape (P, m, 3)
+        The intrinsic basis at the sensors.
+    omega : ndarray, shape (2 m,), output
+        omega_1, omega_2 of sensor j at rows 2 j, 2 j + 1 (1/mm).
+    jac : ndarray, shape (2 m, 3 + P), output
+        d omega / d eta.
+    """
+    p = eta.size - 3
+    n = eta.size
+    kc = eta[3:]
+    u = np.empty(3)
+    sens = np.zeros((3, n))
+    w0 = np.empty(3)
+    for j in range(3):
+        w0[j] = 0.0
+        for i in range(p):
+            w0[j] += kc[i] * phi[i, 1, 0, j]
+        u[j] = eta[j] - w0[j]
+        sens[j, j] = 1.0
+        for i in range(p):
+            sens[j, 3 + i] = -phi[i, 1, 0, j]
+    m = sens_step.size
+    last = sens_step[m - 1] if m > 0 else -1
+    k1 = np.empty(3)
+    k2 = np.empty(3)
+    k3 = np.empty(3)
+    k4 = np.empty(3)
+    s1 = np.empty((3, n))
+    s2 = np.empty((3, n))
+    s3 = np.empty((3, n))
+    s4 = np.empty((3, n))
+    ut = np.empty(3)
+    st = np.empty((3, n))
+    un = np.empty(3)
+    sn = np.empty((3, n))
+    w0m = np.empty(3)
+    w0b = np.empty(3)
+    bi = 1.0 / b
+    _w0(phi, kc, 1, 0, w0)
+    _f_aug(u, sens, w0, phi, 1, 0, b, bi, k1, s1)
+    jsens = 0
+    for k in range(last + 1):
+        _w0(phi, kc, 0, k, w0m)
+        _w0(phi, kc, 1, k + 1, w0b)
+        for j in range(3):
+            ut[j] = u[j] + 0.5 * h * k1[j]
+            for c in range(n):
+                st[j, c] = sens[j, c] + 0.5 * h * s1[j, c]
+        _f_aug(ut, st, w0m, phi, 0, k, b, bi, k2, s2)
+        for j in range(3):
+            ut[j] = u[j] + 0.5 * h * k2[j]
+            for c in range(n):
+                st[j, c] = sens[j, c] + 0.5 * h * s2[j, c]
+        _f_aug(ut, st, w0m, phi, 0, k, b, bi, k3, s3)
+        for j in range(3):
+            ut[j] = u[j] + h * k3[j]
+            for c in range(n):
+                st[j, c] = sens[j, c] + h * s3[j, c]
+        _f_aug(ut, st, w0b, phi, 1, k + 1, b, bi, k4, s4)
+        for j in range(3):
+            un[j] = u[j] + h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            for c in range(n):
+                sn[j, c] = sens[j, c] + h / 6.0 * (s1[j, c] + 2.0 * s2[j, c] + 2.0 * s3[j, c] + s4[j, c])
+        # derivative at the step's end: the next step's first stage
+        _f_aug(un, sn, w0b, phi, 1, k + 1, b, bi, k2, s2)
+        while jsens < m and sens_step[jsens] == k:
+            th = sens_theta[jsens]
+            for comp in range(2):
+                val = _hermite(th, h, u[comp], un[comp], k1[comp], k2[comp])
+                for i in range(p):
+                    val += kc[i] * phi_sens[i, jsens, comp]
+                omega[2 * jsens + comp] = val
+                for c in range(n):
+                    d = _hermite(th, h, sens[comp, c], sn[comp, c], s1[comp, c], s2[comp, c])
+                    if c >= 3:
+                        d += phi_sens[c - 3, jsens, comp]
+                    jac[2 * jsens + comp, c] = d
+            jsens += 1
+        for j in range(3):
+            u[j] = un[j]
+            k1[j] = k2[j]
+            for c in range(n):
+                sens[j, c] = sn[j, c]
+                s1[j, c] = s2[j, c]
 
 
 def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:

@@ -74,6 +74,10 @@ def register(subparsers) -> None:
                            "else the first --reference-samples samples (needle straight)")
     live.add_argument("--reference-samples", type=int, default=200, help="samples of a reference capture (default 200)")
     live.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle (default 0)")
+    from ..methods import DEFAULT_METHOD, METHODS
+
+    live.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
+                      help=f"shape method (default {DEFAULT_METHOD}; see needleshape.methods)")
     live.add_argument("--tissue", default=None, metavar="TISSUE",
                       help="layered tissue: a tissue JSON file or a preset; kappa_c fixed at its values")
     live.add_argument("--fit-kappa-c", action="store_true", help="with --tissue: fit the reached layers' kappa_c too")
@@ -188,7 +192,7 @@ def _live(args) -> int:
         raise NeedleShapeError("--fit-kappa-c needs --tissue")
     pipeline = ShapePipeline(needle, reference_nm=reference, reference_samples=args.reference_samples,
                              theta0_deg=args.theta0, tissue=tissue, rotations=rotations, fit_kappa_c=args.fit_kappa_c,
-                             depth_resolution_mm=args.depth_resolution)
+                             depth_resolution_mm=args.depth_resolution, method=args.method)
     recorder = server = zmq = None
     if args.record is not None:
         from ..live.recording import Recorder

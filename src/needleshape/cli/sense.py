@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import fbg
 from .._io import atomic_write_text, check_output_path
-from ..baselines import METHODS
+from ..methods import DEFAULT_METHOD, METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
 
@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's reference wavelengths)")
     p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: the recording's depth_mm column")
     p.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle theta0 (deg), R(0) = Rot_x(theta0)")
-    p.add_argument("--method", choices=sorted(METHODS), default="lie-group")
+    p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
+                   help=f"shape method (default {DEFAULT_METHOD}; see needleshape.methods)")
     p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
     p.add_argument("--each", action="store_true", help="one shape per sample instead of the average of all samples")
     p.add_argument("-o", "--output", metavar="SHAPE.csv", help="write the shape here (default: stdout)")

@@ -13,7 +13,8 @@ Each sample:
    (:func:`needleshape.fbg.average`, which ignores lost peaks) and no shape is made;
 3. curvatures per AA (:class:`needleshape.fbg.CurvatureDecoder`: shift against the reference,
    temperature compensation, calibration, as one precomputed matrix); an AA with a lost peak is NaN and left out of the fit;
-4. the shape (:class:`needleshape.estimate.ShapeEstimator`, warm-started from the previous sample).
+4. the shape, by the stream of the chosen method (:func:`needleshape.methods.estimator`; the
+   lie-group fit is warm-started from the previous sample).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 
 from .. import fbg
 from ..errors import NeedleShapeError
-from ..estimate import ShapeEstimator
+from .. import methods
 from ..interrogators.frame import PeakFrame, assign_peaks, frame_to_grid
 
 #: Flag bits of a shape (stored as an integer mask in recordings).
@@ -131,6 +132,9 @@ class ShapePipeline:
         How far a peak may be from its grating's reference; default 0.45 x the smallest spacing
         of the gratings on one channel (capped at 4 nm).
     ds_mm, theta0_deg, kappa_c : as :class:`~needleshape.estimate.ShapeEstimator`.
+    method : str
+        Shape method, a key of :data:`needleshape.methods.METHODS` (default
+        :data:`~needleshape.methods.DEFAULT_METHOD`).
     tissue : needleshape.tissue.Tissue, optional
         Layered tissue: kappa_c fixed at its layers' values (or fitted per reached layer with
         ``fit_kappa_c``), omega_init fitted, as :func:`needleshape.tissue.estimate_in_tissue`.
@@ -147,11 +151,17 @@ class ShapePipeline:
 
     def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
                  ds_mm: float = 0.5, theta0_deg: float = 0.0, kappa_c=None, tissue=None, rotations=None,
-                 fit_kappa_c: bool = False, depth_resolution_mm: float = 0.0) -> None:
+                 fit_kappa_c: bool = False, depth_resolution_mm: float = 0.0,
+                 method: str = methods.DEFAULT_METHOD) -> None:
         if reference_samples < 1:
             raise NeedleShapeError(f"reference_samples must be >= 1, got {reference_samples}")
         if not depth_resolution_mm >= 0:
             raise NeedleShapeError(f"depth_resolution_mm must be >= 0, got {depth_resolution_mm}")
+        if method not in methods.METHODS:
+            raise NeedleShapeError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
+        self.method = method
+        if method != "lie-group" and (tissue is not None or (rotations is not None and len(rotations))):
+            raise NeedleShapeError(f"a tissue and rotations apply to the lie-group method only, not {method}")
         self.needle = needle
         self.tissue = tissue
         self.rotations = rotations if rotations is not None and len(rotations) else None
@@ -187,9 +197,12 @@ class ShapePipeline:
 
             if self.tissue is not None and not self.fit_kappa_c:
                 kappa_c = self.tissue.kappa_c
-        self.estimator = ShapeEstimator(self.needle, ds_mm=self.ds_mm, theta0_deg=theta0_deg, kappa_c=kappa_c,
-                                        intrinsic_for_depth=intrinsic_for_depth)
-        self.estimator.previous = previous
+        options = dict(ds_mm=self.ds_mm, theta0_deg=theta0_deg)
+        if self.method == "lie-group":
+            options.update(kappa_c=kappa_c, intrinsic_for_depth=intrinsic_for_depth)
+        self.estimator = methods.estimator(self.method, self.needle, **options)
+        if previous is not None and hasattr(self.estimator, "previous"):
+            self.estimator.previous = previous
         self._estimator_theta0 = theta0_deg
 
     # -- reference -------------------------------------------------------------------------------------
@@ -234,6 +247,7 @@ class ShapePipeline:
                 "tissue": None if self.tissue is None else self.tissue.to_dict(),
                 "rotations": None if self.rotations is None else self.rotations.to_text(),
                 "fit_kappa_c": self.fit_kappa_c, "depth_resolution_mm": self.depth_resolution_mm,
+                "method": self.method,
                 "initial_reference_nm": None if self.reference_nm is None else self.reference_nm.tolist()}
 
     @classmethod
@@ -249,7 +263,9 @@ class ShapePipeline:
                    ds_mm=config.get("ds_mm", 0.5), theta0_deg=config.get("theta0_deg", 0.0),
                    kappa_c=config.get("kappa_c"), tissue=None if t is None else tm.Tissue.from_dict(t),
                    rotations=None if not r else tm.parse_rotations(r), fit_kappa_c=config.get("fit_kappa_c", False),
-                   depth_resolution_mm=config.get("depth_resolution_mm", 0.0))
+                   depth_resolution_mm=config.get("depth_resolution_mm", 0.0),
+                   # a recording made before methods were named was made by the lie-group fit
+                   method=config.get("method", "lie-group"))
 
     def warm_up(self, depth_mm: float) -> None:
         """Run one throw-away fit so that compiled code is ready before the stream starts."""

@@ -7,7 +7,7 @@ Messages are JSON text, one per shape::
      "tip_mm": [x, y, z], "s_mm": [...], "points_mm": [[x, y, z], ...],
      "curvature_per_mm": [[w1, w2], ...],            # model curvature at s_mm (if asked for)
      "aa_s_mm": [...], "aa_curvature_per_mm": [[w1, w2] | null, ...],   # measured, per AA
-     "aa_used": [0, 1, 2],                           # AAs in the fit (0-based)
+     "aa_used": [1, 2, 3],                           # AAs in the fit (1-based numbers)
      "kappa_c_per_mm": [...], "w_init_per_mm": [w1, w2, w3],
      "flags": ["lost_peaks", ...], "message": "", "latency_ms": 0.61}
 
