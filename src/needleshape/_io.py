@@ -1,4 +1,4 @@
-"""Output safety shared by every writer: check outputs before any work, write atomically.
+"""File safety: outputs checked before any work and written atomically; inputs read bounded and checked.
 
 The rules (docs/conventions.md, "Output files"):
 
@@ -20,6 +20,11 @@ The rules (docs/conventions.md, "Output files"):
 - **Folders as a whole.** :func:`atomic_folder` builds a folder in a hidden sibling and swaps it
   into place at the end, so the folder is either the previous run or the new one, never a mix. It
   only replaces a folder that needleshape wrote (it holds a ``.needleshape`` marker) or an empty one.
+
+Inputs (:func:`read_bytes`, :func:`read_text`, :func:`read_json`): only regular files are read
+(opened non-blocking, so that a FIFO cannot hang a reader), with a size bound; JSON also with a
+nesting bound and numbers within float range. Every failure is the caller's error class, naming
+the file (and the key).
 """
 
 from __future__ import annotations
@@ -27,18 +32,23 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import errno
+import json
+import math
 import os
 import re
 import shutil
 import stat
+import sys
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import OutputError
+import numpy as np
+
+from .errors import InputFileError, NeedleShapeError, OutputError
 
 __all__ = ["check_outputs", "check_output_path", "atomic_write_text", "atomic_write_bytes", "atomic_folder",
-           "clean_stale", "MARKER"]
+           "clean_stale", "MARKER", "read_bytes", "read_text", "read_json", "parse_json", "display_path", "shorten"]
 
 PathLike = str | os.PathLike
 
@@ -405,3 +415,244 @@ def atomic_folder(path: PathLike, *, what: str = "needleshape") -> Iterator[Path
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)  # the unfinished record (or, after the swap, the old one)
         raise
+
+
+# ---------------------------------------------------------------------------------------- inputs
+# Every reader goes through read_bytes (and JSON readers through read_json), so that a hostile or
+# broken input (a FIFO, a device, EIO, a name too long, a huge or deeply nested file, 1e400) is an
+# error of this package that names the file, never a hang or a Python traceback.
+
+#: Largest JSON input read (bytes). Needle, tissue, scenario and calibration files are a few KB.
+MAX_JSON_BYTES = 16 * 2**20
+#: Deepest JSON nesting accepted; needle files nest 4 deep, camera calibrations 4.
+MAX_JSON_DEPTH = 32
+#: Longest path or value shown in a message (characters).
+_SHOW = 120
+
+
+def shorten(value: object, limit: int = _SHOW) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for one-line messages about hostile input."""
+    text = value if isinstance(value, str) and value.isprintable() else repr(value)
+    return text if len(text) <= limit else f"{text[:limit - 15]}...({len(text)} chars)"
+
+
+def display_path(path: str | os.PathLike) -> str:
+    """A path as messages show it: one line (control characters escaped), cut when very long."""
+    text = os.fspath(path)
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "backslashreplace")
+    if not text.isprintable():
+        text = repr(text)[1:-1]
+    return shorten(text, 4 * _SHOW)
+
+
+def read_bytes(path: str | os.PathLike, what: str, *, max_bytes: int,
+               error: type[NeedleShapeError] = InputFileError, hint: str = "") -> bytes:
+    """The content of a regular input file, at most ``max_bytes`` long.
+
+    FIFOs, devices and sockets are refused before they are read (opened non-blocking, so that a
+    FIFO without a writer cannot hang the caller), as are folders and files over ``max_bytes``.
+
+    Parameters
+    ----------
+    path : path
+    what : str
+        What the file is, for messages ("needle file", "tissue file").
+    max_bytes : int
+    error : NeedleShapeError subclass
+        Raised on every failure, its message starting with the path.
+    hint : str
+        Appended to the message of a missing file (e.g. the built-in names).
+
+    Raises
+    ------
+    error
+        Missing, unreadable (permission, EIO, name too long), not a regular file, or too large.
+    """
+    try:
+        name = display_path(path)
+    except TypeError:
+        raise error(f"{what}: expected a file path, got {shorten(path)}") from None
+    missing = f"{name}: no such {what}" + (f" ({hint})" if hint else "")
+    try:
+        st = os.stat(path)
+        _check_regular(st, name, what, max_bytes, error)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise error(missing) from None
+    except (ValueError, UnicodeEncodeError):  # an embedded NUL or an unencodable name
+        raise error(f"{name}: not a valid file name for a {what}") from None
+    except OSError as exc:
+        raise error(f"{name}: cannot open {what} ({exc.strerror or exc})") from None
+    try:
+        # the name may have been swapped for a FIFO or a device since the stat: check what was opened
+        _check_regular(os.fstat(fd), name, what, max_bytes, error)
+        chunks, total = [], 0
+        while total <= max_bytes:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+    except OSError as exc:
+        raise error(f"{name}: cannot read {what} ({exc.strerror or exc})") from None
+    finally:
+        os.close(fd)
+    if total > max_bytes:  # a file that grew, or a /proc file reporting size 0
+        raise error(f"{name}: {what} is larger than {max_bytes} bytes")
+    return b"".join(chunks)
+
+
+def _check_regular(st: os.stat_result, name: str, what: str, max_bytes: int, error: type[NeedleShapeError]) -> None:
+    if stat.S_ISDIR(st.st_mode):
+        raise error(f"{name}: is a folder, not a {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{name}: not a regular file (a FIFO, device or socket), refusing to read it as a {what}")
+    if st.st_size > max_bytes:
+        raise error(f"{name}: {what} is {st.st_size} bytes, larger than the {max_bytes} bytes accepted")
+
+
+def read_text(path: str | os.PathLike, what: str, *, max_bytes: int,
+              error: type[NeedleShapeError] = InputFileError, hint: str = "") -> str:
+    """:func:`read_bytes` decoded as UTF-8 (a leading BOM is dropped); bad UTF-8 is ``error``."""
+    raw = read_bytes(path, what, max_bytes=max_bytes, error=error, hint=hint)
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise error(f"{display_path(path)}: {what} is not UTF-8 text (bad byte at offset {exc.start})") from None
+
+
+def read_json(path: str | os.PathLike, what: str, *, error: type[NeedleShapeError] = InputFileError,
+              allow_nonfinite: bool = False, max_bytes: int = MAX_JSON_BYTES, max_depth: int = MAX_JSON_DEPTH,
+              hint: str = "") -> dict:
+    """Read a JSON file whose top level is an object: the one JSON loader of needleshape.
+
+    Parameters
+    ----------
+    path : path
+    what : str
+        What the file is ("needle file", "tissue file", "scenario", ...), for messages.
+    error : NeedleShapeError subclass
+        Raised on every failure (default :class:`~needleshape.errors.InputFileError`).
+    allow_nonfinite : bool
+        Accept ``NaN``, ``Infinity`` and ``-Infinity`` (not JSON, but Python writes them).
+    max_bytes, max_depth : int
+        Bounds on the file size and on the nesting of arrays and objects.
+    hint : str
+        Appended to the message of a missing file.
+
+    Returns
+    -------
+    dict
+        Numbers are ``int`` or finite ``float`` (within float range); keys are unique.
+
+    Raises
+    ------
+    error
+        On the cases of :func:`read_text`; invalid JSON (line and column); nesting deeper than
+        ``max_depth``; a number beyond float range (e.g. 1e400 or 400 digits) or a non-finite
+        constant, naming its key; a duplicated key; a top level that is not an object.
+    """
+    text = read_text(path, what, max_bytes=max_bytes, error=error, hint=hint)
+    return parse_json(text, display_path(path), what, error=error, allow_nonfinite=allow_nonfinite,
+                      max_depth=max_depth)
+
+
+class _Rejected:
+    """Stands in for a number that parse_json refuses, so that the walk can name its key."""
+
+    def __init__(self, literal: str, why: str) -> None:
+        self.literal, self.why = literal, why
+
+
+class _Duplicated(dict):
+    """An object with a repeated key (JSON allows it; silently keeping the last would be a guess)."""
+
+    duplicate: str = ""
+
+
+_STRING = re.compile(r'"(?:[^"\\]++|\\.)*+"', re.S)
+_FLOAT_MAX_DIGITS = 309  # an integer literal longer than this cannot be a float
+
+
+def json_depth(text: str) -> int:
+    """Deepest nesting of arrays and objects in JSON text (brackets inside strings are ignored)."""
+    skeleton = np.frombuffer(_STRING.sub("", text).encode("utf-8", "surrogatepass"), dtype=np.uint8)
+    step = np.isin(skeleton, (ord("["), ord("{"))).astype(np.int64) - np.isin(skeleton, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def parse_json(text: str, source: str, what: str, *, error: type[NeedleShapeError] = InputFileError,
+               allow_nonfinite: bool = False, max_depth: int = MAX_JSON_DEPTH) -> dict:
+    """Parse JSON text as :func:`read_json` does (``source`` names it in messages)."""
+    depth = json_depth(text)
+    if depth > max_depth:
+        raise error(f"{source}: {what} nests arrays/objects {depth} deep, more than the {max_depth} accepted")
+    suspect = []
+
+    def on_float(s: str):
+        v = float(s)
+        if math.isfinite(v):
+            return v
+        suspect.append(1)
+        return _Rejected(s, "is beyond the range of a float")
+
+    def on_int(s: str):
+        if len(s.lstrip("-")) <= _FLOAT_MAX_DIGITS:
+            v = int(s)
+            if abs(v) <= sys.float_info.max:
+                return v
+        suspect.append(1)
+        return _Rejected(s, "is beyond the range of a float")
+
+    def on_constant(s: str):
+        if allow_nonfinite:
+            return float(s)
+        suspect.append(1)
+        return _Rejected(s, "is not a finite number")
+
+    def on_pairs(pairs: list) -> dict:
+        out = dict(pairs)
+        if len(out) == len(pairs):
+            return out
+        seen: set = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        suspect.append(1)
+        marked = _Duplicated(out)
+        marked.duplicate = dup
+        return marked
+
+    try:
+        d = json.loads(text, parse_float=on_float, parse_int=on_int, parse_constant=on_constant,
+                       object_pairs_hook=on_pairs)
+    except json.JSONDecodeError as exc:
+        raise error(f"{source}: {what} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    if suspect:
+        where, node = _first_rejected(d)
+        if isinstance(node, _Duplicated):
+            raise error(f"{source}: {where or 'top level'}: key {shorten(repr(node.duplicate), 40)} appears more than once")
+        raise error(f"{source}: {where or 'top level'}: {shorten(node.literal, 40)} {node.why}")
+    if not isinstance(d, dict):
+        raise error(f"{source}: {what} must be a JSON object {{...}}, not {_json_kind(d)}")
+    return d
+
+
+def _first_rejected(root: object) -> tuple[str, object]:
+    """(key path, node) of the first rejected number or duplicated object, depth first."""
+    stack: list[tuple[str, object]] = [("", root)]
+    while stack:
+        where, node = stack.pop()
+        if isinstance(node, (_Rejected, _Duplicated)):
+            return where, node
+        if isinstance(node, dict):
+            items = [(f"{where} > {shorten(repr(k), 40)}" if where else f"key {shorten(repr(k), 40)}", v) for k, v in node.items()]
+        elif isinstance(node, list):
+            items = [(f"{where} > [{i}]" if where else f"item [{i}]", v) for i, v in enumerate(node)]
+        else:
+            continue
+        stack.extend(reversed(items))
+    return "", _Rejected("a value", "is not accepted")  # pragma: no cover (every flag has a node)
+
+
+def _json_kind(value: object) -> str:
+    return {list: "an array", str: "a string", bool: "a boolean", type(None): "null"}.get(type(value), "a number")
