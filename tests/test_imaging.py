@@ -340,7 +340,7 @@ def test_camera_file_round_trip(camera, tmp_path):
     with pytest.raises(InputFileError, match="bad.json: bad camera calibration: camera_matrix"):
         imaging.CameraCalibration.load(bad)
     bad.write_text("{")
-    with pytest.raises(InputFileError, match="bad.json: not JSON"):
+    with pytest.raises(InputFileError, match="bad.json: camera calibration file is not valid JSON"):
         imaging.CameraCalibration.load(bad)
 
 

@@ -104,5 +104,5 @@ def test_malformed_files_raise_clear_errors(tmp_path, text, message):
 
 
 def test_missing_file(tmp_path):
-    with pytest.raises(NeedleFileError, match="not found"):
+    with pytest.raises(NeedleFileError, match="no such needle file"):
         Needle.from_file(tmp_path / "nope.json")

@@ -156,18 +156,18 @@ def test_tissue_files(tmp_path):
     t = sm.TISSUES["soft-hard"]
     path = tmp_path / "t.json"
     path.write_text(json.dumps(t.to_dict()))
-    assert sm.load_tissue(path) == t
-    assert sm.load_tissue("soft") is sm.TISSUES["soft"]
+    assert sm.load_physical_tissue(path) == t
+    assert sm.load_physical_tissue("soft") is sm.TISSUES["soft"]
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"layers": [{"name": "x", "distributed_load_n_per_mm": -1,
                                            "foundation_n_per_mm2": 0, "bevel_force_n": 0}]}))
     with pytest.raises(InputFileError, match="bad.json"):
-        sm.load_tissue(bad)
-    with pytest.raises(InputFileError, match="no such tissue"):
-        sm.load_tissue(tmp_path / "missing.json")
+        sm.load_physical_tissue(bad)
+    with pytest.raises(InputFileError, match="no such physical tissue file"):
+        sm.load_physical_tissue(tmp_path / "missing.json")
     (tmp_path / "junk.json").write_text("{")
     with pytest.raises(InputFileError, match="junk.json"):
-        sm.load_tissue(tmp_path / "junk.json")
+        sm.load_physical_tissue(tmp_path / "junk.json")
 
 
 def test_bad_depth():

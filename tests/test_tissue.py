@@ -282,7 +282,7 @@ def test_presets_are_table_ii_and_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("content, needle_text", [
-    ("{not json", "not a JSON"),
+    ("{not json", "not valid JSON"),
     ("[1, 2]", "JSON object"),
     ('{"layers": []}', "non-empty 'layers'"),
     ('{"layers": [{"name": "a", "kappa_c": -0.001}]}', "kappa_c must be"),

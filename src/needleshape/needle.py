@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_write_text, check_output_path
+from ._io import atomic_write_text, check_output_path, display_path, read_json
 from .errors import NeedleFileError
 
 FORMAT_NAME = "needleshape-needle"
@@ -388,20 +388,11 @@ class Needle:
         NeedleFileError
             Missing file, invalid JSON, missing keys, wrongly shaped matrices, ...
         """
-        path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise NeedleFileError(f"{path}: needle file not found") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise NeedleFileError(f"{path}: cannot read needle file ({exc})") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise NeedleFileError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-        if isinstance(d, dict) and d.get("format") == FORMAT_NAME:
-            return cls.from_dict(d, source=str(path))
-        return cls.from_jhu_dict(d, source=str(path))
+        d = read_json(path, "needle file", error=NeedleFileError)
+        source = display_path(path)
+        if d.get("format") == FORMAT_NAME:
+            return cls.from_dict(d, source=source)
+        return cls.from_jhu_dict(d, source=source)
 
     def save(self, path: str | os.PathLike, format: str = "needleshape", *, inputs: tuple = ()) -> Path:
         """Write the needle as JSON, atomically; ``format`` is ``"needleshape"`` or ``"jhu"``.

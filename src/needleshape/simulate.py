@@ -35,7 +35,6 @@ needle to give the needle file a realistic calibration error.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -46,11 +45,12 @@ import numpy as np
 from scipy.integrate import solve_bvp
 
 from . import fbg
+from ._io import display_path, read_json
 from .rod import rot_x
 from .errors import InputFileError, NeedleShapeError
 
 __all__ = [
-    "TissueLayer", "Tissue", "TISSUES", "tissue_preset", "load_tissue", "Insertion", "sample_insertion",
+    "TissueLayer", "Tissue", "TISSUES", "tissue_preset", "load_physical_tissue", "Insertion", "sample_insertion",
     "RodSimulation", "solve_rod", "simulate_insertion", "grating_curvatures", "fbg_samples",
     "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths", "Trial", "simulate_trials",
     "trial_row", "write_trial",
@@ -140,7 +140,7 @@ class Tissue:
         return int(np.searchsorted(self.boundaries_mm, z_mm, side="right"))
 
     def to_dict(self) -> dict:
-        """JSON-ready dict (the format :func:`load_tissue` reads)."""
+        """JSON-ready dict (the format :func:`load_physical_tissue` reads)."""
         layers = []
         for layer in self.layers:
             d = {k: getattr(layer, k) for k in TissueLayer.__dataclass_fields__}
@@ -210,18 +210,16 @@ def tissue_preset(name: str) -> Tissue:
         raise InputFileError(f"unknown tissue {name!r} (built in: {', '.join(TISSUES)}; or a JSON file)") from None
 
 
-def load_tissue(spec: str | os.PathLike) -> Tissue:
-    """A built-in tissue by name, or a tissue JSON file (see :meth:`Tissue.to_dict`)."""
+def load_physical_tissue(spec: str | os.PathLike) -> Tissue:
+    """A built-in physical tissue (the simulator's loads) by name, or its JSON file (see :meth:`Tissue.to_dict`).
+
+    Not :func:`needleshape.tissue.load_tissue`, which reads the shape model's tissue (kappa_c per
+    layer); this one holds the forces the simulated needle meets.
+    """
     if isinstance(spec, str) and spec in TISSUES:
         return TISSUES[spec]
-    path = Path(spec)
-    if not path.is_file():
-        raise InputFileError(f"{path}: no such tissue file (built in: {', '.join(TISSUES)})")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputFileError(f"{path}: not a JSON tissue file ({exc})") from None
-    return Tissue.from_dict(d, source=str(path))
+    d = read_json(spec, "physical tissue file", hint=f"built in: {', '.join(TISSUES)}")
+    return Tissue.from_dict(d, source=display_path(spec))
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from . import rod
-from ._io import atomic_write_text
+from ._io import atomic_write_text, display_path, read_json
 from .errors import DepthError, InputFileError, NeedleShapeError
 
 __all__ = [
@@ -314,21 +314,9 @@ class Tissue:
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> Tissue:
         """Read a tissue JSON file (format in ``docs/tissue.md``)."""
-        path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InputFileError(f"{path}: no such tissue file (built-in presets: {', '.join(PRESETS)})") from None
-        except IsADirectoryError:
-            raise InputFileError(f"{path}: is a folder, not a tissue file") from None
-        except UnicodeDecodeError:
-            raise InputFileError(f"{path}: not a text (JSON) tissue file") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputFileError(f"{path}: not a JSON tissue file ({exc.msg} at line {exc.lineno})") from None
-        t = cls.from_dict(d, source=str(path))
-        return t if t.name else replace(t, name=path.stem)
+        d = read_json(path, "tissue file", hint=f"built-in presets: {', '.join(PRESETS)}")
+        t = cls.from_dict(d, source=display_path(path))
+        return t if t.name else replace(t, name=Path(path).stem)
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the tissue file (atomically)."""

@@ -176,7 +176,7 @@ def _simulate(args) -> int:
     if args.samples < 1 or args.noise_pm < 0 or args.grating_mm < 0 or args.image_noise_mm < 0:
         raise NeedleShapeError("--samples must be >= 1 and the noise and grating options >= 0")
     needle = Needle.from_file(args.needle) if args.needle is not None else example_needle()
-    tissue = sm.load_tissue(args.tissue)
+    tissue = sm.load_physical_tissue(args.tissue)
     ref = sm.default_reference_wavelengths(needle)
     physical = replace(needle, reference_wavelengths_nm=ref)
     rng = np.random.default_rng(args.seed)

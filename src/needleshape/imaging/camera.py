@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .._io import display_path, read_json
 from ..errors import InputFileError
 from .board import board_object_points, find_board
 
@@ -109,16 +110,8 @@ class CameraCalibration:
     @classmethod
     def load(cls, path: str | Path) -> "CameraCalibration":
         """Read a file written by :meth:`save`."""
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputFileError(f"{path}: camera calibration file not found") from None
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputFileError(f"{path}: not JSON: {exc}") from None
-        if not isinstance(d, dict):
-            raise InputFileError(f"{path}: bad camera calibration: expected a JSON object")
-        return cls.from_dict(d, source=str(path))
+        d = read_json(path, "camera calibration file", allow_nonfinite=True)  # an rms may be NaN
+        return cls.from_dict(d, source=display_path(path))
 
     def check_image(self, image: np.ndarray, source: str = "image") -> None:
         """Raise InputFileError unless ``image`` has the calibrated size."""

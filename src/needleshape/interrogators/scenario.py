@@ -17,7 +17,6 @@ Scenario file (JSON), every key optional::
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .. import fbg, rod
+from .._io import display_path, read_json
 from ..errors import InputFileError
 
 _KEYS = {
@@ -97,15 +97,8 @@ class Scenario:
         InputFileError
             If the file cannot be read, is not JSON, has unknown keys or invalid values.
         """
-        try:
-            with open(path, encoding="utf-8") as fh:
-                d = json.load(fh)
-        except FileNotFoundError:
-            raise InputFileError(f"{path}: scenario file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputFileError(f"{path}: not a readable JSON scenario ({exc})") from None
-        if not isinstance(d, dict):
-            raise InputFileError(f"{path}: a scenario is a JSON object")
+        d = read_json(path, "scenario file")
+        path = display_path(path)
         unknown = set(d) - _KEYS
         if unknown:
             raise InputFileError(f"{path}: unknown scenario keys {sorted(unknown)}")
