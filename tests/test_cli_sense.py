@@ -21,7 +21,7 @@ def test_sense_on_the_bundled_example(tmp_path, capsys):
     needle, rec, ref = default_example()
     out = tmp_path / "shape.csv"
     pj = tmp_path / "p.json"
-    code, _, err = run(["sense", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out), "--params-json", str(pj)], capsys)
+    code, _, err = run(["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out), "--params-json", str(pj)], capsys)
     assert code == 0, err
     table = np.loadtxt(out, delimiter=",", skiprows=1)
     assert out.read_text().splitlines()[0] == "s_mm,x_mm,y_mm,z_mm"
@@ -37,13 +37,13 @@ def test_sense_on_the_bundled_example(tmp_path, capsys):
 
 def test_each_sample_and_methods(tmp_path, capsys):
     needle, rec, ref = default_example()
-    code, out, err = run(["sense", needle, rec, "--reference", ref, "--depth", "90", "--each", "--ds", "1"], capsys)
+    code, out, err = run(["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90", "--each", "--ds", "1"], capsys)
     assert code == 0, err
     lines = out.splitlines()
     assert lines[0] == "sample,s_mm,x_mm,y_mm,z_mm"
     assert len(lines) == 1 + 100 * 91
     for method in ("interpolation", "constant-curvature"):
-        code, out, err = run(["sense", needle, rec, "--reference", ref, "--depth", "90", "--method", method], capsys)
+        code, out, err = run(["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90", "--method", method], capsys)
         assert code == 0 and out.splitlines()[0] == "s_mm,x_mm,y_mm,z_mm"
 
 
@@ -55,7 +55,7 @@ def test_depth_from_csv_column(tmp_path, capsys, needle_0004):
     w = fbg.wavelengths_for_curvatures(needle_0004, k, ref)
     fbg.write_csv(tmp_path / "r.csv", fbg.Recording(np.stack([w, w]), np.array([0.0, 0.001]), np.array([95.0, 95.0])))
     fbg.write_csv(tmp_path / "ref.csv", fbg.Recording(ref[None]))
-    code, out, err = run(["sense", needle_0004.source, str(tmp_path / "r.csv"), "--reference", str(tmp_path / "ref.csv")], capsys)
+    code, out, err = run(["sense", "--needle", needle_0004.source, str(tmp_path / "r.csv"), "--reference", str(tmp_path / "ref.csv")], capsys)
     assert code == 0, err
     assert float(out.splitlines()[-1].split(",")[0]) == 95.0
 
@@ -69,7 +69,7 @@ def test_bad_input_one_line_no_traceback_output_untouched(tmp_path, capsys, case
     needle, rec, ref = default_example()
     out = tmp_path / "shape.csv"
     out.write_text("keep me\n")
-    args = ["sense", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out)]
+    args = ["sense", rec, "--needle", needle, "--reference", ref, "--depth", "90", "-o", str(out)]
     if case == "depth0":
         args[args.index("--depth") + 1] = "0"
     elif case == "deep":
@@ -79,23 +79,23 @@ def test_bad_input_one_line_no_traceback_output_untouched(tmp_path, capsys, case
     elif case == "channels":
         bad = tmp_path / "bad.txt"
         bad.write_text("12-00-00.000000: 1550.1, 1550.2\n")
-        args[2] = str(bad)
+        args[1] = str(bad)
     elif case == "garbage":
         bad = tmp_path / "bad.txt"
         bad.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
-        args[2] = str(bad)
+        args[1] = str(bad)
     elif case == "missing":
-        args[2] = str(tmp_path / "nope.txt")
+        args[1] = str(tmp_path / "nope.txt")
     elif case == "nan_ref":
         bad = tmp_path / "ref.txt"
         bad.write_text("12-00-00.000000: " + ", ".join(["0"] + ["1550"] * 8) + "\n")
-        args[4] = str(bad)
+        args[5] = str(bad)
     elif case == "badjson":
         bad = tmp_path / "n.json"
         bad.write_text('{"length": 200, "# channels": 3,')
-        args[1] = str(bad)
+        args[3] = str(bad)
     elif case == "noref":
-        args = ["sense", needle, rec, "--depth", "90", "-o", str(out)]
+        args = ["sense", rec, "--needle", needle, "--depth", "90", "-o", str(out)]
     before = digest(out)
     code, stdout, err = run(args, capsys)
     assert code != 0
@@ -109,7 +109,7 @@ def test_output_may_not_be_an_input(tmp_path, capsys):
     copy = tmp_path / "rec.txt"
     copy.write_bytes(open(rec, "rb").read())
     before = digest(copy)
-    code, _, err = run(["sense", needle, str(copy), "--reference", ref, "--depth", "90", "-o", str(copy)], capsys)
+    code, _, err = run(["sense", "--needle", needle, str(copy), "--reference", ref, "--depth", "90", "-o", str(copy)], capsys)
     assert code != 0 and "overwrite" in err
     assert digest(copy) == before
 
@@ -136,7 +136,7 @@ def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
     f = tmp_path / "lost.txt"
     f.write_text("\n".join(bad) + "\n")
     pj = tmp_path / "p.json"
-    code, out, err = run(["sense", needle, str(f), "--reference", ref, "--depth", "90", "--params-json", str(pj)], capsys)
+    code, out, err = run(["sense", "--needle", needle, str(f), "--reference", ref, "--depth", "90", "--params-json", str(pj)], capsys)
     assert code == 0
     assert "AA 3 left out (lost peak)" in err
     assert json.loads(pj.read_text())["aa_used"] == [1, 2]
@@ -150,7 +150,7 @@ def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
 ])
 def test_bad_options_fail_before_any_work(capsys, extra, message):
     needle, rec, ref = default_example()
-    args = ["sense", needle, rec, "--reference", ref, "--depth", "90", *extra]
+    args = ["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90", *extra]
     code, out, err = run(args, capsys)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and message in err

@@ -94,14 +94,14 @@ def test_demo_without_matplotlib(tmp_path, monkeypatch):
 
 def test_cli_simulate_then_evaluate(tmp_path, capsys):
     sim = tmp_path / "sim"
-    assert main(["simulate", "--tissue", "hard", "--depth", "80", "--trials", "2", "--out", str(sim),
+    assert main(["simulate", "--tissue", "hard", "--depth", "80", "--trials", "2", "-o", str(sim),
                  "--samples", "20"]) == 0
     assert (sim / "needle.json").is_file() and (sim / "trial_02" / "fbg.txt").is_file()
     capsys.readouterr()
     shapes = [str(sim / f"trial_0{i}" / "shape_true.csv") for i in (1, 2)]
     truths = [str(sim / f"trial_0{i}" / "truth_xyz.csv") for i in (1, 2)]
     rep = tmp_path / "rep"
-    assert main(["evaluate", "truth=", *shapes, "--truth", *truths, "--report", str(rep)]) == 0
+    assert main(["evaluate", "truth=", *shapes, "--truth", *truths, "-o", str(rep)]) == 0
     text = capsys.readouterr().out
     assert "| truth | 2 | 0.0000 ± 0.0000" in text
     assert (rep / "summary.csv").is_file() and (rep / "errors.csv").read_text().count("\n") == 3
@@ -109,9 +109,9 @@ def test_cli_simulate_then_evaluate(tmp_path, capsys):
     assert main(["evaluate", *shapes, str(sim / "trial_01" / "truth_xyz.csv"), "--truth", *truths]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "truth" in err
-    assert main(["simulate", "--tissue", str(tmp_path / "none.json"), "--out", str(sim)]) == 2
-    assert main(["simulate", "--trials", "0", "--out", str(sim)]) == 2
-    assert main(["demo", "--trials", "1", "--out", str(tmp_path / "d")]) == 2
+    assert main(["simulate", "--tissue", str(tmp_path / "none.json"), "-o", str(sim)]) == 2
+    assert main(["simulate", "--trials", "0", "-o", str(sim)]) == 2
+    assert main(["demo", "--trials", "1", "-o", str(tmp_path / "d")]) == 2
     assert "error" in capsys.readouterr().err
 
 

@@ -329,20 +329,20 @@ def test_cli_fit_theta0(tmp_path, needle, capsys):
     npath = needle.save(tmp_path / "needle.json")
     a, ref, ta = _trial_files(tmp_path, needle, 1.0, "a")
     b, _, tb = _trial_files(tmp_path, needle, 1.6, "b")
-    out = tmp_path / "fit.json"
-    code = main(["fit-theta0", str(npath), str(a), str(b), "--reference", str(ref), "--depth", "90",
-                 "--truth", str(ta), str(tb), "--tissue", "soft-jig", "--fit-kappa-c", "--json", str(out)])
+    out = tmp_path / "fit"
+    code = main(["fit-theta0", "--needle", str(npath), str(a), str(b), "--reference", str(ref), "--depth", "90",
+                 "--truth", str(ta), str(tb), "--tissue", "soft-jig", "--fit-kappa-c", "-o", str(out)])
     assert code == 0
     text = capsys.readouterr().out
     assert "theta0: mean" in text
-    d = json.loads(out.read_text())
+    d = json.loads((out / "theta0.json").read_text())
     got = [r["theta0_deg"] for r in d["trials"]]
     np.testing.assert_allclose(got, [1.0, 1.6], atol=0.1)
     assert d["theta0_deg"]["n"] == 2 and d["theta0_deg"]["mean"] == pytest.approx(np.mean(got))
     # a baseline's own theta0; its JSON has no NaN (strict JSON)
-    assert main(["fit-theta0", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta),
-                 "--method", "interpolation", "--json", str(out)]) == 0
-    d = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert main(["fit-theta0", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta),
+                 "--method", "interpolation", "-o", str(out)]) == 0
+    d = json.loads((out / "theta0.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
     assert d["trials"][0]["method"] == "interpolation" and d["trials"][0]["w_init_per_mm"] == [None] * 3
 
 
@@ -352,11 +352,11 @@ def test_cli_bad_input_is_one_line(tmp_path, needle, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text('{"layers": [{"kappa_c": -1}]}')
     cases = [
-        ["fit-theta0", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(tmp_path / "no.csv")],
-        ["fit-theta0", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta), str(ta)],
-        ["fit-theta0", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta), "--tissue", str(bad)],
-        ["sense", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--rotations", "sixty:180"],
-        ["sense", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "liver"],
+        ["fit-theta0", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(tmp_path / "no.csv")],
+        ["fit-theta0", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta), str(ta)],
+        ["fit-theta0", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--truth", str(ta), "--tissue", str(bad)],
+        ["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--rotations", "sixty:180"],
+        ["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "liver"],
     ]
     for argv in cases:
         code = _run(argv)
@@ -377,16 +377,16 @@ def test_cli_sense_with_tissue_and_rotations(tmp_path, needle, capsys):
     npath = needle.save(tmp_path / "needle.json")
     a, ref, _ = _trial_files(tmp_path, needle, 1.0)
     pj = tmp_path / "p.json"
-    assert main(["sense", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "soft-hard-jig",
+    assert main(["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "soft-hard-jig",
                  "--params-json", str(pj), "-o", str(tmp_path / "shape.csv")]) == 0
     assert json.loads(pj.read_text())["kappa_c_per_mm"] == [0.0017, 0.0027]
     rot = tmp_path / "rot.txt"
     rot.write_text("60:180\n")
-    assert main(["sense", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--rotations", str(rot),
+    assert main(["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--rotations", str(rot),
                  "-o", str(tmp_path / "shape2.csv")]) == 0
     s, p = evaluate.read_shape(tmp_path / "shape2.csv")
     assert s[-1] == pytest.approx(90.0) and np.all(np.isfinite(p))
-    assert main(["sense", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "soft-jig",
+    assert main(["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "soft-jig",
                  "--method", "interpolation", "-o", str(tmp_path / "shape3.csv")]) == 0
     assert "lie-group method only" in capsys.readouterr().err
 
@@ -411,7 +411,7 @@ def test_sense_rotations_writes_the_insertion_frame(tmp_path):
 
     needle_path, rec, ref = default_example()
     out = tmp_path / "s.csv"
-    assert main(["sense", needle_path, rec, "--reference", ref, "--depth", "90", "--rotations", "60:180", "-o", str(out)]) == 0
+    assert main(["sense", "--needle", needle_path, rec, "--reference", ref, "--depth", "90", "--rotations", "60:180", "-o", str(out)]) == 0
     needle = Needle.from_file(needle_path)
     kappa = fbg.curvatures(needle, fbg.read_recording(rec, 3, 3).mean(), fbg.read_recording(ref, 3, 3).mean())
     expected = tissue.estimate_in_tissue(needle, kappa, 90.0, rotations=tissue.parse_rotations("60:180"))

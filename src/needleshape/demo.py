@@ -36,7 +36,7 @@ from scipy.optimize import minimize_scalar
 from . import evaluate as ev
 from . import fbg
 from . import simulate as sm
-from ._io import atomic_write_bytes, atomic_write_text
+from ._io import atomic_folder, atomic_write_bytes, atomic_write_text, check_outputs
 from .errors import NeedleShapeError
 from .needle import example_needle
 from .rod import rot_x
@@ -282,7 +282,10 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
     Parameters
     ----------
     out_dir : path
-        Output folder (created). Layout: ``tables/`` (markdown + CSV), ``figures/`` (PNG),
+        Output folder (created; its parent must exist). It is built in a hidden sibling and
+        swapped into place at the end, so it holds either the previous run or this one, never a
+        mix (an interrupted run leaves the previous one). Only a new or empty folder, or one a
+        previous run wrote, is replaced. Layout: ``tables/`` (markdown + CSV), ``figures/`` (PNG),
         ``data/`` (needle files, per-trial logs, truths and shapes), ``results.csv``, ``README.md``.
     n_trials : int
         Insertions per scenario (the paper: 10).
@@ -302,13 +305,23 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
     -------
     DemoResult
     """
-    t_start = time.perf_counter()
-    progress = sys.stderr if progress is _STD else progress
     stdout = sys.stdout if stdout is _STD else stdout
     if n_trials < 2:
         raise NeedleShapeError(f"demo: need at least 2 trials per scenario, got {n_trials}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    final = Path(out_dir)
+    check_outputs([], [], records=[final])
+    with atomic_folder(final, what="needleshape demo") as staging:
+        result = _run(staging, n_trials=n_trials, seed=seed, figures=figures, progress=progress, scenarios=scenarios)
+    result = replace(result, out_dir=final, files=[final / p.relative_to(staging) for p in result.files])
+    if stdout is not None:
+        _print_summary(result, stdout)
+    return result
+
+
+def _run(out: Path, *, n_trials: int, seed: int, figures: bool, progress, scenarios) -> DemoResult:
+    """Everything of :func:`run_demo` but the folder swap and the summary, written into ``out``."""
+    t_start = time.perf_counter()
+    progress = sys.stderr if progress is _STD else progress
     for sub in ("tables", "figures", "data"):
         (out / sub).mkdir(exist_ok=True)
     files: list[Path] = []
@@ -394,21 +407,25 @@ def run_demo(out_dir: str | Path = "needleshape-demo", *, n_trials: int = 10, se
                 "- `results.csv`: every trial, calibration and method\n")
     files.append(atomic_write_text(out / "README.md", readme))
     files.append(atomic_write_text(out / "tables.md", body))
-    result = DemoResult(out, results, tables, files, notes, seconds, kc_exp)
-    if stdout is not None:
-        stdout.write(body + "\n")
-        for n in notes:
-            stdout.write(f"note: {n}\n")
-        n_done = len({(r.scenario, r.trial.index) for r in results})
-        stdout.write(f"\n{n_done} trials in {seconds:.1f} s. Files in {out}/:\n"
-                     f"  {out}/README.md      tables and notes\n"
-                     f"  {out}/tables/        {len(tables)} tables (.md and .csv)\n"
-                     + (f"  {out}/figures/       {len(list((out / 'figures').glob('*.png')))} figures (PNG)\n"
-                        if not fig_note else f"  ({fig_note})\n")
-                     + f"  {out}/data/          needle files, logs, truths, shapes per trial\n"
-                       f"  {out}/results.csv    every trial, calibration and method\n")
-        stdout.flush()
-    return result
+    return DemoResult(out, results, tables, files, notes, seconds, kc_exp)
+
+
+def _print_summary(result: DemoResult, stdout: TextIO) -> None:
+    """The tables, the notes and where the files are (after the folder is in place)."""
+    out, tables, notes = result.out_dir, result.tables, result.notes
+    fig_note = next((n for n in notes if n.startswith("figures skipped")), None)
+    stdout.write("\n".join(tables.values()) + "\n")
+    for n in notes:
+        stdout.write(f"note: {n}\n")
+    n_done = len({(r.scenario, r.trial.index) for r in result.results})
+    stdout.write(f"\n{n_done} trials in {result.seconds:.1f} s. Files in {out}/:\n"
+                 f"  {out}/README.md      tables and notes\n"
+                 f"  {out}/tables/        {len(tables)} tables (.md and .csv)\n"
+                 + (f"  {out}/figures/       {len(list((out / 'figures').glob('*.png')))} figures (PNG)\n"
+                    if not fig_note else f"  ({fig_note})\n")
+                 + f"  {out}/data/          needle files, logs, truths, shapes per trial\n"
+                   f"  {out}/results.csv    every trial, calibration and method\n")
+    stdout.flush()
 
 
 def _layered_inputs(results: list[TrialResult], tissue: sm.Tissue, calibration: str) -> dict | None:

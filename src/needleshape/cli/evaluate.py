@@ -2,8 +2,8 @@
 
 Examples::
 
-    needleshape simulate --tissue soft-hard --depth 90 --trials 10 --out sim/
-    needleshape evaluate model= m/*.csv interpolation= i/*.csv --truth sim/trial_*/truth_yz.csv --report rep/
+    needleshape simulate --tissue soft-hard --depth 90 --trials 10 -o sim/
+    needleshape evaluate model= m/*.csv interpolation= i/*.csv --truth sim/trial_*/truth_yz.csv -o rep/
     needleshape demo                      # the paper's experiments on simulated data -> ./needleshape-demo
 """
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_text, check_output_path
+from .._io import atomic_folder, atomic_write_text, check_outputs
 from ..errors import InputFileError, NeedleShapeError
 
 
@@ -37,8 +37,9 @@ def register(subparsers) -> None:
     ev.add_argument("--register", action="store_true",
                     help="rigidly align each shape to its truth first (off by default: it hides errors)")
     ev.add_argument("--sample", type=int, default=None, help="sample of multi-sample shape files (default last)")
-    ev.add_argument("--report", type=Path, default=None, metavar="DIR",
-                    help="write summary.md, summary.csv and errors.csv into DIR")
+    ev.add_argument("-o", "--output", type=Path, default=None, metavar="DIR",
+                    help="write summary.md, summary.csv and errors.csv into DIR (created; a rerun replaces it whole; "
+                         "default: print the table only)")
     ev.add_argument("--digits", type=int, default=4, help="decimals in the tables (default 4)")
     ev.set_defaults(handler=_evaluate)
 
@@ -48,11 +49,14 @@ def register(subparsers) -> None:
                     "and write interrogator logs, a needle file with a realistically erroneous calibration, "
                     "and the ground truth.")
     sim.add_argument("--needle", type=Path, default=None, help="needle file (default: the paper's needle)")
-    sim.add_argument("--tissue", default="soft", metavar="soft|hard|soft-hard|FILE",
-                     help="built-in tissue or a tissue JSON file (default soft)")
+    sim.add_argument("--tissue", default="soft", metavar="PHANTOM|PHANTOM.json",
+                     help="physical phantom the simulated needle is pushed through (stiffness, tissue load, bevel "
+                          "force; not the model's kappa_c): soft, hard, soft-hard (soft to 45 mm, then hard), or a "
+                          "simulator tissue JSON file (default soft)")
     sim.add_argument("--depth", type=float, default=90.0, metavar="MM", help="insertion depth (default 90)")
     sim.add_argument("--trials", type=int, default=10, metavar="N", help="number of insertions (default 10)")
-    sim.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    sim.add_argument("-o", "--output", type=Path, required=True, metavar="DIR",
+                     help="output folder (created; a rerun replaces it whole)")
     sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sim.add_argument("--calibration", choices=("jig", "beam", "exact"), default="jig",
                      help="how the written needle file was calibrated (default jig; exact = no error)")
@@ -68,8 +72,9 @@ def register(subparsers) -> None:
         description="Reproduce the experiment design of Kim et al. on simulated insertions: the paper's needle, "
                     "soft, hard and soft-hard tissue at 90 mm, soft and hard at 60 and 120 mm, jig and beam "
                     "calibrations, the model against the interpolation baseline.")
-    demo.add_argument("--out", type=Path, default=Path("needleshape-demo"), metavar="DIR",
-                      help="output folder (default ./needleshape-demo)")
+    demo.add_argument("-o", "--output", type=Path, default=Path("needleshape-demo"), metavar="DIR",
+                      help="output folder (created; a rerun replaces it whole, an interrupted run leaves the previous "
+                           "one; default ./needleshape-demo)")
     demo.add_argument("--trials", type=int, default=10, metavar="N", help="insertions per scenario (default 10)")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.add_argument("--no-figures", action="store_true", help="tables only")
@@ -128,6 +133,7 @@ def _evaluate(args) -> int:
 
     shapes = _parse_shapes(args.shapes)
     truths = _pair(shapes, list(args.truth))
+    check_outputs([p for _, p in shapes] + list(args.truth), [], records=[args.output])
     errors, labels = [], []
     cache: dict[Path, ev.Truth] = {}
     for (label, path), tpath in zip(shapes, truths):
@@ -150,15 +156,14 @@ def _evaluate(args) -> int:
         notes.append(f"REGISTERED: each shape was rigidly aligned to its truth first (rotation "
                      f"{min(angles):.3f}-{max(angles):.3f} deg); registration hides errors.")
     text = md + "\n" + "\n".join(notes) + "\n"
-    if args.report is not None:
-        inputs = [p for _, p in shapes] + list(args.truth)
-        args.report.mkdir(parents=True, exist_ok=True)
-        for name, content in (("summary.md", text), ("summary.csv", ev.summary_csv(summ)),
-                              ("errors.csv", ev.errors_csv(errors, labels))):
-            atomic_write_text(check_output_path(args.report / name, inputs), content)
+    if args.output is not None:
+        with atomic_folder(args.output, what="needleshape evaluate") as folder:
+            for name, content in (("summary.md", text), ("summary.csv", ev.summary_csv(summ)),
+                                  ("errors.csv", ev.errors_csv(errors, labels))):
+                atomic_write_text(folder / name, content)
     print(text, end="")
-    if args.report is not None:
-        print(f"report: {args.report}/summary.md, summary.csv, errors.csv")
+    if args.output is not None:
+        print(f"report: {args.output}/summary.md, summary.csv, errors.csv")
     return 0
 
 
@@ -175,8 +180,11 @@ def _simulate(args) -> int:
         raise NeedleShapeError(f"--depth must be a positive number of mm, got {args.depth}")
     if args.samples < 1 or args.noise_pm < 0 or args.grating_mm < 0 or args.image_noise_mm < 0:
         raise NeedleShapeError("--samples must be >= 1 and the noise and grating options >= 0")
+    tissue_file = args.tissue if Path(args.tissue).is_file() else None
+    inputs = [args.needle, tissue_file]
+    check_outputs(inputs, [], records=[args.output])
     needle = Needle.from_file(args.needle) if args.needle is not None else example_needle()
-    tissue = sm.load_physical_tissue(args.tissue)
+    tissue = _phantom(args.tissue)
     ref = sm.default_reference_wavelengths(needle)
     physical = replace(needle, reference_wavelengths_nm=ref)
     rng = np.random.default_rng(args.seed)
@@ -185,13 +193,28 @@ def _simulate(args) -> int:
                                 n_samples=args.samples, noise_pm=args.noise_pm,
                                 grating_length_mm=args.grating_mm, image_noise_mm=args.image_noise_mm)
     file_needle = physical if args.calibration == "exact" else sm.miscalibrate(physical, rng, args.calibration)
-    inputs = [args.needle, args.tissue if Path(args.tissue).is_file() else None]
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    for name in ("needle.json", "needle_true.json", "tissue.json", "trials.csv", "simulation.json"):
-        check_output_path(out / name, inputs)
-    file_needle.save(out / "needle.json", inputs=tuple(p for p in inputs if p))
-    physical.save(out / "needle_true.json", inputs=tuple(p for p in inputs if p))
+    with atomic_folder(args.output, what="needleshape simulate") as staging:
+        _write_simulation(args, staging, needle, physical, file_needle, tissue, trials)
+    _simulation_summary(args, needle, tissue, trials)
+    return 0
+
+
+def _phantom(spec: str):
+    """The simulator's tissue; a model-tissue preset name gets a message that says so."""
+    from .. import simulate as sm
+    from .. import tissue as tm
+
+    if spec in tm.PRESETS and not Path(spec).is_file():
+        raise NeedleShapeError(f"--tissue {spec}: a model tissue (kappa_c values, for sense and fit-theta0); "
+                               f"simulate takes a physical phantom: {', '.join(sm.TISSUES)}, or a simulator tissue JSON")
+    return sm.load_physical_tissue(spec)
+
+
+def _write_simulation(args, out: Path, needle, physical, file_needle, tissue, trials) -> None:
+    from .. import simulate as sm
+
+    file_needle.save(out / "needle.json")
+    physical.save(out / "needle_true.json")
     atomic_write_text(out / "tissue.json", json.dumps(tissue.to_dict(), indent=2) + "\n")
     width = max(2, len(str(args.trials)))
     for trial in trials:
@@ -215,6 +238,9 @@ def _simulate(args) -> int:
                       "trial_*/shape_true.csv": "true centreline s_mm,x_mm,y_mm,z_mm",
                       "trial_*/curvature_true.csv": "true curvature along the needle"}}
     atomic_write_text(out / "simulation.json", json.dumps(meta, indent=2) + "\n")
+
+
+def _simulation_summary(args, needle, tissue, trials) -> None:
     if needle.diameter_mm is not None:
         # bending strain at the surface, k d / 2: beyond ~0.5 % steel yields and the elastic rod stops holding
         strain = max(float(np.abs(t.rod.curvature[:, :2]).max()) for t in trials) * needle.diameter_mm / 2
@@ -224,8 +250,8 @@ def _simulate(args) -> int:
     tips = np.array([t.rod.tip_mm for t in trials])
     print(f"simulated {args.trials} insertion(s) into {tissue.name} at {args.depth:g} mm: tip y "
           f"{tips[:, 1].mean():.3f} ± {tips[:, 1].std():.3f} mm, x {tips[:, 0].mean():.3f} ± {tips[:, 0].std():.3f} mm")
-    print(f"wrote {out}/ (needle.json with {args.calibration} calibration, trial_*/fbg.txt, truth_*.csv, trials.csv)")
-    return 0
+    print(f"wrote {args.output}/ (needle.json with {args.calibration} calibration, trial_*/fbg.txt, truth_*.csv, "
+          "trials.csv)")
 
 
 # ------------------------------------------------------------------------------------------- demo
@@ -234,6 +260,6 @@ def _demo(args) -> int:
 
     if args.trials < 2:
         raise NeedleShapeError(f"--trials must be >= 2 (statistics need two), got {args.trials}")
-    demo.run_demo(args.out, n_trials=args.trials, seed=args.seed, figures=not args.no_figures,
+    demo.run_demo(args.output, n_trials=args.trials, seed=args.seed, figures=not args.no_figures,
                   progress=None if args.quiet else sys.stderr)
     return 0

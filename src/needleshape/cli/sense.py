@@ -11,7 +11,7 @@ import sys
 import numpy as np
 
 from .. import fbg
-from .._io import atomic_write_text, check_output_path
+from .._io import atomic_write_text, check_outputs
 from ..methods import DEFAULT_METHOD, METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
@@ -21,8 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sense", help="needle shape from an FBG recording",
         description="Estimate the inserted needle's shape from FBG wavelengths (eqs. 1-9 of Kim et al.).")
-    p.add_argument("needle", metavar="NEEDLE", help="needle file (the lab's JSON or needleshape's own)")
     p.add_argument("fbg", metavar="FBG", help="recording: interrogator log or CSV with CH{c}_AA{a} columns")
+    p.add_argument("--needle", required=True, metavar="NEEDLE.json", help="needle file (the lab's JSON or needleshape's own)")
     p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's reference wavelengths)")
     p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: the recording's depth_mm column")
     p.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle theta0 (deg), R(0) = Rot_x(theta0)")
@@ -66,10 +66,10 @@ def run(args: argparse.Namespace) -> int:
         raise NeedleShapeError(f"--ds: the integration step must be > 0 mm, got {args.ds}")
     if args.depth is not None and not (math.isfinite(args.depth) and args.depth > 0):
         raise DepthError(f"--depth: the insertion depth must be > 0 mm, got {args.depth}")
+    inputs = [args.needle, args.fbg, args.reference, args.tissue_file, args.rotations_file]
+    check_outputs(inputs, [args.output, args.params_json])
+    out, pjson = args.output, args.params_json
     needle = Needle.from_file(args.needle)
-    inputs = [args.needle, args.fbg, args.reference]
-    out = check_output_path(args.output, inputs) if args.output else None
-    pjson = check_output_path(args.params_json, inputs) if args.params_json else None
     rec = fbg.read_recording(args.fbg, needle.n_channels, needle.n_aa)
     if args.reference:
         # a grating lost in every sample averages to NaN, which the decoder refuses, naming it

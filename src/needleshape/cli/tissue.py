@@ -8,43 +8,53 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from .. import fbg
 from .. import tissue as tm
-from .._io import atomic_write_text, check_output_path
+from .._io import atomic_folder, atomic_write_text, check_outputs
 from ..baselines import METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle
+from ._args import LoadAction
 
 
-def tissue_argument(spec: str) -> tm.Tissue:
-    """argparse ``type=`` for ``--tissue TISSUE.json|PRESET``."""
-    try:
-        return tm.load_tissue(spec)
-    except NeedleShapeError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+#: The simulator's physical phantoms (``needleshape simulate --tissue``), named here to point users
+#: who give one to ``sense`` at the model presets measured in it.
+PHANTOMS = ("soft", "hard", "soft-hard")
+
+TISSUE_HELP = ("model tissue (eq. 3): each layer's kappa_c (1/mm at 90 mm) and thickness (mm). A tissue JSON "
+               f"file, or a preset: {', '.join(tm.PRESETS)} = the paper's Table II kappa_c measured in the soft, "
+               "hard or soft-hard (layer boundary at 45 mm) phantom with the jig or the beam calibration. "
+               "kappa_c fixed, omega_init fitted (lie-group method only; default: one layer, kappa_c fitted)")
 
 
-def rotations_argument(spec: str) -> tm.Rotations:
-    """argparse ``type=`` for ``--rotations "60:180"|FILE``."""
-    try:
-        return tm.load_rotations(spec)
-    except NeedleShapeError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+def model_tissue_hint(text: str) -> str | None:
+    """A clearer message when a simulator phantom name is given where a model tissue is wanted."""
+    if text in PHANTOMS:
+        return (f"{text!r} is a simulator phantom (needleshape simulate --tissue); the model needs kappa_c values: "
+                f"give {text}-jig or {text}-beam (Table II, jig or beam calibration) or a model tissue JSON file")
+    return None
 
 
 def add_model_options(p: argparse.ArgumentParser) -> None:
-    """``--tissue``, ``--rotations`` and ``--fit-kappa-c`` (lie-group model only)."""
-    p.add_argument("--tissue", type=tissue_argument, metavar="TISSUE",
-                   help=f"layered tissue: a tissue JSON file or a preset ({', '.join(tm.PRESETS)}); "
-                        "kappa_c fixed at its values, omega_init fitted (lie-group method only)")
-    p.add_argument("--rotations", type=rotations_argument, metavar="DEPTH:DEG[,...]|FILE",
-                   help="needle rotations during insertion: at insertion depth DEPTH (mm) turned by DEG about its axis, "
-                        "e.g. 60:180 (lie-group method only; see docs/tissue.md)")
+    """``--tissue``, ``--rotations`` and ``--fit-kappa-c`` (lie-group model only).
+
+    ``args.tissue``/``args.rotations`` are parsed values; ``args.tissue_file``/``args.rotations_file``
+    the files they came from (None for a preset or an inline list), for the output checks.
+    """
+    p.add_argument("--tissue", action=LoadAction, loader=tm.load_tissue, hint=model_tissue_hint, default=None,
+                   metavar="PRESET|TISSUE.json", help=TISSUE_HELP)
+    p.add_argument("--rotations", action=LoadAction, loader=tm.load_rotations, default=None,
+                   metavar="DEPTH:DEG[,...]|FILE",
+                   help="needle rotations during insertion: at insertion depth DEPTH (mm) turned by DEG (deg) about "
+                        "its axis, e.g. 60:180, or a file of such events (lie-group method only; default: none; "
+                        "`needleshape docs tissue`)")
     p.add_argument("--fit-kappa-c", action="store_true",
-                   help="with --tissue: fit every reached layer's kappa_c too, instead of fixing them")
+                   help="with --tissue: fit every reached layer's kappa_c too, instead of fixing them (default: fixed)")
+    p.set_defaults(tissue_file=None, rotations_file=None)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,8 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "fit-theta0", help="fit the initial rotation angle theta0 to ground-truth points",
         description="Fit theta0 (R(0) = Rot_x(theta0)) of one or more trials by minimising the RMSE (eq. 10) "
                     "between the model shape and ground-truth points (Kim et al., Fig. 8 and Table V).")
-    p.add_argument("needle", metavar="NEEDLE", help="needle file")
     p.add_argument("fbg", metavar="FBG", nargs="+", help="recording(s), one per trial")
+    p.add_argument("--needle", required=True, metavar="NEEDLE.json", help="needle file (the lab's JSON or needleshape's own)")
     p.add_argument("--truth", metavar="POINTS.csv", nargs="+", required=True,
                    help="ground truth per trial, in the order of FBG: CSV z_mm,y_mm (images) or x_mm,y_mm,z_mm")
     p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's)")
@@ -63,7 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_model_options(p)
     p.add_argument("--bound", type=float, default=10.0, metavar="DEG", help="search theta0 in [-DEG, DEG] (default 10)")
     p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
-    p.add_argument("--json", metavar="FILE", help="write the per-trial fits and the statistics as JSON")
+    p.add_argument("-o", "--output", type=Path, metavar="DIR",
+                   help="write theta0.json (per-trial fits, statistics) and shape_NN.csv (trial NN's shape at its "
+                        "fitted theta0) into DIR (created; a rerun replaces it whole)")
     p.set_defaults(handler=run)
 
 
@@ -97,13 +109,13 @@ def run(args: argparse.Namespace) -> int:
     if len(args.truth) != len(args.fbg):
         raise NeedleShapeError(f"{len(args.fbg)} recording(s) but {len(args.truth)} --truth file(s); give one truth per recording")
     needle = Needle.from_file(args.needle)
-    inputs = [args.needle, args.reference, *args.fbg, *args.truth]
-    out = check_output_path(args.json, inputs) if args.json else None
+    inputs = [args.needle, args.reference, *args.fbg, *args.truth, args.tissue_file, args.rotations_file]
+    check_outputs(inputs, [], records=[args.output])
     decode = fbg.CurvatureDecoder(needle, _reference(args, needle))
     if args.method != "lie-group" and (args.tissue is not None or args.rotations is not None):
         print(f"needleshape fit-theta0: note: --tissue/--rotations apply to the lie-group method only; "
               f"{args.method} ignores them", file=sys.stderr)
-    rows = []
+    rows, shapes = [], []
     from .. import evaluate  # scipy.interpolate: imported only when this command runs
 
     for i, (fbg_path, truth_path) in enumerate(zip(args.fbg, args.truth), start=1):
@@ -130,16 +142,24 @@ def run(args: argparse.Namespace) -> int:
                      "rmse_mm": fit.rmse_mm, "tip_error_mm": fit.tip_error_mm,
                      "method": args.method, "kappa_c_per_mm": _json_list(fit.result.kappa_c),
                      "w_init_per_mm": _json_list(fit.result.w_init)})
+        shapes.append(fit.result)
     stat = tm.theta0_statistics(r["theta0_deg"] for r in rows)
     lines = ["trial  theta0_deg   rmse_mm  tip_error_mm  fbg  truth"]
     lines += [f"{r['trial']:5d}  {r['theta0_deg']:10.4f}  {r['rmse_mm']:8.4f}  {r['tip_error_mm']:12.4f}  {r['fbg']}  {r['truth']}"
               for r in rows]
     std = f"{stat.std:.4f}" if stat.n > 1 else "-"
     lines.append(f"theta0: mean {stat.mean:.4f} deg, std {std} deg over {stat.n} trial(s)")
-    if out is not None:
+    if args.output is not None:
+        width = max(2, len(str(len(rows))))
+        for r in rows:
+            r["shape"] = f"shape_{r['trial']:0{width}d}.csv"
         payload = {"trials": rows, "theta0_deg": {"mean": stat.mean, "std": stat.std if stat.n > 1 else None, "n": stat.n},
                    "tissue": args.tissue.to_dict() if args.tissue is not None else None,
                    "rotations": args.rotations.to_text() if args.rotations is not None else None}
-        atomic_write_text(out, json.dumps(payload, indent=2) + "\n")
+        with atomic_folder(args.output, what="needleshape fit-theta0") as folder:
+            atomic_write_text(folder / "theta0.json", json.dumps(payload, indent=2) + "\n")
+            for r, shape in zip(rows, shapes):
+                evaluate.write_shape(folder / r["shape"], shape.s_mm, shape.positions_mm)
+        lines.append(f"wrote {args.output}/theta0.json and {len(rows)} shape(s) at the fitted theta0")
     sys.stdout.write("\n".join(lines) + "\n")
     return 0

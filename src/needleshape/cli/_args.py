@@ -1,0 +1,200 @@
+"""Typed, bounded command-line arguments shared by every sub-command.
+
+Each helper is an argparse ``type=``: it turns the text into a value or raises
+``argparse.ArgumentTypeError`` with the reason, and argparse prints one line naming the option
+(``needleshape bench: error: argument -n: 99999999999999999999 is out of range: must be 1 to 10000000``).
+Numbers are bounded on both sides, so a typo cannot ask for 1e20 samples or a 1e-12 mm step.
+
+Examples::
+
+    p.add_argument("--trials", type=integer(1, 10_000), default=10)
+    p.add_argument("--ds", type=real(1e-3, 10.0), default=0.5)
+    p.add_argument("--stale-after", type=real(0.0, 3600.0, lo_open=True))
+    p.add_argument("--port", type=port())
+    p.add_argument("--serve", type=host_port(default_host="127.0.0.1"))
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+from collections.abc import Callable
+from typing import Any
+
+from ..errors import NeedleShapeError
+
+__all__ = ["integer", "real", "port", "host_port", "split_host_port", "checked", "LoadAction"]
+
+_INT = re.compile(r"^[+-]?\d{1,30}$")
+
+
+def _show(text: str, limit: int = 40) -> str:
+    return repr(text if len(text) <= limit else text[:limit] + "...")
+
+
+def _bound(lo_open: bool, hi_open: bool, lo: float | None, hi: float | None) -> str:
+    left = "any" if lo is None else f"{lo:g}"
+    right = "any" if hi is None else f"{hi:g}"
+    if lo is not None and hi is not None:
+        a = "more than" if lo_open else "from"
+        b = "less than" if hi_open else "to"
+        return f"{a} {left} {b} {right}"
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {left}"
+    return f"{'<' if hi_open else '<='} {right}"
+
+
+def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
+    """A whole number in ``[lo, hi]`` (``None``: unbounded on that side).
+
+    Accepts plain digits only (``12``, not ``1e3`` or ``12.0``): a count is never a float.
+    """
+
+    def parse(text: str) -> int:
+        t = text.strip()
+        if not _INT.match(t):
+            raise argparse.ArgumentTypeError(f"{_show(text)} is not a whole number")
+        value = int(t)
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"{_show(text)} is out of range: must be {_bound(False, False, lo, hi)}")
+        return value
+
+    parse.__name__ = "integer"  # argparse names the type in its own messages
+    return parse
+
+
+def real(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+         hi_open: bool = False) -> Callable[[str], float]:
+    """A finite number in ``[lo, hi]`` (``lo_open``/``hi_open``: the bound itself is excluded).
+
+    NaN and infinities are refused always: a bound that NaN slips past is no bound.
+    """
+
+    def parse(text: str) -> float:
+        if len(text) > 64:
+            raise argparse.ArgumentTypeError(f"{_show(text)} is not a number")
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{_show(text)} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{_show(text)} is not a finite number")
+        if (lo is not None and (value < lo or (lo_open and value == lo))) or (
+                hi is not None and (value > hi or (hi_open and value == hi))):
+            raise argparse.ArgumentTypeError(
+                f"{_show(text)} is out of range: must be {_bound(lo_open, hi_open, lo, hi)}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def port(*, allow_zero: bool = False) -> Callable[[str], int]:
+    """A TCP/UDP port 1-65535 (``allow_zero``: 0 asks the system for a free one)."""
+    inner = integer(0 if allow_zero else 1, 65535)
+
+    def parse(text: str) -> int:
+        try:
+            return inner(text)
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentTypeError(f"{exc} (a port is {0 if allow_zero else 1}-65535)") from None
+
+    parse.__name__ = "port"
+    return parse
+
+
+def split_host_port(text: str, *, default_port: int | None = None) -> tuple[str, int]:
+    """``HOST:PORT`` or ``[IPv6]:PORT`` into (host, port); NeedleShapeError if malformed."""
+    t = text.strip()
+    if len(t) > 300 or not t:
+        raise NeedleShapeError(f"{_show(text)}: expected HOST:PORT")
+    if t.startswith("["):
+        end = t.find("]")
+        if end < 0:
+            raise NeedleShapeError(f"{_show(text)}: unclosed '[' in an IPv6 address (expected [ADDR]:PORT)")
+        host, rest = t[1:end], t[end + 1:]
+        if rest and not rest.startswith(":"):
+            raise NeedleShapeError(f"{_show(text)}: expected [ADDR]:PORT")
+        port_text = rest[1:] if rest else ""
+    else:
+        host, sep, port_text = t.rpartition(":")
+        if not sep:
+            host, port_text = t, ""
+        elif ":" in host:
+            raise NeedleShapeError(f"{_show(text)}: write an IPv6 address in brackets, e.g. [::1]:8765")
+    if not host or any(c.isspace() or c in "/@?#[]" for c in host):
+        raise NeedleShapeError(f"{_show(text)}: no valid host (expected HOST:PORT)")
+    if not port_text:
+        if default_port is None:
+            raise NeedleShapeError(f"{_show(text)}: no port (expected HOST:PORT)")
+        return host, default_port
+    try:
+        number = port()(port_text)
+    except argparse.ArgumentTypeError as exc:
+        raise NeedleShapeError(f"{_show(text)}: port {exc}") from None
+    return host, number
+
+
+def host_port(*, default_port: int | None = None, none: bool = False) -> Callable[[str], tuple[str, int] | None]:
+    """``HOST:PORT`` / ``[IPv6]:PORT`` as a (host, port) pair; ``none``: the word 'none' gives None."""
+
+    def parse(text: str):
+        if none and text.strip().lower() == "none":
+            return None
+        try:
+            return split_host_port(text, default_port=default_port)
+        except NeedleShapeError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = "address"
+    return parse
+
+
+def checked(fn: Callable[[str], Any], name: str = "value") -> Callable[[str], Any]:
+    """Wrap a parser that raises NeedleShapeError or ValueError into an argparse ``type=``.
+
+    The text itself is returned on success (e.g. ``checked(parse_url)`` validates a URL up front
+    and keeps the string for the command).
+    """
+
+    def parse(text: str):
+        try:
+            fn(text)
+        except (NeedleShapeError, ValueError) as exc:
+            msg = str(exc)
+            raise argparse.ArgumentTypeError(msg if text in msg else f"{_show(text)}: {msg}") from None
+        return text
+
+    parse.__name__ = name
+    return parse
+
+
+class LoadAction(argparse.Action):
+    """Parse an option with ``loader`` and also keep the file it named, for the output checks.
+
+    ``args.<dest>`` is the loaded value; ``args.<dest>_file`` the path when the text named an
+    existing file, else None (a preset name, an inline list). Errors are one line naming the option.
+    ``hint(text)`` may return a better message for a text that failed (e.g. a name from another
+    command's vocabulary).
+    """
+
+    def __init__(self, option_strings, dest, *, loader: Callable[[str], Any], hint: Callable[[str], str | None] | None = None,
+                 **kwargs) -> None:
+        self.loader, self.hint = loader, hint
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        text = str(values)
+        try:
+            value = self.loader(text)
+        except (NeedleShapeError, ValueError, OSError) as exc:
+            better = self.hint(text) if self.hint is not None else None
+            parser.error(f"argument {option_string}: {better or exc}")
+        setattr(namespace, self.dest, value)
+        try:
+            is_file = len(text) < 4096 and os.path.isfile(text)
+        except (OSError, ValueError):
+            is_file = False
+        setattr(namespace, f"{self.dest}_file", text if is_file else None)
