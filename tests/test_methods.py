@@ -58,7 +58,7 @@ def test_sense_and_bench_use_the_default(tmp_path, capsys):
 
     needle, fbg_log, ref = default_example()
     pj = tmp_path / "p.json"
-    assert main(["sense", needle, fbg_log, "--reference", ref, "--depth", "90", "-o", str(tmp_path / "s.csv"),
+    assert main(["sense", "--needle", needle, fbg_log, "--reference", ref, "--depth", "90", "-o", str(tmp_path / "s.csv"),
                  "--params-json", str(pj)]) == 0
     params = json.loads(pj.read_text())
     assert params["method"] == methods.DEFAULT_METHOD
