@@ -31,6 +31,12 @@ wavelength shifts with the needle's physical strain map (the paper's C_i for the
 adds a temperature drift common to the gratings of an AA and interrogator noise, and writes the
 lab's interrogator log. :func:`miscalibrate` simulates the jig or beam-theory calibration of the
 needle to give the needle file a realistic calibration error.
+
+A second truth model of a different kind, :func:`solve_path` (truth model B, ``docs/accuracy.md``), is
+kinematic: the bevel tip cuts a path of layer-dependent curvature and the shaft lies on the path cut
+so far (history dependent, a small elastic relaxation, curvature at the tip). The rod above gains
+needle rotations during the insertion and a foundation towards a path already cut
+(:class:`RestPath`) for the accuracy families of :mod:`needleshape.accuracy`.
 """
 
 from __future__ import annotations
@@ -39,10 +45,12 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 from scipy.integrate import solve_bvp
+from scipy.optimize import brentq
 
 from . import fbg
 from ._io import display_path, read_json
@@ -51,7 +59,8 @@ from .errors import InputFileError, NeedleShapeError
 
 __all__ = [
     "TissueLayer", "Tissue", "TISSUES", "tissue_preset", "load_physical_tissue", "Insertion", "sample_insertion",
-    "RodSimulation", "solve_rod", "simulate_insertion", "grating_curvatures", "fbg_samples",
+    "RodSimulation", "RestPath", "solve_rod", "simulate_insertion", "PathSimulation", "path_curvature", "solve_path",
+    "grating_curvatures", "fbg_samples",
     "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths", "Trial", "simulate_trials",
     "trial_row", "write_trial",
 ]
@@ -299,10 +308,7 @@ class RodSimulation:
 
         The needle is clamped in the guide before the insertion point, so it is straight there.
         """
-        s = np.asarray(s_mm, dtype=float)
-        out = np.stack([np.interp(s, self.s_mm, self.curvature[:, i]) for i in range(3)], axis=-1)
-        out[s < 0] = 0.0
-        return out
+        return _curvature_at(self.s_mm, self.curvature, s_mm)
 
 
 def _smooth_layers(tissue: Tissue, values: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -313,8 +319,93 @@ def _smooth_layers(tissue: Tissue, values: np.ndarray, z: np.ndarray) -> np.ndar
     return out
 
 
+def _rot_z(angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _hat(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _step(w: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact step of r' = R e3, R' = R [w]x over h for a constant body curvature w.
+
+    Returns (exp(h [w]x), integral_0^h exp(t [w]x) e3 dt), both in the body frame at the step's start.
+    """
+    k = float(np.linalg.norm(w))
+    wx = _hat(w)
+    wx2 = wx @ wx
+    if k * h < 1e-6:  # series: avoids 0/0 for a straight step
+        rot = np.eye(3) + h * wx + 0.5 * h**2 * wx2
+        disp = (h * np.eye(3) + 0.5 * h**2 * wx + h**3 / 6.0 * wx2)[:, 2]
+    else:
+        th = k * h
+        rot = np.eye(3) + math.sin(th) / k * wx + (1.0 - math.cos(th)) / k**2 * wx2
+        disp = (h * np.eye(3) + (1.0 - math.cos(th)) / k**2 * wx + (th - math.sin(th)) / k**3 * wx2)[:, 2]
+    return rot, disp
+
+
+def _arc(r0: np.ndarray, w: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 3) and frames (N, 3, 3) of the constant-curvature rod from R(0) = r0, r(0) = 0."""
+    steps = [_step(w, float(sj)) for sj in s]
+    return (np.array([r0 @ d for _, d in steps]), np.array([r0 @ rot for rot, _ in steps]))
+
+
+def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-12:
+        raise NeedleShapeError("simulation: a rest path turns back by 180 deg")
+    vx = _hat(v)
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+@dataclass(frozen=True, eq=False)
+class RestPath:
+    """A path in the insertion frame that the tissue's foundation pulls the shaft towards.
+
+    Attributes
+    ----------
+    s_mm : ndarray, shape (N,)
+        Arclength along the path, from 0 (the insertion point).
+    positions_mm : ndarray, shape (N, 3)
+    tangents : ndarray, shape (N, 3)
+        Unit tangents. Beyond the last point the path goes on straight along the last tangent.
+    """
+
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    tangents: np.ndarray
+
+    def at(self, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points and unit tangents at arclengths ``s_mm``, each shape (3, len(s))."""
+        s = np.atleast_1d(np.asarray(s_mm, float))
+        end = self.s_mm[-1]
+        inside = np.minimum(s, end)
+        pts = np.stack([np.interp(inside, self.s_mm, self.positions_mm[:, i]) for i in range(3)])
+        tan = np.stack([np.interp(inside, self.s_mm, self.tangents[:, i]) for i in range(3)])
+        tan /= np.linalg.norm(tan, axis=0)
+        pts = pts + tan * np.maximum(s - end, 0.0)
+        return pts, tan
+
+    @classmethod
+    def arc(cls, r0: np.ndarray, w_body: np.ndarray, length_mm: float, ds_mm: float = 0.1) -> RestPath:
+        """The circular arc of constant body curvature ``w_body`` (1/mm) from r = 0, R = r0."""
+        s = np.linspace(0.0, length_mm, max(2, int(math.ceil(length_mm / ds_mm)) + 1))
+        pos, frames = _arc(np.asarray(r0, float), np.asarray(w_body, float), s)
+        return cls(s, pos, frames[:, :, 2])
+
+    @classmethod
+    def of(cls, sim) -> RestPath:
+        """The centreline of a solved needle (:class:`RodSimulation` or :class:`PathSimulation`)."""
+        return cls(np.asarray(sim.s_mm, float), np.asarray(sim.positions_mm, float), np.asarray(sim.frames)[:, :, 2])
+
+
 def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None = None,
               insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
+              rotations=None, rest_path: RestPath | None = None,
               ds_mm: float = 0.25, tol: float = 1e-6) -> RodSimulation:
     """Solve the clamped Kirchhoff rod in tissue (a boundary-value problem).
 
@@ -330,7 +421,20 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         theta0, bevel angle and load scales of this trial (default: none of them).
     tip_moment_body_nmm : sequence of 3 floats
         An extra moment applied at the tip, in the tip's body frame (N mm); for validation (a pure end
-        moment bends the rod into an exact circular arc).
+        moment bends the rod into an exact circular arc); the bevel's moment in the path-following
+        family.
+    rotations : needleshape.tissue.Rotations, optional
+        Needle rotations during the insertion (S-shapes). The tissue around arclength s was cut while
+        the tip was at depth s, with the bevel turned by alpha(s); its load keeps that direction, so in
+        the body frame at depth L the load direction is d(s) = -(sin(phi - beta), cos(phi - beta), 0),
+        beta(s) = alpha(s) - alpha(L) (blended over ``transition_mm`` at each event), and the base
+        frame is R(0) = Rot_x(theta0) Rot_z(alpha(L)) (``docs/conventions.md``).
+    rest_path : RestPath, optional
+        Where the foundation pulls the shaft: the point at arclength s towards the rest path's point at
+        s, laterally to its tangent. Default: the guide's axis (s t0, the path a straight needle would
+        cut), so theta0 alone loads nothing. The path-following family uses the arc the bevel cut
+        (:meth:`RestPath.arc`), the S-shape family the shape at the depth of the rotation
+        (:meth:`RestPath.of`): the tissue holds the shaft on the channel already cut.
     ds_mm : float
         Spacing of the output grid (mm).
     tol : float
@@ -352,7 +456,9 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         raise NeedleShapeError(f"simulation: stiffness must be positive, got {b.tolist()}")
     ins = insertion or Insertion()
     length = float(depth_mm)
-    r0 = rot_x(ins.theta0_rad)
+    has_rot = rotations is not None and len(rotations) > 0
+    alpha_l = float(rotations.angle_at(length)) if has_rot else 0.0
+    r0 = rot_x(ins.theta0_rad) @ _rot_z(alpha_l)
     t0 = r0[:, 2]
     if tissue is None:
         q_layer = k_layer = f_layer = np.zeros(1)
@@ -366,8 +472,28 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         tissue_name = tissue.name
         blend = lambda v, z: _smooth_layers(tissue, np.asarray(v, float), z)  # noqa: E731
     # load direction in the body frame: towards -y (the bevel side, conventions) turned by the bevel angle
-    d_body = -np.array([math.sin(ins.bevel_angle_rad), math.cos(ins.bevel_angle_rad), 0.0])
+    phi = ins.bevel_angle_rad
+    d_body = -np.array([math.sin(phi), math.cos(phi), 0.0])
     tip_m = np.asarray(tip_moment_body_nmm, dtype=float).reshape(3)
+    width = tissue.transition_mm if tissue is not None else 0.5
+    if has_rot:
+        ev_d, ev_a = np.asarray(rotations.depths_mm, float), np.asarray(rotations.angles_rad, float)
+
+        def d_of_s(s):
+            # beta(s) = alpha(s) - alpha(L), each event blended with a tanh step so the BVP stays smooth
+            beta = (ev_a[:, None] * 0.5 * (1.0 + np.tanh((s[None, :] - ev_d[:, None]) / width))).sum(axis=0) - alpha_l
+            return -np.array([np.sin(phi - beta), np.cos(phi - beta), np.zeros_like(s)])
+    else:
+        def d_of_s(s):
+            return np.broadcast_to(d_body[:, None], (3, np.size(s)))
+    if rest_path is None:
+        def lateral_of(p, s):
+            return p - np.outer(t0, t0 @ p)
+    else:
+        def lateral_of(p, s):
+            pts, tan = rest_path.at(s)
+            v = p - pts
+            return v - tan * np.einsum("ik,ik->k", tan, v)
 
     def make(load: float):
         def fun(s, y):
@@ -382,18 +508,18 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
             drot[:, 1] = rot[:, 2] * w[0] - rot[:, 0] * w[2]
             drot[:, 2] = rot[:, 0] * w[1] - rot[:, 1] * w[0]
             z = y[2]
-            direction = np.einsum("ijk,j->ik", rot, d_body)
+            direction = np.einsum("ijk,jk->ik", rot, d_of_s(s))
             f = load * blend(q_layer, z) * direction
             # the foundation resists displacement away from the guide's axis t0 (the path a straight
-            # needle would cut), so theta0 alone tilts the needle without loading it
-            lateral = y[:3] - np.outer(t0, t0 @ y[:3])
-            f -= load * blend(k_layer, z) * lateral
+            # needle would cut), so theta0 alone tilts the needle without loading it; or away from the
+            # path already cut (rest_path)
+            f -= load * blend(k_layer, z) * lateral_of(y[:3], s)
             dm = -np.cross(dr, nf, axis=0)
             return np.concatenate([dr, drot.reshape(9, m), -f, dm])
 
         def bc(ya, yb):
             rot_l = yb[3:12].reshape(3, 3)
-            f_tip = load * blend(f_layer, np.array([yb[2]]))[0] * (rot_l @ d_body)
+            f_tip = load * blend(f_layer, np.array([yb[2]]))[0] * (rot_l @ d_of_s(np.array([length]))[:, 0])
             return np.concatenate([ya[:3], ya[3:12] - r0.ravel(), yb[12:15] - f_tip,
                                    yb[15:18] - load * (rot_l @ tip_m)])
 
@@ -404,6 +530,12 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
     y = np.zeros((18, n0))
     y[:3] = np.outer(r0[:, 2], s_init)
     y[3:12] = r0.ravel()[:, None]
+    if rest_path is not None:
+        # start on the rest path: Newton from the straight needle may be far from it
+        pts, tan = rest_path.at(s_init)
+        y[:3] = pts
+        for j in range(n0):
+            y[3:12, j] = (_align(t0, tan[:, j]) @ r0).ravel()
     guess = (s_init, y)
     sol = None
     # continuation in the load: try the full load first, then ramp up if Newton fails
@@ -445,8 +577,183 @@ def simulate_insertion(needle, tissue: Tissue, depth_mm: float, insertion: Inser
     return solve_rod(needle.stiffness, depth_mm, tissue, insertion, **kwargs)
 
 
+# ---------------------------------------------------------------------------------------- truth model B
+@dataclass(frozen=True, eq=False)
+class PathSimulation:
+    """A needle lying on the path its tip cut (truth model B), on a uniform arclength grid.
+
+    The same attributes as :class:`RodSimulation` where they mean the same (no forces: the model is
+    kinematic), so :func:`grating_curvatures`, :func:`truth_3d` and :func:`image_truth` take either.
+
+    Attributes
+    ----------
+    depth_mm : float
+    s_mm : ndarray, shape (N,)
+    positions_mm : ndarray, shape (N, 3)
+    frames : ndarray, shape (N, 3, 3)
+    curvature : ndarray, shape (N, 3)
+        Body curvature of the shaft at depth L (1/mm), relaxation included; torsion 0.
+    cut_curvature : ndarray, shape (N, 3)
+        Curvature of the path as cut (no relaxation), in the same body frame (1/mm).
+    theta0_rad : float
+    tissue : str
+    relaxation : float
+    """
+
+    depth_mm: float
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    frames: np.ndarray
+    curvature: np.ndarray
+    cut_curvature: np.ndarray
+    theta0_rad: float
+    tissue: str
+    relaxation: float = 0.0
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Tip position r(L), shape (3,)."""
+        return self.positions_mm[-1]
+
+    def curvature_at(self, s_mm: np.ndarray) -> np.ndarray:
+        """w at arclengths ``s_mm`` (linear interpolation; 0 outside the tissue, s < 0)."""
+        return _curvature_at(self.s_mm, self.curvature, s_mm)
+
+
+def _curvature_at(grid_s: np.ndarray, curvature: np.ndarray, s_mm: np.ndarray) -> np.ndarray:
+    s = np.asarray(s_mm, dtype=float)
+    out = np.stack([np.interp(s, grid_s, curvature[:, i]) for i in range(3)], axis=-1)
+    out[s < 0] = 0.0  # clamped in the guide before the insertion point: straight
+    return out
+
+
+@lru_cache(maxsize=64)
+def _path_curvature(layer: TissueLayer, stiffness: tuple, depth_mm: float) -> float:
+    rod = solve_rod(np.array(stiffness), depth_mm, Tissue("equivalent", (replace(layer, thickness_mm=math.inf),)))
+    defl = float(np.hypot(rod.tip_mm[0], rod.tip_mm[1]))
+    if defl <= 0:
+        return 0.0
+    # the arc of curvature k through the insertion point deflects its end by (1 - cos kL) / k
+    return float(brentq(lambda k: (1.0 - math.cos(k * depth_mm)) / k - defl, 1e-12, math.pi / depth_mm))
+
+
+def path_curvature(layer: TissueLayer, stiffness: Sequence[float], *, depth_mm: float = 90.0) -> float:
+    """Curvature (1/mm) of the path a bevel cuts in ``layer`` (truth model B).
+
+    Chosen so that the two truth models agree on the size of the deflection: the arc of this
+    curvature deflects its tip at ``depth_mm`` as much as model A's rod (``stiffness``) in the layer
+    with its mean loads, theta0 = 0 and the bevel at 0. A stiffer needle therefore cuts a straighter
+    path, as a stiffer rod deflects less.
+    """
+    return _path_curvature(layer, tuple(float(x) for x in np.asarray(stiffness, float).reshape(3)), float(depth_mm))
+
+
+def solve_path(depth_mm: float, curvature_per_mm: Sequence[float], tissue: Tissue | None = None,
+               insertion: Insertion | None = None, *, rotations=None, relaxation: float = 0.0,
+               relaxation_length_mm: float = 20.0, ds_mm: float = 0.1) -> PathSimulation:
+    """Truth model B: the shaft lies on the path its bevel tip cut (kinematic, history dependent).
+
+    While the tip advances through layer i (the slab of ``tissue`` containing the tip's z) it cuts a
+    path of curvature ``k_i = curvature_per_mm[i] * insertion.load_scale[i]`` towards the bevel side;
+    the bevel is turned by the bevel angle phi and by the rotations alpha(s) applied so far. In the
+    frame that never turned, the path's body curvature and the path are
+
+        w_c(s) = k(z(s)) [cos(alpha(s) - phi), sin(alpha(s) - phi), 0],
+        Q' = Q [w_c]x,  p' = Q e3,  Q(0) = Rot_x(theta0),  p(0) = 0,
+
+    and the layer is the one containing the path's own z(s) (so layers are slabs in z, as in model A).
+    At depth L the inserted shaft is the path cut up to L, seen by the FBGs in their turned frame, and
+    relaxed elastically a little where it was cut long ago:
+
+        w(s) = Rot_z(-alpha(L)) w_c(s) g(s),   g(s) = 1 - rho (1 - exp(-(L - s) / ell)),
+        R' = R [w]x,  r' = R e3,  R(0) = Rot_x(theta0) Rot_z(alpha(L)),  r(0) = 0.
+
+    With rho = 0 the shaft at depth L is exactly the path (r(s) = p(s)): the shape at a shallower depth
+    is the first part of the shape at a deeper one. g(L) = 1: the curvature at the tip is the cut
+    curvature, not 0 as in a free-ended rod. Torsion is 0 (the path is torsion-free in the body frame
+    it was cut in).
+
+    Parameters
+    ----------
+    depth_mm : float
+        Insertion depth L (mm).
+    curvature_per_mm : sequence of float
+        Nominal path curvature per tissue layer (1/mm), e.g. :func:`path_curvature` of each layer.
+    tissue : Tissue, optional
+        Gives the layer boundaries (z) and the name; None: one layer.
+    insertion : Insertion, optional
+        theta0, bevel angle phi, per-layer scale of the curvature (trial-to-trial variation).
+    rotations : needleshape.tissue.Rotations, optional
+        Needle rotations during the insertion; a 180 deg turn flips the sign of the curvature cut after it.
+    relaxation, relaxation_length_mm : float
+        rho (0 <= rho < 1) and ell (mm) of the elastic relaxation.
+    ds_mm : float
+        Integration step (mm); each step is exact for its (piecewise constant) curvature.
+
+    Returns
+    -------
+    PathSimulation
+    """
+    if not (math.isfinite(depth_mm) and depth_mm > 0):
+        raise NeedleShapeError(f"simulation: insertion depth must be > 0 mm, got {depth_mm!r}")
+    if not (0.0 <= relaxation < 1.0 and relaxation_length_mm > 0):
+        raise NeedleShapeError(f"simulation: relaxation must lie in [0, 1) and its length be > 0, got "
+                               f"{relaxation!r}, {relaxation_length_mm!r}")
+    ins = insertion or Insertion()
+    n_layers = 1 if tissue is None else len(tissue.layers)
+    k_layer = np.asarray(curvature_per_mm, float).reshape(-1)
+    if k_layer.size != n_layers or not np.all(np.isfinite(k_layer)):
+        raise NeedleShapeError(f"simulation: need {n_layers} finite path curvature(s), got {k_layer.tolist()}")
+    k_layer = k_layer * np.broadcast_to(np.asarray(ins.load_scale, float), (n_layers,))
+    bounds = np.zeros(0) if tissue is None else tissue.boundaries_mm
+    has_rot = rotations is not None and len(rotations) > 0
+    alpha = (lambda s: float(rotations.angle_at(s))) if has_rot else (lambda s: 0.0)  # noqa: E731
+    length = float(depth_mm)
+    alpha_l = alpha(length)
+    n = max(2, int(math.ceil(length / ds_mm)))
+    h = length / n
+    s = np.linspace(0.0, length, n + 1)
+    phi = ins.bevel_angle_rad
+    to_body = _rot_z(-alpha_l)  # never-turned body frame -> the FBGs' frame at depth L
+
+    def cut(s_j: float, z_j: float) -> np.ndarray:
+        k = k_layer[int(np.searchsorted(bounds, z_j, side="right"))]
+        a = alpha(s_j) - phi
+        return k * np.array([math.cos(a), math.sin(a), 0.0])
+
+    def relax(s_j: float) -> float:
+        return 1.0 - relaxation * (1.0 - math.exp(-(length - s_j) / relaxation_length_mm))
+
+    q = rot_x(ins.theta0_rad)  # the path's frame (never turned)
+    p = np.zeros(3)
+    rr = q @ _rot_z(alpha_l)  # the shaft's frame
+    r = np.zeros(3)
+    pos = np.empty((n + 1, 3))
+    frames = np.empty((n + 1, 3, 3))
+    pos[0], frames[0] = r, rr
+    for j in range(n):
+        sm_ = (j + 0.5) * h
+        z_mid = p[2] + 0.5 * h * q[2, 2]  # where the tip was half a step on: its layer
+        wc = cut(sm_, z_mid)
+        rot, disp = _step(wc, h)
+        p = p + q @ disp
+        q = q @ rot
+        rot, disp = _step(relax(sm_) * (to_body @ wc), h)
+        r = r + rr @ disp
+        rr = rr @ rot
+        pos[j + 1], frames[j + 1] = r, rr
+    # curvature on the nodes, for grating averages: the path's at the node's z (the shaft's z differs by
+    # the relaxation only)
+    cut_w = np.array([to_body @ cut(float(sj), float(zj)) for sj, zj in zip(s, pos[:, 2])])
+    w = cut_w * np.array([relax(float(sj)) for sj in s])[:, None]
+    u, _, vt = np.linalg.svd(frames)
+    return PathSimulation(depth_mm=length, s_mm=s, positions_mm=pos, frames=u @ vt, curvature=w, cut_curvature=cut_w,
+                          theta0_rad=float(ins.theta0_rad), tissue="none" if tissue is None else tissue.name,
+                          relaxation=float(relaxation))
+
+
 # ---------------------------------------------------------------------------------------- FBG forward model
-def grating_curvatures(sim: RodSimulation, needle, *, grating_length_mm: float = 5.0,
+def grating_curvatures(sim: RodSimulation | PathSimulation, needle, *, grating_length_mm: float = 5.0,
                        n_points: int = 9) -> np.ndarray:
     """Curvature each AA's gratings see: the true (w1, w2) averaged over the grating length.
 
@@ -620,7 +927,7 @@ def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repea
 
 
 # ---------------------------------------------------------------------------------------- ground truth
-def image_truth(sim: RodSimulation, rng: np.random.Generator | None = None, *, spacing_mm: float = 1.0,
+def image_truth(sim: RodSimulation | PathSimulation, rng: np.random.Generator | None = None, *, spacing_mm: float = 1.0,
                 noise_mm: float = 0.05) -> np.ndarray:
     """In-plane ground truth as image analysis gives it: (z, y) at uniform z, with pixel noise.
 
@@ -649,7 +956,7 @@ def image_truth(sim: RodSimulation, rng: np.random.Generator | None = None, *, s
     return pts
 
 
-def truth_3d(sim: RodSimulation, *, spacing_mm: float = 1.0) -> np.ndarray:
+def truth_3d(sim: RodSimulation | PathSimulation, *, spacing_mm: float = 1.0) -> np.ndarray:
     """Exact 3D ground truth (as from CT): (x, y, z) at uniform arclength; shape (M, 3)."""
     s = np.arange(0.0, sim.depth_mm, spacing_mm)
     s = np.append(s, sim.depth_mm) if sim.depth_mm - s[-1] > 1e-9 else s

@@ -1,0 +1,809 @@
+"""Accuracy on held-out simulated insertions: families of insertions, two truth models, a table.
+
+Every accuracy claim of needleshape is checked here on two truth models that differ in kind
+(``docs/accuracy.md``):
+
+``"A"``, the Kirchhoff rod (:func:`needleshape.simulate.solve_rod`)
+    a clamped, free-ended elastic rod loaded by the tissue (distributed load, Winkler foundation,
+    bevel force); quasi-static, no memory of the path the tip cut.
+``"B"``, path following (:func:`needleshape.simulate.solve_path`)
+    kinematic: the bevel tip cuts a path whose curvature is set by the bevel and the local tissue,
+    and the inserted shaft lies on the path cut so far (history dependent), relaxed a little.
+
+A :class:`Case` carries what an estimator may use (the needle file with its calibration error,
+the decoded curvatures, the depth, theta0, rotations and tissue model where the family has them,
+the raw wavelengths) and, apart in :attr:`Case.truth`, what it must not (the true centreline).
+
+    cases = draw_cases("paper-90", "A", n=20, seed=0)
+    ev = evaluate({"lie-group": lie_group, "interpolation": interpolation}, cases)
+    print(accuracy_table(ev))
+
+Drawn cases are cached on disk (one ``.npz`` per case) under ``cache_dir`` or
+``$NEEDLESHAPE_ACCURACY_CACHE``: the rod solves are the slow part. ``python -m needleshape.accuracy``
+writes the table into ``docs/accuracy.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import inspect
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from . import fbg
+from . import simulate as sm
+from . import tissue as tm
+from .errors import NeedleShapeError
+from .needle import Needle, example_needle
+from .rod import rot_x
+
+__all__ = [
+    "Family", "FAMILIES", "TRUTH_MODELS", "families", "CaseTruth", "Case", "draw_cases", "draw_case",
+    "lie_group", "interpolation", "constant_curvature", "CURRENT_METHODS", "available_methods", "MethodSummary",
+    "Evaluation", "evaluate", "accuracy_table", "main",
+]
+
+#: Truth models: name -> one line.
+TRUTH_MODELS = {
+    "A": "Kirchhoff rod in tissue (clamped, free tip, loads; no memory of the path)",
+    "B": "path following (the shaft lies on the path the bevel cut; history dependent, small relaxation)",
+}
+#: Environment variable naming the cache folder of drawn cases.
+CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
+#: Bump when the drawing changes in a way the source hash below would miss.
+_DRAW_VERSION = 1
+
+# Simulation settings of every family unless it says otherwise (issue 10's measured table).
+GRATING_LENGTH_MM = 5.0
+NOISE_PM = 1.0
+CALIBRATION = "jig"  # 3 % per-AA scale error, 1.5 deg holder misalignment (simulate.miscalibrate)
+#: Nominal path curvature (1/mm) of the bevel in the path-following and S-shape families (radius 500 mm).
+BEVEL_CURVATURE_PER_MM = 0.002
+#: Foundation (N/mm^2) of the tissue channel that holds the shaft on its path in model A's
+#: path-following and S-shape families: a phantom of ~20 kPa; the shaft follows the channel beyond
+#: (4 EI / k)^(1/4) ~ 34 mm for the paper's needle.
+CHANNEL_FOUNDATION_N_PER_MM2 = 0.02
+#: Model B's elastic relaxation: rho and ell of simulate.solve_path.
+RELAXATION = 0.1
+RELAXATION_LENGTH_MM = 20.0
+#: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
+#: (the paper's Table II); the lie-group adapter fits kappa_c, so they only start it.
+_NOMINAL_KAPPA_C = {"soft": 0.0017, "hard": 0.0027}
+_TRUTH_SPACING_MM = 0.5
+
+
+@dataclass(frozen=True)
+class Family:
+    """One kind of insertion.
+
+    Attributes
+    ----------
+    name, description : str
+    needle : {"paper", "4aa"}
+        The paper's 3-AA needle (the bundled example) or the 3CH-4AA-0004 layout.
+    tissues : tuple of str
+        Built-in simulator tissues; each case draws one.
+    depth_mm : (float, float)
+        Uniform range of the insertion depth.
+    load_scale : float
+        Multiplies the tissue loads (A) and the path curvature (B).
+    noise_pm : float
+        Interrogator noise per peak (pm).
+    path_following : bool
+        The shaft follows the channel its bevel cut: in A a bevel moment at the tip and a foundation
+        towards the cut arc; in B the bevel's own curvature (:data:`BEVEL_CURVATURE_PER_MM`).
+    rotation : bool
+        A 180 deg needle rotation at 35-65 % of the depth (S-shape); the estimator is told it.
+    two_layers : bool
+        Two layers of random order and boundary depth; the estimator is told the layers.
+    """
+
+    name: str
+    description: str
+    needle: str = "paper"
+    tissues: tuple[str, ...] = ("soft", "hard")
+    depth_mm: tuple[float, float] = (90.0, 90.0)
+    load_scale: float = 1.0
+    noise_pm: float = NOISE_PM
+    path_following: bool = False
+    rotation: bool = False
+    two_layers: bool = False
+
+
+#: The families of issue 10, in table order.
+FAMILIES: dict[str, Family] = {f.name: f for f in (
+    Family("paper-90", "the paper's setting: its 3-AA needle in soft or hard tissue, L = 90 mm"),
+    Family("soft-hard", "the paper's soft-hard phantom (boundary at z = 45 mm), L = 90 mm, one-layer fit",
+           tissues=("soft-hard",)),
+    Family("depth-sweep", "soft or hard, L = 15-150 mm: 1-3 of the paper's AAs inside", depth_mm=(15.0, 150.0)),
+    Family("large-deflection", "3x load (A) / 3x curvature (B) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
+           tissues=("hard",), depth_mm=(100.0, 120.0), load_scale=3.0),
+    Family("noise-5pm", "the paper's setting with 5 pm interrogator noise", noise_pm=5.0),
+    Family("four-aa", "the 3CH-4AA-0004 layout (AAs 100, 65, 30, 10 mm from the tip), L = 60-150 mm: 2-4 AAs inside",
+           needle="4aa", depth_mm=(60.0, 150.0)),
+    Family("path-following", "the shaft lies on the arc its bevel cut (radius ~500 mm), curvature at the tip, "
+           "L = 60-120 mm", tissues=("soft",), depth_mm=(60.0, 120.0), path_following=True),
+    Family("s-shape", "a 180 deg needle rotation at 35-65 % of L = 80-120 mm (told to the estimator)",
+           tissues=("soft",), depth_mm=(80.0, 120.0), path_following=True, rotation=True),
+    Family("two-layers", "soft over hard or hard over soft, boundary at z = 25-55 mm, L = 70-120 mm "
+           "(layers told to the estimator)", depth_mm=(70.0, 120.0), two_layers=True),
+)}
+
+
+def families() -> dict[str, str]:
+    """Family name -> one-line description, in table order."""
+    return {name: f.description for name, f in FAMILIES.items()}
+
+
+# ------------------------------------------------------------------------------------------ cases
+@dataclass(frozen=True, eq=False)
+class CaseTruth:
+    """What the simulation knows and an estimator must not see.
+
+    Attributes
+    ----------
+    tip_mm : ndarray, shape (3,)
+        True tip, insertion frame.
+    s_mm : ndarray, shape (M,)
+        Arclength of the true centreline samples (0.5 mm apart, to the tip).
+    positions_mm : ndarray, shape (M, 3)
+        True centreline.
+    curvature : ndarray, shape (M, 3)
+        True body curvature at ``s_mm`` (1/mm), in the FBGs' frame at depth L.
+    aa_curvature : ndarray, shape (n_aa, 2)
+        Grating-averaged true curvature at each AA (what an exact, noiseless sensor reads), 1/mm.
+    bevel_angle_deg : float
+    load_scale : ndarray
+        Per-layer load (A) or curvature (B) scale of the trial.
+    """
+
+    tip_mm: np.ndarray
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    curvature: np.ndarray
+    aa_curvature: np.ndarray
+    bevel_angle_deg: float
+    load_scale: np.ndarray
+
+    @property
+    def tip_deflection_mm(self) -> float:
+        """Lateral distance of the true tip from the z axis (mm)."""
+        return float(np.hypot(self.tip_mm[0], self.tip_mm[1]))
+
+
+@dataclass(frozen=True, eq=False)
+class Case:
+    """One held-out insertion: the estimator's inputs, and the truth apart.
+
+    Attributes
+    ----------
+    family, truth_model : str
+    index : int
+        0-based case number within (family, truth model, seed).
+    seed : int
+    needle : Needle
+        The estimator's needle file: the simulated jig calibration (3 % error), reference wavelengths.
+    depth_mm : float
+    curvatures : ndarray, shape (n_aa, 2)
+        Decoded with ``needle`` from ``wavelengths_nm`` (1/mm); AAs outside the tissue read ~0.
+    wavelengths_nm : ndarray, shape (n_channels, n_aa)
+        One interrogator sample.
+    theta0_deg : float
+        The guide's true misalignment (a property of the set-up, given so the table isolates the
+        curvature model's error).
+    rotations : needleshape.tissue.Rotations or None
+    tissue : needleshape.tissue.Tissue or None
+        The estimator's tissue model (layers), where the family gives one.
+    noise_pm : float
+        Interrogator noise of the case (pm per peak), as an interrogator's data sheet states it.
+    truth : CaseTruth
+        Not for estimators.
+    """
+
+    family: str
+    truth_model: str
+    index: int
+    seed: int
+    needle: Needle
+    depth_mm: float
+    curvatures: np.ndarray
+    wavelengths_nm: np.ndarray
+    theta0_deg: float
+    rotations: tm.Rotations | None
+    tissue: tm.Tissue | None
+    noise_pm: float
+    truth: CaseTruth
+
+    @property
+    def label(self) -> str:
+        return f"{self.family}/{self.truth_model}/{self.index}"
+
+    @property
+    def reference_nm(self) -> np.ndarray:
+        """The unstrained wavelengths (those of the needle file), shape (n_channels, n_aa)."""
+        return self.needle.reference_wavelengths_nm
+
+
+def _needle_4aa() -> Needle:
+    """The 3CH-4AA-0004 needle (a copy of the lab's file, shared/data/needles, in the package data)."""
+    path = resources.files("needleshape") / "data" / "needles" / "needle_params_3CH-4AA-0004.json"
+    return Needle.from_file(Path(str(path)))
+
+
+_BASE_NEEDLES: dict[str, Needle] = {}
+
+
+def _physical_needle(kind: str) -> Needle:
+    if kind not in _BASE_NEEDLES:
+        base = example_needle() if kind == "paper" else _needle_4aa()
+        _BASE_NEEDLES[kind] = replace(base, reference_wavelengths_nm=sm.default_reference_wavelengths(base))
+    return _BASE_NEEDLES[kind]
+
+
+def _check(family: str, truth: str) -> Family:
+    if family not in FAMILIES:
+        raise NeedleShapeError(f"unknown family {family!r} (one of {', '.join(FAMILIES)})")
+    if truth not in TRUTH_MODELS:
+        raise NeedleShapeError(f"unknown truth model {truth!r} (one of {', '.join(TRUTH_MODELS)})")
+    return FAMILIES[family]
+
+
+def _sim_tissue(fam: Family, rng: np.random.Generator) -> tuple[sm.Tissue, tm.Tissue | None]:
+    """The simulator's tissue of one case, and the estimator's model of it (two-layer family only)."""
+    if fam.two_layers:
+        first, second = rng.permutation(["soft", "hard"])
+        z_star = float(rng.uniform(25.0, 55.0))
+        a, b = sm.TISSUES[first].layers[0], sm.TISSUES[second].layers[0]
+        sim_t = sm.Tissue(f"{first}-{second}", (replace(a, thickness_mm=z_star), b), bevel_angle_std_deg=4.0)
+        model = tm.Tissue((tm.Layer(first, _NOMINAL_KAPPA_C[first], z_star), tm.Layer(second, _NOMINAL_KAPPA_C[second])),
+                          name=sim_t.name, description="issue-10 accuracy case: layers told, kappa_c nominal (Table II)")
+        return sim_t, model
+    name = fam.tissues[int(rng.integers(len(fam.tissues)))]
+    return sm.TISSUES[name], None
+
+
+def _source_hash() -> str:
+    """Changes whenever the simulator or the family definitions change (the cache key)."""
+    h = hashlib.sha256()
+    h.update(Path(sm.__file__).read_bytes())
+    h.update(repr(sorted(FAMILIES.items())).encode())
+    h.update(repr((_DRAW_VERSION, GRATING_LENGTH_MM, CALIBRATION, BEVEL_CURVATURE_PER_MM, CHANNEL_FOUNDATION_N_PER_MM2,
+                   RELAXATION, RELAXATION_LENGTH_MM, _NOMINAL_KAPPA_C, _TRUTH_SPACING_MM)).encode())
+    return h.hexdigest()[:12]
+
+
+def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, noise_pm: float | None = None,
+              calibration_error: bool = True, relaxation: float | None = None) -> Case:
+    """Draw one case (no cache); see :func:`draw_cases`."""
+    fam = _check(family, truth)
+    fam_id = list(FAMILIES).index(family)
+    rng = np.random.default_rng([seed, fam_id, "AB".index(truth), index])
+    physical = _physical_needle(fam.needle)
+    ref = physical.reference_wavelengths_nm
+    est_needle = sm.miscalibrate(physical, rng, CALIBRATION) if calibration_error else physical
+    sim_t, model_t = _sim_tissue(fam, rng)
+    depth = float(rng.uniform(*fam.depth_mm)) if fam.depth_mm[1] > fam.depth_mm[0] else float(fam.depth_mm[0])
+    ins = sm.sample_insertion(sim_t, rng)
+    ins = replace(ins, load_scale=np.asarray(ins.load_scale, float) * fam.load_scale)
+    rotations = None
+    if fam.rotation:
+        rotations = tm.Rotations.from_degrees([(float(rng.uniform(0.35, 0.65)) * depth, 180.0)])
+    stiffness = physical.stiffness
+    phi = ins.bevel_angle_rad
+    bevel_dir = np.array([math.cos(phi), -math.sin(phi), 0.0])  # body curvature direction of the bevel (conventions)
+    if truth == "A":
+        if fam.path_following:
+            # the channel: the arc the bevel cut (up to the rotation, if any), holding the shaft; the
+            # bevel's moment keeps the tip curved
+            tissue_a = sm.Tissue(sim_t.name, tuple(replace(x, foundation_n_per_mm2=CHANNEL_FOUNDATION_N_PER_MM2)
+                                                   for x in sim_t.layers), bevel_angle_std_deg=sim_t.bevel_angle_std_deg)
+            kappa = BEVEL_CURVATURE_PER_MM * float(np.mean(ins.load_scale))
+            cut_to = float(rotations.depths_mm[0]) if rotations is not None else depth
+            rest = sm.RestPath.arc(rot_x(ins.theta0_rad), kappa * bevel_dir, cut_to)
+            sim = sm.solve_rod(stiffness, depth, tissue_a, ins, rotations=rotations, rest_path=rest,
+                               tip_moment_body_nmm=stiffness[0] * kappa * bevel_dir)
+        else:
+            sim = sm.solve_rod(stiffness, depth, sim_t, ins, rotations=rotations)
+    else:
+        if fam.path_following:
+            curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
+        else:
+            curv = [sm.path_curvature(layer, stiffness) for layer in sim_t.layers]
+        sim = sm.solve_path(depth, curv, sim_t, ins, rotations=rotations,
+                            relaxation=RELAXATION if relaxation is None else relaxation,
+                            relaxation_length_mm=RELAXATION_LENGTH_MM)
+    kappa_true = sm.grating_curvatures(sim, physical, grating_length_mm=GRATING_LENGTH_MM)
+    noise = fam.noise_pm if noise_pm is None else float(noise_pm)
+    w, _ = sm.fbg_samples(physical, kappa_true, rng, reference_nm=ref, n_samples=1, noise_pm=noise)
+    sample = w[0]
+    measured = fbg.curvatures(est_needle, sample, ref)
+    pts = sm.truth_3d(sim, spacing_mm=_TRUTH_SPACING_MM)
+    s = np.arange(len(pts)) * _TRUTH_SPACING_MM
+    s[-1] = depth
+    truth_ = CaseTruth(np.array(sim.tip_mm, float), s, pts, sim.curvature_at(s), kappa_true,
+                       math.degrees(phi), np.asarray(ins.load_scale, float))
+    return Case(family, truth, int(index), int(seed), est_needle, depth, measured, sample,
+                math.degrees(ins.theta0_rad), rotations, model_t, noise, truth_)
+
+
+# ------------------------------------------------------------------------------------------ cache
+def _cache_dir(cache_dir) -> Path | None:
+    if cache_dir is False:
+        return None
+    if cache_dir is None:
+        env = os.environ.get(CACHE_ENV)
+        return Path(env) if env else None
+    return Path(cache_dir)
+
+
+def _case_file(folder: Path, family: str, truth: str, index: int, seed: int, opts: tuple) -> Path:
+    tag = hashlib.sha256(repr((_source_hash(), opts)).encode()).hexdigest()[:10]
+    return folder / f"{family}-{truth}-s{seed}-{index:04d}-{tag}.npz"
+
+
+def _save(path: Path, case: Case) -> None:
+    meta = {"family": case.family, "truth_model": case.truth_model, "index": case.index, "seed": case.seed,
+            "depth_mm": case.depth_mm, "theta0_deg": case.theta0_deg, "noise_pm": case.noise_pm,
+            "needle": case.needle.to_dict(), "bevel_angle_deg": case.truth.bevel_angle_deg,
+            "tissue": None if case.tissue is None else case.tissue.to_dict(),
+            "rotations": None if case.rotations is None else [case.rotations.depths_mm.tolist(),
+                                                              case.rotations.angles_rad.tolist()]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, meta=np.array(json.dumps(meta)), curvatures=case.curvatures, wavelengths_nm=case.wavelengths_nm,
+                 tip_mm=case.truth.tip_mm, s_mm=case.truth.s_mm, positions_mm=case.truth.positions_mm,
+                 curvature=case.truth.curvature, aa_curvature=case.truth.aa_curvature,
+                 load_scale=case.truth.load_scale)
+    os.replace(tmp, path)
+
+
+def _load(path: Path) -> Case:
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        truth = CaseTruth(z["tip_mm"], z["s_mm"], z["positions_mm"], z["curvature"], z["aa_curvature"],
+                          float(meta["bevel_angle_deg"]), z["load_scale"])
+        rot = meta["rotations"]
+        return Case(meta["family"], meta["truth_model"], int(meta["index"]), int(meta["seed"]),
+                    Needle.from_dict(meta["needle"], source=f"<accuracy case {meta['family']}>"), float(meta["depth_mm"]),
+                    z["curvatures"], z["wavelengths_nm"], float(meta["theta0_deg"]),
+                    None if rot is None else tm.Rotations(np.array(rot[0]), np.array(rot[1])),
+                    None if meta["tissue"] is None else tm.Tissue.from_dict(meta["tissue"], source="<accuracy case>"),
+                    float(meta["noise_pm"]), truth)
+
+
+def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cache_dir: str | os.PathLike | None = None,
+               noise_pm: float | None = None, calibration_error: bool = True,
+               relaxation: float | None = None) -> list[Case]:
+    """``n`` held-out insertions of one family from one truth model.
+
+    Case i depends only on (family, truth, seed, i): a larger ``n`` extends a smaller one.
+
+    Parameters
+    ----------
+    family : str
+        A key of :data:`FAMILIES` (see :func:`families`).
+    truth : {"A", "B"}
+        The truth model (:data:`TRUTH_MODELS`).
+    n : int
+    seed : int
+    cache_dir : path, optional
+        Folder of cached cases (one ``.npz`` each, keyed by the simulator's source and the options);
+        default ``$NEEDLESHAPE_ACCURACY_CACHE``, else no cache. ``False``: never cache.
+    noise_pm : float, optional
+        Override the family's interrogator noise (pm); 0 for noiseless readings.
+    calibration_error : bool
+        False: the estimator gets the physical needle's exact calibration.
+    relaxation : float, optional
+        Override model B's relaxation rho (0: the shaft lies exactly on its path).
+
+    Returns
+    -------
+    list of Case
+    """
+    _check(family, truth)
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise NeedleShapeError(f"need at least one case, got n = {n!r}")
+    folder = _cache_dir(cache_dir)
+    opts = (noise_pm, calibration_error, relaxation)
+    out = []
+    for i in range(int(n)):
+        path = None if folder is None else _case_file(folder, family, truth, i, seed, opts)
+        if path is not None and path.is_file():
+            try:
+                out.append(_load(path))
+                continue
+            except (OSError, ValueError, KeyError, NeedleShapeError):
+                pass  # a stale or broken cache file: draw again
+        case = draw_case(family, truth, i, seed, noise_pm=noise_pm, calibration_error=calibration_error,
+                         relaxation=relaxation)
+        if path is not None:
+            _save(path, case)
+        out.append(case)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ methods
+def lie_group(case: Case):
+    """The paper's Lie-group model; in tissue or with rotations through :func:`needleshape.tissue.estimate_in_tissue`
+    (every reached layer's kappa_c fitted)."""
+    from .estimate import estimate_shape
+
+    if case.tissue is not None or case.rotations is not None:
+        return tm.estimate_in_tissue(case.needle, case.curvatures, case.depth_mm, case.tissue, rotations=case.rotations,
+                                     theta0_deg=case.theta0_deg, fit_kappa_c=case.tissue is not None)
+    return estimate_shape(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg)
+
+
+def interpolation(case: Case):
+    """The interpolation baseline (ref. [10]), put in the insertion frame when the needle was turned."""
+    from .baselines import interpolation_shape
+
+    res = interpolation_shape(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg)
+    return tm.to_insertion_frame(res, case.rotations)
+
+
+def constant_curvature(case: Case):
+    """The constant-curvature baseline, put in the insertion frame when the needle was turned."""
+    from .baselines import constant_curvature_shape
+
+    res = constant_curvature_shape(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg)
+    return tm.to_insertion_frame(res, case.rotations)
+
+
+#: Adapters of the three methods needleshape had before issue 10.
+CURRENT_METHODS: dict[str, Callable[[Case], object]] = {
+    "lie-group": lie_group, "interpolation": interpolation, "constant-curvature": constant_curvature,
+}
+
+
+def _registry_adapter(name: str, fn: Callable) -> Callable[[Case], object]:
+    """A registry method ``fn(needle, curvatures, depth_mm, *, theta0_deg, [tissue], [rotations], [noise_pm])``
+    as a case callable; it gets tissue, rotations and noise_pm when its signature takes them."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        params = {}
+    takes = {k for k in ("tissue", "rotations", "noise_pm") if k in params}
+
+    def call(case: Case):
+        if case.rotations is not None and "rotations" not in takes:
+            raise NeedleShapeError(f"method {name!r} does not take rotations")
+        kw = {k: getattr(case, k) for k in takes}
+        return fn(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg, **kw)
+
+    call.__name__ = f"registry_{name}"
+    return call
+
+
+def available_methods() -> tuple[dict[str, Callable[[Case], object]], str | None]:
+    """Every method to evaluate, and the default's name.
+
+    The three current methods (:data:`CURRENT_METHODS`), plus every other entry of
+    ``needleshape.methods.METHODS`` once that registry exists, whose ``DEFAULT_METHOD`` is then the
+    default (else None).
+    """
+    methods = dict(CURRENT_METHODS)
+    default = None
+    try:
+        from . import methods as registry  # noqa: PLC0415
+    except ImportError:
+        return methods, None
+    for name, fn in getattr(registry, "METHODS", {}).items():
+        if name not in methods:
+            methods[name] = getattr(fn, "accuracy_adapter", None) or _registry_adapter(name, fn)
+    default = getattr(registry, "DEFAULT_METHOD", None)
+    return methods, default
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+@dataclass(frozen=True)
+class MethodSummary:
+    """One method on a set of cases.
+
+    Attributes
+    ----------
+    n : int
+        Cases evaluated.
+    n_failed : int
+        Cases on which the method raised (left out of the statistics).
+    mean_tip_error_mm, median_tip_error_mm, rmse_mm : float
+        Over the cases that worked; RMSE is the root mean square centreline error at equal arclength.
+    coverage : float
+        Fraction of cases whose true tip lies inside ``tip_radius95_mm`` (NaN without an error bar).
+    median_radius_mm : float
+        Median ``tip_radius95_mm`` (NaN without an error bar).
+    """
+
+    n: int
+    n_failed: int
+    mean_tip_error_mm: float
+    median_tip_error_mm: float
+    rmse_mm: float
+    coverage: float
+    median_radius_mm: float
+
+    @property
+    def radius_over_error(self) -> float:
+        """Median radius / median tip error (the issue's "at most 4x")."""
+        return self.median_radius_mm / self.median_tip_error_mm if self.median_tip_error_mm > 0 else math.nan
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """Every method on every case.
+
+    Attributes
+    ----------
+    methods : tuple of str
+    labels, families, truth_models : tuple of str
+        Per case.
+    tip_error_mm : ndarray, shape (n_methods, n_cases)
+        Distance between the estimated and the true tip (NaN where the method failed).
+    rmse_mm : ndarray, shape (n_methods, n_cases)
+        RMS distance along the centreline at equal arclength.
+    radius95_mm : ndarray, shape (n_methods, n_cases)
+        The result's ``tip_radius95_mm`` (NaN when it has none).
+    failures : tuple of str
+        ``"method case: message"`` for every failure.
+    seconds : ndarray, shape (n_methods,)
+        Time spent in each method.
+    """
+
+    methods: tuple[str, ...]
+    labels: tuple[str, ...]
+    families: tuple[str, ...]
+    truth_models: tuple[str, ...]
+    tip_error_mm: np.ndarray
+    rmse_mm: np.ndarray
+    radius95_mm: np.ndarray
+    failures: tuple[str, ...]
+    seconds: np.ndarray
+
+    @property
+    def inside(self) -> np.ndarray:
+        """True tip inside the error bar: 1.0 / 0.0, NaN where there is no error bar, shape (n_methods, n_cases)."""
+        out = np.where(self.tip_error_mm <= self.radius95_mm, 1.0, 0.0)
+        out[~np.isfinite(self.radius95_mm) | ~np.isfinite(self.tip_error_mm)] = np.nan
+        return out
+
+    def mask(self, family: str | None = None, truth: str | None = None) -> np.ndarray:
+        return np.array([(family is None or f == family) and (truth is None or t == truth)
+                         for f, t in zip(self.families, self.truth_models)], dtype=bool)
+
+    def summary(self, method: str, family: str | None = None, truth: str | None = None) -> MethodSummary:
+        """Statistics of ``method`` over the cases of ``family`` and ``truth`` (None: all)."""
+        m = self.methods.index(method)
+        sel = self.mask(family, truth)
+        err = self.tip_error_mm[m, sel]
+        ok = np.isfinite(err)
+        rad = self.radius95_mm[m, sel][ok]
+        has_bar = rad.size > 0 and bool(np.all(np.isfinite(rad)))
+        inside = self.inside[m, sel][ok]
+        e = err[ok]
+        return MethodSummary(
+            n=int(sel.sum()), n_failed=int((~ok).sum()),
+            mean_tip_error_mm=float(e.mean()) if e.size else math.nan,
+            median_tip_error_mm=float(np.median(e)) if e.size else math.nan,
+            rmse_mm=float(np.sqrt(np.mean(self.rmse_mm[m, sel][ok] ** 2))) if e.size else math.nan,
+            coverage=float(np.mean(inside)) if has_bar else math.nan,
+            median_radius_mm=float(np.median(rad)) if has_bar else math.nan)
+
+
+def _rmse(result, truth: CaseTruth) -> float:
+    s = np.asarray(result.s_mm, float)
+    p = np.asarray(result.positions_mm, float)
+    est = np.column_stack([np.interp(truth.s_mm, s, p[:, i]) for i in range(3)])
+    return float(np.sqrt(np.mean(np.sum((est - truth.positions_mm) ** 2, axis=1))))
+
+
+def evaluate(methods: Mapping[str, Callable[[Case], object]], cases: Sequence[Case], *,
+             progress=None) -> Evaluation:
+    """Run every method on every case and compare with the truth.
+
+    Parameters
+    ----------
+    methods : mapping of name -> callable
+        ``method(case) -> ShapeResult`` (positions in the insertion frame); may raise
+        :class:`~needleshape.errors.NeedleShapeError`, recorded as a failure.
+    cases : sequence of Case
+    progress : text stream, optional
+        One line per 100 cases.
+
+    Returns
+    -------
+    Evaluation
+    """
+    names = tuple(methods)
+    n_m, n_c = len(names), len(cases)
+    tip = np.full((n_m, n_c), np.nan)
+    rmse = np.full((n_m, n_c), np.nan)
+    rad = np.full((n_m, n_c), np.nan)
+    secs = np.zeros(n_m)
+    failures = []
+    for j, case in enumerate(cases):
+        for i, name in enumerate(names):
+            t0 = time.perf_counter()
+            try:
+                res = methods[name](case)
+            except NeedleShapeError as exc:
+                failures.append(f"{name} {case.label}: {exc}")
+                continue
+            finally:
+                secs[i] += time.perf_counter() - t0
+            tip_est = np.asarray(res.positions_mm, float)[-1]
+            if not np.all(np.isfinite(tip_est)):
+                failures.append(f"{name} {case.label}: non-finite tip")
+                continue
+            tip[i, j] = float(np.linalg.norm(tip_est - case.truth.tip_mm))
+            rmse[i, j] = _rmse(res, case.truth)
+            rad[i, j] = float(getattr(res, "tip_radius95_mm", math.nan))
+        if progress is not None and (j + 1) % 100 == 0:
+            progress.write(f"  evaluated {j + 1}/{n_c} cases\n")
+            progress.flush()
+    return Evaluation(names, tuple(c.label for c in cases), tuple(c.family for c in cases),
+                      tuple(c.truth_model for c in cases), tip, rmse, rad, tuple(failures), secs)
+
+
+# ------------------------------------------------------------------------------------------ table
+def _fmt(v: float, digits: int = 3) -> str:
+    return "-" if not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def accuracy_table(evaluation: Evaluation, default: str | None = None) -> str:
+    """Markdown: rows family x truth model, a mean-over-families row per truth model.
+
+    Columns: each method's mean tip error (mm, the lowest in bold), the ratio of ``default``'s mean
+    to the best other method's, and for each method with an error bar its coverage (true tip inside
+    ``tip_radius95_mm``) and median radius / median error. Failures are counted in brackets.
+    """
+    ev = evaluation
+    names = ev.methods
+    if default is not None and default not in names:
+        raise NeedleShapeError(f"default method {default!r} was not evaluated (methods: {', '.join(names)})")
+    barred = [m for m in names if math.isfinite(ev.summary(m).coverage)]
+    head = ["family", "truth", "n"] + [f"{m} [mm]" for m in names]
+    if default is not None:
+        head.append(f"{default} / best other")
+    for m in barred:
+        head += [f"{m} coverage", f"{m} radius / error"]
+    lines = ["| " + " | ".join(head) + " |", "| --- | --- | " + " | ".join("---:" for _ in head[2:]) + " |"]
+    fams = [f for f in FAMILIES if f in set(ev.families)]
+    truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
+
+    def row(label_f, label_t, means, summaries):
+        cells = [label_f, label_t, str(max(s.n for s in summaries.values()))]
+        finite = [v for v in means.values() if math.isfinite(v)]
+        best = min(finite) if finite else math.nan
+        for m in names:
+            s = summaries[m]
+            txt = _fmt(means[m])
+            if math.isfinite(means[m]) and means[m] == best:
+                txt = f"**{txt}**"
+            if s.n_failed:
+                txt += f" ({s.n_failed} failed)"
+            cells.append(txt)
+        if default is not None:
+            others = [means[m] for m in names if m != default and math.isfinite(means[m])]
+            cells.append(_fmt(means[default] / min(others), 2) if others and math.isfinite(means[default]) else "-")
+        for m in barred:
+            s = summaries[m]
+            cells += [_fmt(100 * s.coverage, 0) + " %" if math.isfinite(s.coverage) else "-", _fmt(s.radius_over_error, 1)]
+        return "| " + " | ".join(cells) + " |"
+
+    for t in truths:
+        per_family = {}
+        for f in fams:
+            if not ev.mask(f, t).any():
+                continue
+            summ = {m: ev.summary(m, f, t) for m in names}
+            per_family[f] = summ
+            lines.append(row(f, t, {m: s.mean_tip_error_mm for m, s in summ.items()}, summ))
+        if len(per_family) > 1:
+            means = {m: float(np.mean([s[m].mean_tip_error_mm for s in per_family.values()])) for m in names}
+            lines.append(row("**mean over families**", t, means, {m: ev.summary(m, None, t) for m in names}))
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------------ runner
+_START, _END = "<!-- accuracy-table:start -->", "<!-- accuracy-table:end -->"
+
+
+def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float) -> str:
+    lines = [_START, "",
+             f"Mean tip error [mm] (3D distance to the true tip), {n} cases per family and truth model, seed {seed}, "
+             f"{CALIBRATION} calibration error, {NOISE_PM:g} pm noise unless the family says otherwise, "
+             f"{GRATING_LENGTH_MM:g} mm gratings, one interrogator sample per case, true theta0. Bold: the lowest "
+             "in the row."
+             + (f" \"{default} / best other\": the default's mean over the lowest mean of the other methods." if default else ""),
+             "", accuracy_table(ev, default),
+             f"Generated by `python -m needleshape.accuracy --n {n} --seed {seed}` in {seconds:.0f} s "
+             f"({draw_seconds:.0f} s drawing cases; cached cases are not redrawn). Seconds per method: "
+             + ", ".join(f"{m} {s:.1f}" for m, s in zip(ev.methods, ev.seconds)) + "."]
+    if ev.failures:
+        lines += ["", f"{len(ev.failures)} failures:", ""] + [f"- {f}" for f in ev.failures[:20]]
+        if len(ev.failures) > 20:
+            lines.append(f"- ... and {len(ev.failures) - 20} more")
+    lines += ["", _END]
+    return "\n".join(lines) + "\n"
+
+
+def _write_doc(path: Path, report: str) -> None:
+    from ._io import atomic_write_text
+
+    if path.is_file():
+        text = path.read_text(encoding="utf-8")
+        if _START in text and _END in text:
+            head, rest = text.split(_START, 1)
+            tail = rest.split(_END, 1)[1]
+            atomic_write_text(path, head + report.rstrip("\n") + tail)
+            return
+        raise NeedleShapeError(f"{path}: exists without the {_START} ... {_END} markers; not overwriting it")
+    atomic_write_text(path, "# Accuracy on held-out simulated insertions\n\n" + report)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m needleshape.accuracy -o docs/accuracy.md [--n N] [--seed S] [--methods ...]``."""
+    p = argparse.ArgumentParser(prog="python -m needleshape.accuracy",
+                                description="Evaluate shape methods on the issue-10 families and both truth models.")
+    p.add_argument("-o", "--output", type=Path, help="markdown file: the table replaces the part between the "
+                   f"{_START} markers (a new file gets a heading); without it the table is printed")
+    p.add_argument("--n", type=int, default=30, help="cases per family and truth model (default 30)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--methods", nargs="+", help="methods to evaluate (default: every available method)")
+    p.add_argument("--default", help="the method whose ratio to the best other is shown "
+                   "(default: needleshape.methods.DEFAULT_METHOD if it exists)")
+    p.add_argument("--families", nargs="+", choices=list(FAMILIES), default=list(FAMILIES))
+    p.add_argument("--truth", nargs="+", choices=list(TRUTH_MODELS), default=list(TRUTH_MODELS))
+    p.add_argument("--cache", type=Path, help=f"cache folder of drawn cases (default ${CACHE_ENV}, else "
+                   "~/.cache/needleshape/accuracy)")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        if a.n < 1:
+            raise NeedleShapeError(f"--n must be >= 1, got {a.n}")
+        methods, default = available_methods()
+        if a.methods:
+            unknown = [m for m in a.methods if m not in methods]
+            if unknown:
+                raise NeedleShapeError(f"unknown method(s) {', '.join(unknown)} (available: {', '.join(methods)})")
+            methods = {m: methods[m] for m in a.methods}
+        default = a.default or (default if default in methods else None)
+        if default is not None and default not in methods:
+            raise NeedleShapeError(f"--default {default!r} is not among the methods evaluated")
+        cache = a.cache or Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "needleshape" / "accuracy")
+        log = None if a.quiet else sys.stderr
+        t0 = time.perf_counter()
+        cases = []
+        for f in a.families:
+            for t in a.truth:
+                cases += draw_cases(f, t, a.n, a.seed, cache_dir=cache)
+                if log:
+                    log.write(f"drew {f}/{t} ({time.perf_counter() - t0:.0f} s)\n")
+        t_draw = time.perf_counter() - t0
+        ev = evaluate(methods, cases, progress=log)
+        report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw)
+        if a.output is None:
+            sys.stdout.write(report)
+        else:
+            _write_doc(a.output, report)
+            if log:
+                log.write(f"wrote {a.output}\n")
+    except NeedleShapeError as exc:
+        sys.stderr.write(f"needleshape.accuracy: error: {exc}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

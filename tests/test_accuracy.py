@@ -1,0 +1,219 @@
+"""The accuracy harness: families on both truth models, model B against closed forms, the table."""
+
+import math
+import types
+
+import numpy as np
+import pytest
+
+from needleshape import accuracy as acc
+from needleshape import simulate as sm
+from needleshape.errors import NeedleShapeError
+from needleshape.needle import example_needle
+from needleshape.rod import rot_x
+from needleshape.tissue import Rotations
+
+STIFF = example_needle().stiffness
+
+
+@pytest.fixture(scope="module")
+def one_of_each():
+    return {(f, t): acc.draw_cases(f, t, n=1, seed=3, cache_dir=False)[0] for f in acc.FAMILIES for t in "AB"}
+
+
+def test_every_family_draws_on_both_truth_models(one_of_each):
+    assert set(acc.families()) == set(acc.FAMILIES)
+    for (f, t), c in one_of_each.items():
+        fam = acc.FAMILIES[f]
+        assert c.family == f and c.truth_model == t
+        assert fam.depth_mm[0] <= c.depth_mm <= fam.depth_mm[1]
+        assert c.curvatures.shape == (c.needle.n_aa, 2) and np.all(np.isfinite(c.curvatures))
+        assert c.wavelengths_nm.shape == (c.needle.n_channels, c.needle.n_aa)
+        assert c.needle.inserted(c.depth_mm).any()
+        # the estimator's needle is miscalibrated, so its readings differ from the true grating curvatures
+        ins = c.needle.inserted(c.depth_mm)
+        assert not np.allclose(c.curvatures[ins], c.truth.aa_curvature[ins], rtol=1e-3, atol=0)
+        assert np.allclose(c.truth.positions_mm[-1], c.truth.tip_mm)
+        assert c.truth.s_mm[-1] == pytest.approx(c.depth_mm)
+        assert (c.rotations is not None) == fam.rotation
+        assert (c.tissue is not None) == fam.two_layers
+    assert one_of_each[("four-aa", "A")].needle.n_aa == 4
+    assert one_of_each[("paper-90", "B")].needle.n_aa == 3
+    for t in "AB":
+        assert one_of_each[("large-deflection", t)].truth.tip_deflection_mm > 10.0
+        assert one_of_each[("noise-5pm", t)].noise_pm == 5.0
+        assert one_of_each[("paper-90", t)].noise_pm == 1.0
+        # both truth models bend the tip away from the curvature-free line
+        s = one_of_each[("s-shape", t)]
+        w1 = s.truth.curvature[:, 0]
+        assert w1.min() < 0 < w1.max()  # an S: the curvature changes sign along the needle
+
+
+def test_cases_are_deterministic_and_extend(tmp_path):
+    a = acc.draw_cases("paper-90", "B", n=2, seed=5, cache_dir=False)
+    b = acc.draw_cases("paper-90", "B", n=3, seed=5, cache_dir=False)
+    for x, y in zip(a, b):
+        assert np.array_equal(x.curvatures, y.curvatures) and np.array_equal(x.truth.tip_mm, y.truth.tip_mm)
+    c = acc.draw_cases("paper-90", "B", n=1, seed=6, cache_dir=False)
+    assert not np.array_equal(a[0].curvatures, c[0].curvatures)
+
+
+def test_cache_round_trip(tmp_path, monkeypatch):
+    drawn = acc.draw_cases("s-shape", "B", n=2, seed=1, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+
+    def boom(*a, **k):
+        raise AssertionError("drew again instead of loading the cache")
+
+    monkeypatch.setattr(acc, "draw_case", boom)
+    loaded = acc.draw_cases("s-shape", "B", n=2, seed=1, cache_dir=tmp_path)
+    for x, y in zip(drawn, loaded):
+        assert np.array_equal(x.curvatures, y.curvatures)
+        assert np.array_equal(x.truth.positions_mm, y.truth.positions_mm)
+        assert np.array_equal(x.needle.calibration, y.needle.calibration)
+        assert np.array_equal(x.rotations.angles_rad, y.rotations.angles_rad)
+        assert x.theta0_deg == y.theta0_deg
+        r1, r2 = acc.lie_group(x), acc.lie_group(y)
+        assert np.allclose(r1.tip_mm, r2.tip_mm)
+    # other options are other files
+    monkeypatch.undo()
+    acc.draw_cases("s-shape", "B", n=1, seed=1, cache_dir=tmp_path, noise_pm=0.0)
+    assert len(list(tmp_path.glob("*.npz"))) == 3
+
+
+# ------------------------------------------------------------------------------------------ model B
+def test_model_b_constant_curvature_is_a_circular_arc():
+    k, L, th = 0.004, 100.0, math.radians(2.0)
+    p = sm.solve_path(L, [k], insertion=sm.Insertion(theta0_rad=th))
+    local = np.array([0.0, -(1 - math.cos(k * L)) / k, math.sin(k * L) / k])  # bends towards -y (conventions)
+    assert np.allclose(p.tip_mm, rot_x(th) @ local, atol=1e-9)
+    assert np.allclose(p.curvature[:, 0], k) and np.allclose(p.curvature[:, 1:], 0)
+    assert np.allclose(np.einsum("kji,kjl->kil", p.frames, p.frames), np.eye(3), atol=1e-10)
+
+
+def test_model_b_rotation_flips_the_curvature_and_keeps_the_history():
+    k, L, d = 0.003, 90.0, 40.0
+    rot = Rotations.from_degrees([(d, 180.0)])
+    p = sm.solve_path(L, [k], rotations=rot)
+    before, after = p.s_mm < d - 0.1, p.s_mm > d + 0.1
+    # in the FBGs' (turned) frame the part cut before the turn has the opposite sign
+    assert np.allclose(p.curvature[before, 0], -k) and np.allclose(p.curvature[after, 0], k)
+    # history: the shaft up to d is the path cut at depth d, and the part after bends back: closed form
+    shallow = sm.solve_path(d, [k])
+    i = np.searchsorted(p.s_mm, d)
+    assert np.allclose(p.positions_mm[i], shallow.tip_mm, atol=1e-6)
+    y_d, z_d = -(1 - math.cos(k * d)) / k, math.sin(k * d) / k
+    a, rest = k * d, L - d  # the second arc starts at angle a below +z and curves back up
+    tip_y = y_d - (math.cos(a - k * rest) - math.cos(a)) / k
+    tip_z = z_d + (math.sin(a) - math.sin(a - k * rest)) / k
+    assert p.tip_mm[1] == pytest.approx(tip_y, abs=1e-6) and p.tip_mm[2] == pytest.approx(tip_z, abs=1e-6)
+
+
+def test_model_b_relaxation_and_layers():
+    L = 80.0
+    relaxed = sm.solve_path(L, [0.002], relaxation=0.1, relaxation_length_mm=20.0)
+    assert relaxed.curvature[-1, 0] == pytest.approx(0.002)  # the fresh cut at the tip: not relaxed
+    assert relaxed.curvature[0, 0] == pytest.approx(0.002 * (1 - 0.1 * (1 - math.exp(-L / 20.0))))
+    assert np.allclose(relaxed.cut_curvature[:, 0], 0.002)
+    tissue = sm.Tissue("t", (sm.TissueLayer("a", 30.0, 0, 0, 0), sm.TissueLayer("b", math.inf, 0, 0, 0)))
+    two = sm.solve_path(L, [0.001, 0.003], tissue)
+    boundary = two.s_mm[np.argmax(two.positions_mm[:, 2] > 30.0)]
+    assert two.curvature_at([boundary - 0.5])[0, 0] == pytest.approx(0.001)
+    assert two.curvature_at([boundary + 0.5])[0, 0] == pytest.approx(0.003)
+    with pytest.raises(NeedleShapeError):
+        sm.solve_path(L, [0.001], tissue)  # one curvature for two layers
+
+
+def test_path_curvature_matches_model_a_deflection():
+    soft = sm.TISSUES["soft"].layers[0]
+    k = sm.path_curvature(soft, STIFF)
+    rod = sm.solve_rod(STIFF, 90.0, sm.TISSUES["soft"])
+    assert sm.solve_path(90.0, [k]).tip_mm[1] == pytest.approx(rod.tip_mm[1], rel=1e-6)
+    assert sm.path_curvature(soft, 4 * STIFF) < k  # a stiffer needle cuts a straighter path
+
+
+# ------------------------------------------------------------------------------------------ model A extensions
+def test_model_a_on_its_channel_with_the_bevel_moment_is_the_arc():
+    k, L = 0.002, 90.0
+    rest = sm.RestPath.arc(np.eye(3), np.array([k, 0, 0]), L)
+    channel = sm.Tissue("c", (sm.TissueLayer("c", math.inf, 0.0, 0.02, 0.0, 0.0, 0.0),))
+    r = sm.solve_rod(STIFF, L, channel, rest_path=rest, tip_moment_body_nmm=(STIFF[0] * k, 0, 0))
+    assert np.allclose(r.curvature[:, 0], k, rtol=1e-5)
+    assert r.tip_mm[1] == pytest.approx(-(1 - math.cos(k * L)) / k, abs=1e-4)
+
+
+def test_model_a_rotation_turns_the_load():
+    L = 90.0
+    plain = sm.solve_rod(STIFF, L, sm.TISSUES["soft"])
+    turned = sm.solve_rod(STIFF, L, sm.TISSUES["soft"], rotations=Rotations.from_degrees([(0.0, 180.0)]))
+    # a turn before the insertion turns the bevel: the needle bends the other way, the FBGs (turned
+    # with it) read the same curvature (the event's 0.5 mm blend at s = 0 costs a little)
+    assert np.allclose(turned.positions_mm[:, 1], -plain.positions_mm[:, 1], atol=2e-3)
+    assert np.allclose(turned.positions_mm[:, 2], plain.positions_mm[:, 2], atol=1e-4)
+    assert np.allclose(turned.curvature[:, 0], plain.curvature[:, 0], atol=1e-5 * plain.curvature[0, 0] + 1e-6)
+
+
+# ------------------------------------------------------------------------------------------ harness
+def test_harness_recovers_an_exact_method():
+    # constant curvature is exact on a model-B arc without noise, calibration error or relaxation
+    cases = acc.draw_cases("path-following", "B", n=2, seed=0, cache_dir=False, noise_pm=0.0,
+                           calibration_error=False, relaxation=0.0)
+    ev = acc.evaluate({"cc": acc.constant_curvature, "interp": acc.interpolation}, cases)
+    assert np.all(ev.tip_error_mm[0] < 1e-4)
+    assert np.all(ev.rmse_mm[0] < 1e-4)
+    assert np.all(ev.tip_error_mm[1] > 10 * ev.tip_error_mm[0])  # interpolation forces 0 at the tip: not exact
+    s = ev.summary("cc")
+    assert s.n == 2 and s.n_failed == 0 and math.isnan(s.coverage)
+
+
+def _fake(radius, shift):
+    def method(case):
+        pos = case.truth.positions_mm.copy()
+        pos[-1] = pos[-1] + np.array([shift, 0.0, 0.0])
+        return types.SimpleNamespace(s_mm=case.truth.s_mm, positions_mm=pos, tip_radius95_mm=radius)
+    return method
+
+
+def test_evaluate_coverage_failures_and_table():
+    cases = acc.draw_cases("paper-90", "B", n=2, seed=0, cache_dir=False) + \
+        acc.draw_cases("depth-sweep", "A", n=2, seed=0, cache_dir=False)
+
+    def broken(case):
+        raise NeedleShapeError("nope")
+
+    ev = acc.evaluate({"inside": _fake(1.0, 0.5), "outside": _fake(0.1, 0.5), "broken": broken,
+                       "lie-group": acc.lie_group}, cases)
+    assert np.allclose(ev.tip_error_mm[0], 0.5)
+    assert ev.summary("inside").coverage == 1.0 and ev.summary("outside").coverage == 0.0
+    assert ev.summary("inside").radius_over_error == pytest.approx(2.0)
+    assert ev.summary("broken").n_failed == 4 and len(ev.failures) == 4
+    assert ev.summary("inside", "paper-90", "B").n == 2
+    table = acc.accuracy_table(ev, default="inside")
+    assert "| paper-90 | B | 2 |" in table and "| depth-sweep | A | 2 |" in table
+    assert "inside / best other" in table and "inside coverage" in table and "100 %" in table
+    assert "(2 failed)" in table
+    with pytest.raises(NeedleShapeError):
+        acc.accuracy_table(ev, default="nonexistent")
+
+
+def test_runner_writes_between_markers(tmp_path):
+    doc = tmp_path / "accuracy.md"
+    doc.write_text("# title\n\nprose\n\n<!-- accuracy-table:start -->\nstale table\n<!-- accuracy-table:end -->\n\nmore prose\n")
+    args = ["-o", str(doc), "--n", "1", "--families", "paper-90", "--cache", str(tmp_path / "c"), "--quiet",
+            "--methods", "interpolation", "constant-curvature"]
+    assert acc.main(args) == 0
+    text = doc.read_text()
+    assert text.startswith("# title\n\nprose\n") and text.endswith("more prose\n") and "stale table" not in text
+    assert "| paper-90 | A | 1 |" in text and "| paper-90 | B | 1 |" in text
+    first = text
+    assert acc.main(args) == 0  # deterministic and cached
+    assert _table(doc.read_text()) == _table(first)
+    bare = tmp_path / "bare.md"
+    bare.write_text("no markers\n")
+    assert acc.main(["-o", str(bare), "--n", "1", "--families", "paper-90", "--quiet", "--cache", str(tmp_path / "c")]) == 2
+    assert bare.read_text() == "no markers\n"
+    assert acc.main(["--methods", "nope", "--quiet", "--n", "1"]) == 2
+
+
+def _table(text):
+    return [ln for ln in text.splitlines() if ln.startswith("|")]
