@@ -10,6 +10,8 @@ import pytest
 from needleshape import demo
 from needleshape.cli import main
 from needleshape.demo import Scenario
+from needleshape.errors import NeedleShapeError
+from needleshape.rod import rot_x
 
 DEEP = (Scenario("soft", 120.0), Scenario("hard", 120.0))
 RUN = (Scenario("soft", 90.0), *DEEP)
@@ -130,3 +132,59 @@ def test_layered_tissue_uses_the_single_layer_kappa_c(tmp_path):
             assert np.allclose(r.shape.kappa_c, [soft, hard])
     assert any("eq. (3)" in n and "p = 1.00" in n for n in res.notes)  # no depth runs: the paper's law
     assert "model, one layer (jig)" in res.tables["errors_soft-hard-90mm"]
+
+
+def test_leave_one_out_theta0_is_the_mean_of_the_others():
+    assert np.allclose(demo.leave_one_out_theta0([1.0, 2.0, 6.0]), [4.0, 3.5, 1.5])
+    with pytest.raises(NeedleShapeError):
+        demo.leave_one_out_theta0([1.0])
+    with pytest.raises(NeedleShapeError):
+        demo.leave_one_out_theta0([1.0, float("nan")])
+
+
+def test_leave_one_out_theta0_uses_no_trial_own_truth():
+    # fit theta0 on three simulated trials; then perturb trial 0's image truth (turn it by 1.5 deg):
+    # its own fit moves, its leave-one-out theta0 does not, the others' do
+    from needleshape import simulate as sm
+    from needleshape.estimate import estimate_shape
+
+    needle = sm.miscalibrate(demo.example_needle(), np.random.default_rng(1), "jig")
+    physical = demo.example_needle()
+    trials = sm.simulate_trials(physical, sm.tissue_preset("soft"), 90.0, 3, np.random.default_rng(2), n_samples=5)
+    ref = sm.default_reference_wavelengths(physical)
+    shapes = [estimate_shape(needle, sm.fbg.curvatures(needle, t.wavelengths_nm.mean(axis=0), ref), 90.0)
+              for t in trials]
+
+    def fits(truths):
+        return np.array([demo.fit_theta0(sh.positions_mm, tr) for sh, tr in zip(shapes, truths)])
+
+    truths = [t.truth_yz for t in trials]
+    before = fits(truths)
+    turned = truths[0].copy()
+    zy = np.column_stack([np.zeros(len(turned)), turned[:, 1], turned[:, 0]]) @ rot_x(np.radians(1.5)).T
+    truths[0] = np.column_stack([zy[:, 2], zy[:, 1]])
+    after = fits(truths)
+    assert abs(after[0] - before[0]) > 1.0  # the trial's own fit follows its truth
+    loo_b, loo_a = demo.leave_one_out_theta0(before), demo.leave_one_out_theta0(after)
+    assert loo_a[0] == loo_b[0]  # ... its theta0 in the primary tables does not
+    assert np.all(np.abs(loo_a[1:] - loo_b[1:]) > 0.3)
+
+
+def test_demo_primary_tables_take_theta0_from_the_other_trials(deep_run):
+    res, _, _ = deep_run
+    for sc in RUN:
+        for c in demo.CALIBRATIONS:
+            for m in ("model", "interpolation"):
+                rs = sorted(res.select(sc, c, m), key=lambda r: r.trial.index)
+                fitted = np.array([r.theta0_deg for r in rs])
+                for i, r in enumerate(rs):
+                    assert r.theta0_loo_deg == pytest.approx(np.delete(fitted, i).mean(), abs=1e-12)
+                    # one layer: the primary shape is the paper-protocol shape turned by the difference
+                    turn = rot_x(np.radians(r.theta0_loo_deg - r.theta0_deg))
+                    assert np.allclose(r.shape_loo.positions_mm, r.shape.positions_mm @ turn.T, atol=1e-9)
+                    assert r.errors_loo.rmse_mm >= r.errors.rmse_mm - 1e-9  # the own-image fit is the best rotation
+    tab = res.tables["errors_soft-90mm"]
+    assert "leave-one-trial-out" in tab
+    assert "peeks at" in res.tables["errors_paper_protocol"]
+    rows = list(csv.DictReader((res.out_dir / "results.csv").open()))
+    assert {"theta0_loo_deg", "tip_error_loo_mm", "tip_error_fit_mm"} <= set(rows[0])

@@ -11,9 +11,12 @@ beam-theory experiment. Every trial goes through the same files and readers as r
     log -> fbg.read_recording -> fbg.average -> fbg.curvatures -> estimate_shape / baselines
         -> evaluate.compare with the image-like truth (z, y) and the exact 3D truth.
 
-As in the paper (Section IV), the initial rotation angle theta0 is fitted to the image truth for
-each trial (and, to be fair, for each method); the simulation also knows the true theta0, so the
-demo reports the errors with it too. Soft-hard follows the paper's layered procedure through
+theta0 is not taken from the trial's own truth in the primary tables: as with a real set-up, where
+the guide's misalignment is calibrated on separate trials, each trial gets the mean of the theta0
+fitted to the images of the *other* trials of its scenario (leave-one-trial-out, per method and
+calibration; :func:`leave_one_out_theta0`). The paper's protocol (Section IV: theta0 fitted to the
+trial's own image, which peeks at the truth) is kept as a secondary table, labelled as such; the
+simulation also knows the true theta0, so the demo reports the errors with it too. Soft-hard follows the paper's layered procedure through
 :mod:`needleshape.tissue` when it is available. Numbers are computed on every run, never stored.
 See ``docs/evaluation.md``.
 """
@@ -41,7 +44,8 @@ from .errors import NeedleShapeError
 from .needle import example_needle
 from .rod import rot_x
 
-__all__ = ["Scenario", "SCENARIOS", "CALIBRATIONS", "TrialResult", "DemoResult", "run_demo", "fit_theta0"]
+__all__ = ["Scenario", "SCENARIOS", "CALIBRATIONS", "TrialResult", "DemoResult", "run_demo", "fit_theta0",
+           "leave_one_out_theta0"]
 
 
 @dataclass(frozen=True)
@@ -81,21 +85,29 @@ class TrialResult:
     trial : needleshape.simulate.Trial
     calibration : str
     method : str
-        ``model``, ``interpolation`` or ``constant curvature``.
+        ``model``, ``interpolation``, ``constant curvature`` (and ``default (NAME)`` when the
+        library's default method is none of these).
     shape : ShapeResult
-        With the fitted theta0.
+        With theta0 fitted to this trial's image (the paper's protocol).
     measured : ndarray, shape (n_aa, 2)
         Curvatures read from the log with this calibration (1/mm).
     theta0_deg : float
-        theta0 fitted to the image truth.
+        theta0 fitted to this trial's image truth (the paper's protocol; it peeks at the truth).
     errors : ShapeErrors
-        Against the image-like truth (z, y), theta0 fitted (the paper's protocol).
+        Against the image-like truth (z, y), theta0 fitted to it (the paper's protocol; secondary).
     errors_3d : ShapeErrors
         Against the exact 3D truth, with the true theta0 (the FBG data alone).
     errors_true_theta0 : ShapeErrors
         Against the image-like truth with the simulation's true theta0.
     shape_true_theta0 : ShapeResult
         The shape with the true theta0.
+    theta0_loo_deg : float
+        theta0 from the other trials of the scenario: the mean of their ``theta0_deg`` for this method
+        and calibration (leave-one-trial-out; no truth of this trial enters it).
+    shape_loo : ShapeResult
+        The shape with ``theta0_loo_deg``.
+    errors_loo : ShapeErrors
+        Against the image-like truth, with ``theta0_loo_deg``: the primary tables.
     """
 
     scenario: Scenario
@@ -109,6 +121,9 @@ class TrialResult:
     errors_3d: ev.ShapeErrors
     errors_true_theta0: ev.ShapeErrors
     shape_true_theta0: object = None
+    theta0_loo_deg: float = math.nan
+    shape_loo: object = None
+    errors_loo: ev.ShapeErrors | None = None
 
     @property
     def label(self) -> str:
@@ -187,6 +202,28 @@ def fit_theta0(positions_mm: np.ndarray, truth_yz: np.ndarray, *, bound_deg: flo
     return float(res.x)
 
 
+def leave_one_out_theta0(fitted_deg) -> np.ndarray:
+    """theta0 of each trial from the others: out[i] = mean of ``fitted_deg[j]`` over j != i (deg).
+
+    The fits are those of separate calibration trials of the same set-up (here: the other trials of
+    the scenario, each fitted to its own image), so a trial's own truth never sets its theta0.
+
+    Parameters
+    ----------
+    fitted_deg : array_like, shape (n,)
+        theta0 fitted per trial (deg), n >= 2.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    th = np.asarray(fitted_deg, dtype=float).reshape(-1)
+    if th.size < 2 or not np.all(np.isfinite(th)):
+        raise NeedleShapeError(f"leave-one-trial-out theta0 needs at least 2 finite fits, got {th.tolist()}")
+    # from the other values themselves (not sum - own), so a trial's own fit cannot enter even by rounding
+    return np.array([np.delete(th, i).mean() for i in range(th.size)])
+
+
 def _theta0_and_shape(fn, kappa, truth: ev.Truth, rigid: bool):
     """theta0 fitted to the image truth (eq. 10), and the shape at it.
 
@@ -230,7 +267,24 @@ def _estimators(needle, scenario: Scenario, layered: dict | None, notes: list[st
             out = {"model": model, "model, one layer": one_layer}
     out["interpolation"] = lambda k, th: baselines.interpolation_shape(needle, k, depth, theta0_deg=th)
     out["constant curvature"] = lambda k, th: baselines.constant_curvature_shape(needle, k, depth, theta0_deg=th)
+    name = _default_method()
+    if name is not None:
+        from .methods import METHODS as registry
+
+        out[f"default ({name})"] = lambda k, th: registry[name](needle, k, depth, theta0_deg=th)  # noqa: E731
     return out
+
+
+_CURRENT = {"lie-group", "interpolation", "constant-curvature"}
+
+
+def _default_method() -> str | None:
+    """The library's default method when it is none of the methods the demo already shows, else None."""
+    try:
+        from .methods import DEFAULT_METHOD
+    except ImportError:
+        return None
+    return None if DEFAULT_METHOD in _CURRENT else DEFAULT_METHOD
 
 
 def _layered_model(needle, scenario, tissue, layered, notes):
@@ -326,10 +380,12 @@ def _run(out: Path, *, n_trials: int, seed: int, figures: bool, progress, scenar
         (out / sub).mkdir(exist_ok=True)
     files: list[Path] = []
     notes: list[str] = [
-        "theta0 is fitted per trial and method to the image-like truth (the paper's protocol, Section IV); "
-        "'true theta0' tables use the simulation's value instead",
+        "theta0 (primary tables): each trial takes the mean theta0 fitted to the images of the other trials of "
+        "its scenario, per method and calibration (leave-one-trial-out: calibration trials separate from the "
+        "trial, so no trial's own truth sets its theta0); the paper's protocol (theta0 fitted to the trial's own "
+        "image, Section IV) is the secondary table, 'true theta0' tables use the simulation's value",
         "truth: image-like (z, y) at 1 mm with 0.05 mm noise (eq. 10 RMSE, tip error); exact 3D truth for the 3D table",
-        "each method gets its own best theta0 (the paper does not say how its interpolation baseline was placed)",
+        "each method gets its own theta0 fits (the paper does not say how its interpolation baseline was placed)",
         "no rigid registration",
     ]
     base = example_needle()
@@ -369,12 +425,19 @@ def _run(out: Path, *, n_trials: int, seed: int, figures: bool, progress, scenar
                         ev.compare(shape.positions_mm, truth_yz, s_mm=shape.s_mm, method=label),
                         ev.compare(known.positions_mm, truth_3d, s_mm=known.s_mm, method=label),
                         ev.compare(known.positions_mm, truth_yz, s_mm=known.s_mm, method=label), known))
-                    if m in ("model", "interpolation"):
-                        ev.write_shape(folder / f"shape_{m}_{c}.csv", shape.s_mm, shape.positions_mm)
-            files.extend(sorted(folder.iterdir()))
             bar.step(sc.title)
 
         sm.simulate_trials(physical, tissue, sc.depth_mm, n_trials, rng, reference_nm=ref, on_trial=on_trial)
+        _leave_one_out(results, sc, estimators)
+        for r in results:
+            if r.scenario == sc and r.method in ("model", "interpolation"):
+                folder = out / "data" / sc.name / f"trial_{r.trial.index:02d}"
+                # the primary shape (theta0 from the other trials) and the paper's (fitted to this image)
+                ev.write_shape(folder / f"shape_{r.method}_{r.calibration}.csv", r.shape_loo.s_mm,
+                               r.shape_loo.positions_mm)
+                ev.write_shape(folder / f"shape_{r.method}_{r.calibration}_theta0-fitted.csv", r.shape.s_mm,
+                               r.shape.positions_mm)
+        files.extend(sorted(p for p in (out / "data" / sc.name).rglob("*") if p.is_file()))
 
     tables, csvs, kc_exp = _tables(results, scenarios)
     for name, md in tables.items():
@@ -428,6 +491,20 @@ def _print_summary(result: DemoResult, stdout: TextIO) -> None:
     stdout.flush()
 
 
+def _leave_one_out(results: list[TrialResult], sc: Scenario, estimators: dict) -> None:
+    """Fill theta0_loo_deg, shape_loo and errors_loo of the scenario's results (in place)."""
+    for c in CALIBRATIONS:
+        for m, fn in estimators[c].items():
+            idx = [i for i, r in enumerate(results) if r.scenario == sc and r.calibration == c and r.method == m]
+            loo = leave_one_out_theta0([results[i].theta0_deg for i in idx])
+            for i, th in zip(idx, loo):
+                r = results[i]
+                shape = fn(r.measured, float(th))
+                errs = ev.compare(shape.positions_mm, ev.Truth(r.trial.truth_yz, "image"), s_mm=shape.s_mm,
+                                  method=r.label)
+                results[i] = replace(r, theta0_loo_deg=float(th), shape_loo=shape, errors_loo=errs)
+
+
 def _layered_inputs(results: list[TrialResult], tissue: sm.Tissue, calibration: str) -> dict | None:
     """Step one of the paper's layered procedure, from the single-layer trials already run.
 
@@ -466,7 +543,9 @@ def _layered_inputs(results: list[TrialResult], tissue: sm.Tissue, calibration: 
 # ------------------------------------------------------------------------------------------- tables
 def _label_order(label: str) -> tuple:
     method, cal = label.rsplit(" (", 1)
-    return METHODS.index(method), CALIBRATIONS.index(cal.rstrip(")"))
+    # the library's default method, when the demo adds it, comes first
+    rank = -1 if method.startswith("default (") else METHODS.index(method)
+    return rank, CALIBRATIONS.index(cal.rstrip(")"))
 
 
 def _error_table(results, sc: Scenario, attr: str, title: str, metrics=("tip_error_mm", "rmse_mm")):
@@ -504,19 +583,24 @@ def _tables(results: list[TrialResult], scenarios: Sequence[Scenario]):
         tables["table2_kappa_c"] = "\n".join(lines) + "\n"
         csvs["table2_kappa_c"] = "\n".join(rows) + "\n"
 
-    # Tables III (soft, hard) and IV (soft-hard): the paper's protocol, then true theta0, then 3D
+    # Tables III (soft, hard) and IV (soft-hard): theta0 from the other trials; the paper's protocol
+    # (theta0 fitted to the trial's own image) after them, then true theta0, then 3D
     names = {"soft": "Table III analog", "hard": "Table III analog (hard)", "soft-hard": "Table IV analog"}
     for t in ("soft", "hard", "soft-hard"):
         sc = Scenario(t, 90.0)
         if sc not in have:
             continue
-        md, text = _error_table(results, sc, "errors", f"{names[t]}: {sc.title}, theta0 fitted to the image")
+        md, text = _error_table(results, sc, "errors_loo", f"{names[t]}: {sc.title}, {_LOO_TITLE}")
         tables[f"errors_{sc.name}"] = md
         csvs[f"errors_{sc.name}"] = text
     others = [sc for sc in scenarios if sc.depth_mm != 90.0]
     if others:
         tables["errors_depths"], csvs["errors_depths"] = _combined(
-            results, others, "errors", "Errors at other depths, theta0 fitted to the image")
+            results, others, "errors_loo", f"Errors at other depths, {_LOO_TITLE}")
+    tables["errors_paper_protocol"], csvs["errors_paper_protocol"] = _combined(
+        results, scenarios, "errors",
+        "Secondary, the paper's protocol: theta0 fitted to each trial's own image (Section IV; this peeks at "
+        "the truth it is scored against)")
     tables["errors_fbg_only"], csvs["errors_fbg_only"] = _combined(
         results, scenarios, "errors_true_theta0",
         "FBG data alone: the simulation's true theta0, no truth used (in-plane, eq. 10)")
@@ -575,6 +659,9 @@ def _tables(results: list[TrialResult], scenarios: Sequence[Scenario]):
     return tables, csvs, kc_exp
 
 
+_LOO_TITLE = "theta0 from the other trials (leave-one-trial-out mean of their image fits)"
+
+
 def _combined(results, scenarios, attr: str, title: str, metrics=("tip_error_mm", "rmse_mm")):
     """One table over several scenarios: a row per (scenario, method)."""
     lines = [f"**{title}**", "", "| scenario | method | n | " + " | ".join(ev.METRICS[m] for m in metrics) + " |",
@@ -599,38 +686,44 @@ def _mean_metric(results, sc, c, m, attr, metric):
 def _verdict(results, scenarios) -> str:
     """Where the model's mean RMSE beats the interpolation's, per protocol (computed, not asserted)."""
     lines = ["**Model against interpolation: mean RMSE (eq. 10), lower is better**", "",
-             "| scenario | calibration | theta0 fitted: model / interpolation [mm] | true theta0: model / interpolation [mm] |",
-             "| --- | --- | ---: | ---: |"]
-    wins = {"errors": 0, "errors_true_theta0": 0}
+             "| scenario | calibration | theta0 from other trials: model / interpolation [mm] "
+             "| theta0 fitted to own image (paper): model / interpolation [mm] "
+             "| true theta0: model / interpolation [mm] |",
+             "| --- | --- | ---: | ---: | ---: |"]
+    attrs = ("errors_loo", "errors", "errors_true_theta0")
+    wins = dict.fromkeys(attrs, 0)
     total = 0
     for sc in scenarios:
         for c in CALIBRATIONS:
             cells = []
-            for attr in ("errors", "errors_true_theta0"):
+            for attr in attrs:
                 a = _mean_metric(results, sc, c, "model", attr, "rmse_mm")
                 b = _mean_metric(results, sc, c, "interpolation", attr, "rmse_mm")
                 wins[attr] += int(a < b)
                 cells.append(f"{a:.4f} / {b:.4f}{' (model)' if a < b else ''}")
             total += 1
             lines.append(f"| {sc.title} | {c} | " + " | ".join(cells) + " |")
-    lines += ["", f"The model has the lower mean RMSE in {wins['errors']} of {total} cases with theta0 fitted and "
-              f"{wins['errors_true_theta0']} of {total} with the true theta0."]
+    lines += ["", f"The model has the lower mean RMSE in {wins['errors_loo']} of {total} cases with theta0 from the "
+              f"other trials, {wins['errors']} of {total} with theta0 fitted to the trial's own image (the paper's "
+              f"protocol) and {wins['errors_true_theta0']} of {total} with the true theta0."]
     return "\n".join(lines) + "\n"
 
 
 def _results_csv(results: list[TrialResult]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["scenario", "trial", "calibration", "method", "theta0_fit_deg", "theta0_true_deg", "kappa_c_per_mm",
-                "tip_error_mm", "rmse_mm", "rmse_3d_mm", "tip_distance_3d_mm", "tip_error_true_theta0_mm",
-                "rmse_true_theta0_mm"])
+    # *_loo: theta0 from the other trials (the primary tables); *_fit: theta0 fitted to this trial's image
+    w.writerow(["scenario", "trial", "calibration", "method", "theta0_loo_deg", "theta0_fit_deg", "theta0_true_deg",
+                "kappa_c_per_mm", "tip_error_loo_mm", "rmse_loo_mm", "tip_error_fit_mm", "rmse_fit_mm", "rmse_3d_mm",
+                "tip_distance_3d_mm", "tip_error_true_theta0_mm", "rmse_true_theta0_mm"])
     for r in results:
         # kappa_c: one value per layer, semicolon-separated; empty for the baselines
-        w.writerow([r.scenario.name, r.trial.index, r.calibration, r.method, f"{r.theta0_deg:.6g}",
-                    f"{math.degrees(r.trial.insertion.theta0_rad):.6g}", ";".join(f"{v:.6g}" for v in r.shape.kappa_c)]
-                   + [f"{v:.6g}" for v in (r.errors.tip_error_mm, r.errors.rmse_mm, r.errors_3d.rmse_3d_mm,
-                                           r.errors_3d.tip_distance_mm, r.errors_true_theta0.tip_error_mm,
-                                           r.errors_true_theta0.rmse_mm)])
+        w.writerow([r.scenario.name, r.trial.index, r.calibration, r.method, f"{r.theta0_loo_deg:.6g}",
+                    f"{r.theta0_deg:.6g}", f"{math.degrees(r.trial.insertion.theta0_rad):.6g}",
+                    ";".join(f"{v:.6g}" for v in r.shape.kappa_c)]
+                   + [f"{v:.6g}" for v in (r.errors_loo.tip_error_mm, r.errors_loo.rmse_mm, r.errors.tip_error_mm,
+                                           r.errors.rmse_mm, r.errors_3d.rmse_3d_mm, r.errors_3d.tip_distance_mm,
+                                           r.errors_true_theta0.tip_error_mm, r.errors_true_theta0.rmse_mm)])
     return buf.getvalue()
 
 
@@ -703,18 +796,17 @@ def _shape_figure(results, sc, path):
                 ax.plot(tz, tv, "o", ms=3, mfc="none", color="tab:green", label="truth (3D)")
             for c in CALIBRATIONS:
                 r = _get(results, sc, idx, c, "model")
-                ax.plot(r.shape.positions_mm[:, 2], r.shape.positions_mm[:, comp], color=_COLOURS[c], lw=1.4,
-                        label=f"model ({c})")
-            r = _get(results, sc, idx, "jig", "interpolation")
-            ax.plot(r.shape.positions_mm[:, 2], r.shape.positions_mm[:, comp], color="tab:red", ls="--", lw=1.2,
-                    label="interpolation (jig)")
+                pos = r.shape_loo.positions_mm
+                ax.plot(pos[:, 2], pos[:, comp], color=_COLOURS[c], lw=1.4, label=f"model ({c})")
+            pos = _get(results, sc, idx, "jig", "interpolation").shape_loo.positions_mm
+            ax.plot(pos[:, 2], pos[:, comp], color="tab:red", ls="--", lw=1.2, label="interpolation (jig)")
             ax.set_ylabel(f"{name} [mm]")
             ax.set_title(f"trial {idx}, {name}z plane", fontsize=8, loc="left")
             ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("z [mm]")
     axes[0, 0].legend(fontsize=7, loc="lower left")
-    fig.suptitle(f"Needle shapes, {sc.title} (cf. Fig. 9 / 12)")
+    fig.suptitle(f"Needle shapes, {sc.title} (cf. Fig. 9 / 12), theta0 from the other trials")
     _margins(fig, len(picks))
     return _write_fig(path, fig)
 
@@ -750,7 +842,8 @@ def _kc_figure(results, scenarios, path):
         if sc not in scenarios:
             continue
         r = _get(results, sc, 1, "jig", "model")
-        ax2.plot(r.shape.positions_mm[:, 2], r.shape.positions_mm[:, 1], ls, color="black", label=f"model, L = {d:g}")
+        pos = r.shape_loo.positions_mm
+        ax2.plot(pos[:, 2], pos[:, 1], ls, color="black", label=f"model, L = {d:g}")
         ax2.plot(r.trial.truth_yz[::4, 0], r.trial.truth_yz[::4, 1], "o", ms=3, mfc="none", color="tab:green")
     ax2.set_xlabel("z [mm]")
     ax2.set_ylabel("y [mm]")
