@@ -44,17 +44,25 @@ def parse_url(url: str) -> tuple[str, str, int]:
     NeedleShapeError
         If the protocol is unknown or the URL has no host.
     """
-    parts = urlsplit(url)
+    try:
+        parts = urlsplit(url)
+    except ValueError:  # urlsplit itself refuses e.g. 'hyperion://[::1'
+        raise NeedleShapeError(f"{url}: not a valid URL (expected PROTOCOL://HOST[:PORT])") from None
     protocol = parts.scheme.lower()
     if protocol not in PROTOCOLS:
         raise NeedleShapeError(f"{url}: unknown interrogator protocol {protocol!r} (expected one of {', '.join(PROTOCOLS)})")
     try:
         port = parts.port
-    except ValueError:
-        raise NeedleShapeError(f"{url}: invalid port") from None
-    if not parts.hostname:
+        host = parts.hostname
+    except ValueError:  # 'hyperion://[::1' (an unclosed bracket), a port past 65535, ...
+        raise NeedleShapeError(f"{url}: not a valid URL (expected {protocol}://HOST[:PORT], port 1..65535)") from None
+    if not host:
         raise NeedleShapeError(f"{url}: no host (expected {protocol}://HOST[:PORT])")
-    return protocol, parts.hostname, port if port is not None else PROTOCOLS[protocol][2]
+    if port == 0:
+        raise NeedleShapeError(f"{url}: port 0 is not an instrument's port (expected 1..65535)")
+    if parts.path not in ("", "/") or parts.query or parts.fragment or parts.username is not None:
+        raise NeedleShapeError(f"{url}: expected {protocol}://HOST[:PORT], without path, query or user")
+    return protocol, host, port if port is not None else PROTOCOLS[protocol][2]
 
 
 def open_client(url: str, *, timeout_s: float = 2.0) -> HyperionClient | SM130Client:

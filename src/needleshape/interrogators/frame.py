@@ -63,7 +63,8 @@ class PeakFrame:
         return cls(float(timestamp_s), counts, flat, serial)
 
 
-def assign_peaks(frame: PeakFrame, expected_nm: np.ndarray, window_nm: float = 2.5) -> np.ndarray:
+def assign_peaks(frame: PeakFrame, expected_nm: np.ndarray, window_nm: float = 2.5, *,
+                 max_peaks: int | None = None) -> np.ndarray:
     """Place the peaks of a frame on the gratings of a needle.
 
     Parameters
@@ -75,6 +76,9 @@ def assign_peaks(frame: PeakFrame, expected_nm: np.ndarray, window_nm: float = 2
     window_nm : float
         A peak farther than this from every expected wavelength of its channel is ignored; it should
         be well below the spacing of the gratings on one fibre and above any strain/temperature shift.
+    max_peaks : int, optional
+        A channel reporting more peaks than this is not looked at (all NaN): the work per frame
+        stays bounded whatever the instrument sends.
 
     Returns
     -------
@@ -87,21 +91,25 @@ def assign_peaks(frame: PeakFrame, expected_nm: np.ndarray, window_nm: float = 2
     out = np.full((n_ch, n_aa), np.nan)
     if frame.counts.size < n_ch:
         return out
-    best = np.full((n_ch, n_aa), np.inf)
     start = 0
     for c in range(n_ch):
         count = int(frame.counts[c])
         peaks = frame.wavelengths_nm[start : start + count]
         start += count
+        if count == 0 or (max_peaks is not None and count > max_peaks):
+            continue
         if count == n_aa and np.all(np.abs(peaks - expected_nm[c]) < window_nm):
             out[c] = peaks  # the usual case: every grating present, in order
             continue
-        for p in peaks:
-            d = np.abs(expected_nm[c] - p)
-            a = int(np.argmin(d))
-            if d[a] < window_nm and d[a] < best[c, a]:
-                best[c, a] = d[a]
-                out[c, a] = p
+        # every peak against every grating at once (count x n_aa, count bounded by max_peaks)
+        d = np.abs(peaks[:, None] - expected_nm[c][None, :])
+        d[~(d < window_nm)] = np.inf  # also NaN / inf peaks
+        nearest = np.argmin(d, axis=1)  # each peak's grating
+        dist = d[np.arange(count), nearest]
+        for a in range(n_aa):
+            mine = (nearest == a) & np.isfinite(dist)
+            if mine.any():
+                out[c, a] = peaks[mine][np.argmin(dist[mine])]
     return out
 
 

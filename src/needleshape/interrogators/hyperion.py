@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .frame import InterrogatorProtocolError, PeakFrame
+from .link import TcpLink
 from .simulator import PeakSource, SimulatedInstrument
 
 COMMAND_PORT = 51971
@@ -104,6 +105,8 @@ def decode_peaks(content: bytes, receipt_s: float = float("nan")) -> PeakFrame:
     counts = np.frombuffer(content, dtype="<i2", count=n2 // 2, offset=_PEAK_HEADER.size).astype(np.int64)
     if np.any(counts < 0):
         raise InterrogatorProtocolError("hyperion: negative peak count")
+    if ns >= 1_000_000_000:
+        raise InterrogatorProtocolError(f"hyperion: time stamp with {ns} ns is invalid")
     n_peaks = int(counts.sum())
     if len(content) != header_len + 8 * n_peaks:
         raise InterrogatorProtocolError(
@@ -125,7 +128,7 @@ async def _read_response(reader: asyncio.StreamReader) -> HyperionResponse:
 
 
 # -- client --------------------------------------------------------------------------------------------
-class HyperionClient:
+class HyperionClient(TcpLink):
     """asyncio client of a Hyperion: commands on ``port``, peak stream on ``stream_port``.
 
     Parameters
@@ -149,44 +152,12 @@ class HyperionClient:
     protocol = "hyperion"
 
     def __init__(self, host: str, port: int = COMMAND_PORT, stream_port: int | None = None, *, timeout_s: float = 2.0):
-        self.host = host
-        self.port = int(port)
+        super().__init__(host, port, timeout_s=timeout_s)
         self.stream_port = int(stream_port) if stream_port is not None else self.port + 1
-        self.timeout_s = float(timeout_s)
-        self.bad_frames = 0
-        self._reader: asyncio.StreamReader | None = None
-        self._writer: asyncio.StreamWriter | None = None
         self._stream_writer: asyncio.StreamWriter | None = None
-        self._lock = asyncio.Lock()
 
-    async def connect(self) -> None:
-        """Open the command connection."""
-        self._reader, self._writer = await asyncio.wait_for(
-            asyncio.open_connection(self.host, self.port), self.timeout_s
-        )
-
-    async def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            try:
-                await self._writer.wait_closed()
-            except (ConnectionError, OSError):
-                pass
-        self._reader = self._writer = None
-
-    def abort(self) -> None:
-        """Close both connections now: a :meth:`stream` waiting for data ends (a link that went
-        silent without closing, e.g. a pulled cable, never ends by itself)."""
-        for writer in (self._writer, self._stream_writer):
-            if writer is not None:
-                writer.close()
-
-    async def __aenter__(self) -> HyperionClient:
-        await self.connect()
-        return self
-
-    async def __aexit__(self, *exc) -> None:
-        await self.close()
+    def _writers(self) -> list[asyncio.StreamWriter]:
+        return super()._writers() + ([self._stream_writer] if self._stream_writer is not None else [])
 
     async def command(self, command: str, argument: str = "") -> HyperionResponse:
         """Send a command and return the reply.
@@ -196,12 +167,7 @@ class HyperionClient:
         HyperionError
             If the instrument reports a non-zero status.
         """
-        if self._writer is None:
-            await self.connect()
-        async with self._lock:
-            self._writer.write(encode_request(command, argument))
-            await self._writer.drain()
-            response = await asyncio.wait_for(_read_response(self._reader), self.timeout_s)
+        response = await self._exchange(encode_request(command, argument), _read_response)
         if response.status != 0:
             raise HyperionError(f"hyperion {command}: {response.message or f'status {response.status}'}")
         return response

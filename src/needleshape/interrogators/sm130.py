@@ -35,6 +35,7 @@ from collections.abc import AsyncIterator
 import numpy as np
 
 from .frame import InterrogatorProtocolError, PeakFrame
+from .link import TcpLink
 from .simulator import PeakSource, SimulatedInstrument
 
 PORT = 1852
@@ -92,8 +93,9 @@ def decode_data(payload: bytes, receipt_s: float = float("nan")) -> PeakFrame:
     (granularity,) = struct.unpack_from("<I", payload, 72)
     if error_code:
         raise SM130Error(f"sm130: instrument error code {error_code}")
-    if np.any(counts < 0) or granularity == 0:
-        raise InterrogatorProtocolError("sm130: invalid header (negative peak count or zero granularity)")
+    if np.any(counts < 0) or granularity == 0 or usec >= 1_000_000:
+        raise InterrogatorProtocolError("sm130: invalid header (negative peak count, zero granularity or "
+                                        "a time stamp of 1e6 microseconds or more)")
     n = int(counts.sum())
     if len(payload) != HEADER_BYTES + 4 * n:
         raise InterrogatorProtocolError(f"sm130: {n} peaks need {HEADER_BYTES + 4 * n} bytes, reply has {len(payload)}")
@@ -112,7 +114,7 @@ async def _read_reply(reader: asyncio.StreamReader) -> bytes:
     return await reader.readexactly(n)
 
 
-class SM130Client:
+class SM130Client(TcpLink):
     """asyncio client of an sm130 on ``host:port``.
 
     :meth:`stream` polls ``#GET_DATA`` and yields each new sample once (a repeated time stamp
@@ -122,46 +124,11 @@ class SM130Client:
     protocol = "sm130"
 
     def __init__(self, host: str, port: int = PORT, *, timeout_s: float = 2.0):
-        self.host = host
-        self.port = int(port)
-        self.timeout_s = float(timeout_s)
-        self.bad_frames = 0
-        self._reader: asyncio.StreamReader | None = None
-        self._writer: asyncio.StreamWriter | None = None
-        self._lock = asyncio.Lock()
-
-    async def connect(self) -> None:
-        self._reader, self._writer = await asyncio.wait_for(asyncio.open_connection(self.host, self.port), self.timeout_s)
-
-    async def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            try:
-                await self._writer.wait_closed()
-            except (ConnectionError, OSError):
-                pass
-        self._reader = self._writer = None
-
-    def abort(self) -> None:
-        """Close the connection now (a :meth:`stream` waiting for a reply ends)."""
-        if self._writer is not None:
-            self._writer.close()
-
-    async def __aenter__(self) -> SM130Client:
-        await self.connect()
-        return self
-
-    async def __aexit__(self, *exc) -> None:
-        await self.close()
+        super().__init__(host, port, timeout_s=timeout_s)
 
     async def command(self, command: str) -> bytes:
         """Send one command line and return the reply payload."""
-        if self._writer is None:
-            await self.connect()
-        async with self._lock:
-            self._writer.write(command.encode("ascii") + b"\n")
-            await self._writer.drain()
-            return await asyncio.wait_for(_read_reply(self._reader), self.timeout_s)
+        return await self._exchange(command.encode("ascii") + b"\n", _read_reply)
 
     async def idn(self) -> str:
         return (await self.command("#IDN?")).decode("ascii", "replace").strip()
