@@ -9,16 +9,26 @@ Each sample:
 
 1. its peaks are placed on the (channel, AA) gratings by nearest reference wavelength
    (:func:`needleshape.interrogators.assign_peaks`); a missing peak is NaN at its grating;
-2. while a reference capture is running, the sample is averaged into the reference instead
+   a channel with more peaks than the needle can have is not looked at (bounded work per frame);
+2. plausibility (the instruments' protocols carry no checksum, so a corrupted byte can move a
+   peak): a peak that jumped more than ``max_jump_nm`` since its last accepted value is left out
+   of the fit and the shape flagged ``implausible``, until ``confirm_samples`` consecutive
+   samples agree on its new value (a real step); a channel with too many peaks is left out the
+   same way. The first sample after a start, a reconnection or a new reference has no
+   predecessor: its peaks are checked against their windows only;
+3. while a reference capture is running, the sample is averaged into the reference instead
    (:func:`needleshape.fbg.average`, which ignores lost peaks) and no shape is made;
-3. curvatures per AA (:class:`needleshape.fbg.CurvatureDecoder`: shift against the reference,
+4. curvatures per AA (:class:`needleshape.fbg.CurvatureDecoder`: shift against the reference,
    temperature compensation, calibration, as one precomputed matrix); an AA with a lost peak is NaN and left out of the fit;
-4. the shape, by the stream of the chosen method (:func:`needleshape.methods.estimator`; the
-   lie-group fit is warm-started from the previous sample).
+5. the shape, by the stream of the chosen method (:func:`needleshape.methods.estimator`; the
+   lie-group fit is warm-started from the previous sample). A shape that is not finite everywhere
+   is never published as one: it is an estimation failure (``estimation_failed``, no result), as
+   is a depth or theta0 that is not a finite number.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -36,7 +46,19 @@ FLAGS = {
     "reconnected": 4,         # first shape after the interrogator link came back
     "not_converged": 8,       # the fit stopped before its tolerances
     "estimation_failed": 16,  # no shape (e.g. no AA inside the tissue); the message says why
+    "implausible": 32,        # a peak jumped or a channel had too many peaks: left out of the fit
 }
+
+#: The most samples a reference capture may average (one minute at 1 kHz).
+MAX_REFERENCE_SAMPLES = 60_000
+#: Default plausibility limit: the largest move of a peak between consecutive samples, nm. Bending
+#: the paper's needle from straight to its largest curvatures moves a peak by ~0.3 nm; 0.02 nm in
+#: one sample (20 nm/s at 1 kHz) is far faster than an insertion bends it and ~10x the noise of
+#: a Hyperion (~1-2 pm); a peak wrong by less than that moves the tip by at most ~0.2 mm (the most
+#: sensitive grating of that needle: ~10 mm of tip per nm).
+MAX_JUMP_NM = 0.02
+#: How long (samples) the last accepted value of a peak counts for the jump check after it was lost.
+JUMP_MEMORY = 20
 
 
 def flags_to_mask(flags) -> int:
@@ -147,16 +169,42 @@ class ShapePipeline:
         Round the depth to this step before fitting (0: exact). The estimator prepares each new
         depth once (~0.2 ms, more with a tissue, whose layer boundaries are solved for); a stage
         streaming a continuously changing depth makes every sample a new depth.
+    max_jump_nm : float or None
+        Plausibility: the largest move of a peak between consecutive samples, nm (default
+        :data:`MAX_JUMP_NM`; None: no check).
+    confirm_samples : int
+        Consecutive samples that must agree (within ``max_jump_nm``) on a peak's new value before
+        a jump is taken as real.
+    max_peaks_per_channel : int, optional
+        A channel reporting more peaks is left out of the sample (default 2 x n_aa + 4).
     """
 
     def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
                  ds_mm: float = 0.5, theta0_deg: float = 0.0, kappa_c=None, tissue=None, rotations=None,
                  fit_kappa_c: bool = False, depth_resolution_mm: float = 0.0,
-                 method: str = methods.DEFAULT_METHOD) -> None:
-        if reference_samples < 1:
-            raise NeedleShapeError(f"reference_samples must be >= 1, got {reference_samples}")
-        if not depth_resolution_mm >= 0:
-            raise NeedleShapeError(f"depth_resolution_mm must be >= 0, got {depth_resolution_mm}")
+                 method: str = methods.DEFAULT_METHOD, max_jump_nm: float | None = MAX_JUMP_NM,
+                 confirm_samples: int = 3, max_peaks_per_channel: int | None = None) -> None:
+        if isinstance(reference_samples, bool) or not 1 <= reference_samples <= MAX_REFERENCE_SAMPLES \
+                or int(reference_samples) != reference_samples:
+            raise NeedleShapeError(f"reference_samples must be an integer in 1..{MAX_REFERENCE_SAMPLES}, "
+                                   f"got {reference_samples}")
+        if not (math.isfinite(depth_resolution_mm) and 0 <= depth_resolution_mm <= 10):
+            raise NeedleShapeError(f"depth_resolution_mm must be in [0, 10] mm, got {depth_resolution_mm}")
+        if not (math.isfinite(theta0_deg) and abs(theta0_deg) <= 3600):
+            raise NeedleShapeError(f"theta0_deg must be a finite angle in [-3600, 3600] degrees, got {theta0_deg}")
+        if max_jump_nm is not None and not (math.isfinite(max_jump_nm) and 0 < max_jump_nm <= 100):
+            raise NeedleShapeError(f"max_jump_nm must be in (0, 100] nm or None, got {max_jump_nm}")
+        if not 1 <= int(confirm_samples) <= 1000:
+            raise NeedleShapeError(f"confirm_samples must be in 1..1000, got {confirm_samples}")
+        if window_nm is not None and not (math.isfinite(window_nm) and 0 < window_nm <= 50):
+            raise NeedleShapeError(f"window_nm must be in (0, 50] nm, got {window_nm}")
+        self.max_jump_nm = None if max_jump_nm is None else float(max_jump_nm)
+        self.confirm_samples = int(confirm_samples)
+        self.max_peaks_per_channel = int(max_peaks_per_channel if max_peaks_per_channel is not None
+                                         else 2 * needle.n_aa + 4)
+        if self.max_peaks_per_channel < needle.n_aa:
+            raise NeedleShapeError(f"max_peaks_per_channel must be >= the needle's {needle.n_aa} AAs")
+        self.implausible_samples = 0
         if method not in methods.METHODS:
             raise NeedleShapeError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
         self.method = method
@@ -177,6 +225,7 @@ class ShapePipeline:
         self.window_nm = 4.0
         self._capture: _Capture | None = None
         self.samples = 0
+        self._reset_plausibility()
         ref = reference_nm if reference_nm is not None else needle.reference_wavelengths_nm
         if ref is not None:
             self.set_reference(np.asarray(ref, dtype=float))
@@ -211,8 +260,11 @@ class ShapePipeline:
         return self._capture is not None
 
     def capture_reference(self, n_samples: int | None = None) -> None:
-        """Start averaging the next ``n_samples`` samples into a new reference."""
-        self._capture = _Capture(int(n_samples or self.reference_samples))
+        """Start averaging the next ``n_samples`` samples (1..MAX_REFERENCE_SAMPLES) into a new reference."""
+        n = self.reference_samples if n_samples is None else n_samples
+        if isinstance(n, bool) or int(n) != n or not 1 <= n <= MAX_REFERENCE_SAMPLES:
+            raise NeedleShapeError(f"a reference capture averages 1..{MAX_REFERENCE_SAMPLES} samples, got {n_samples}")
+        self._capture = _Capture(int(n))
 
     def set_reference(self, reference_nm: np.ndarray) -> None:
         ref = np.asarray(reference_nm, dtype=float).reshape(self.needle.n_channels, self.needle.n_aa)
@@ -228,11 +280,57 @@ class ShapePipeline:
             self.window_nm = float(min(4.0, 0.45 * spacing))
         self.estimator.reset()
         self._capture = None
+        self._reset_plausibility()
 
     def _grid(self, frame: PeakFrame) -> np.ndarray:
         if self.reference_nm is not None:
-            return assign_peaks(frame, self.reference_nm, self.window_nm)
+            return assign_peaks(frame, self.reference_nm, self.window_nm, max_peaks=self.max_peaks_per_channel)
         return frame_to_grid(frame, self.needle.n_channels, self.needle.n_aa)
+
+    # -- plausibility ------------------------------------------------------------------------------------
+    def _reset_plausibility(self) -> None:
+        shape = (self.needle.n_channels, self.needle.n_aa)
+        self._last_ok = np.full(shape, np.nan)  # last accepted wavelength of each grating
+        self._last_ok_index = np.full(shape, -(10**9), dtype=np.int64)
+        self._pending = np.full(shape, np.nan)  # a new value waiting for confirmation
+        self._pending_n = np.zeros(shape, dtype=np.int64)
+
+    def _implausible(self, frame: PeakFrame, grid: np.ndarray, index: int) -> tuple[np.ndarray, str]:
+        """Gratings whose peak fails the checks (a bool mask) and why (the first reason)."""
+        n_ch = self.needle.n_channels
+        bad = np.zeros(grid.shape, dtype=bool)
+        why = ""
+        if frame.counts.size >= n_ch:
+            over = frame.counts[:n_ch] > self.max_peaks_per_channel
+            if over.any():
+                c = int(np.argmax(over))
+                bad[over] = True
+                why = (f"channel {c + 1} reported {int(frame.counts[c])} peaks, more than the needle can have "
+                       f"({self.max_peaks_per_channel})")
+        if self.max_jump_nm is None:
+            return bad, why
+        seen = np.isfinite(grid) & ~bad
+        recent = np.isfinite(self._last_ok) & (index - self._last_ok_index <= JUMP_MEMORY)
+        jump = np.abs(grid - self._last_ok)
+        jumped = seen & recent & ~(jump <= self.max_jump_nm)
+        if jumped.any():
+            # a real step is confirmed by the next samples agreeing on the new value
+            agrees = np.abs(grid - self._pending) <= self.max_jump_nm
+            self._pending_n = np.where(jumped, np.where(agrees, self._pending_n + 1, 1), 0)
+            self._pending = np.where(jumped, grid, np.nan)
+            confirmed = jumped & (self._pending_n >= self.confirm_samples)
+            held = jumped & ~confirmed
+            if held.any() and not why:
+                c, a = (int(v) for v in np.argwhere(held)[0])
+                why = (f"peak of channel {c + 1}, AA {a + 1} moved {jump[c, a]:.3g} nm since its last accepted value "
+                       f"(limit {self.max_jump_nm:g} nm per sample)")
+            bad |= held
+        else:
+            self._pending_n[:] = 0
+        ok = seen & ~bad
+        self._last_ok[ok] = grid[ok]
+        self._last_ok_index[ok] = index
+        return bad, why
 
     # -- warm-up -----------------------------------------------------------------------------------------
     @property
@@ -248,6 +346,8 @@ class ShapePipeline:
                 "rotations": None if self.rotations is None else self.rotations.to_text(),
                 "fit_kappa_c": self.fit_kappa_c, "depth_resolution_mm": self.depth_resolution_mm,
                 "method": self.method,
+                "max_jump_nm": self.max_jump_nm, "confirm_samples": self.confirm_samples,
+                "max_peaks_per_channel": self.max_peaks_per_channel,
                 "initial_reference_nm": None if self.reference_nm is None else self.reference_nm.tolist()}
 
     @classmethod
@@ -265,7 +365,10 @@ class ShapePipeline:
                    rotations=None if not r else tm.parse_rotations(r), fit_kappa_c=config.get("fit_kappa_c", False),
                    depth_resolution_mm=config.get("depth_resolution_mm", 0.0),
                    # a recording made before methods were named was made by the lie-group fit
-                   method=config.get("method", "lie-group"))
+                   method=config.get("method", "lie-group"),
+                   # recordings made before the plausibility checks replay without them
+                   max_jump_nm=config.get("max_jump_nm"), confirm_samples=config.get("confirm_samples", 3),
+                   max_peaks_per_channel=config.get("max_peaks_per_channel"))
 
     def warm_up(self, depth_mm: float) -> None:
         """Run one throw-away fit so that compiled code is ready before the stream starts."""
@@ -297,32 +400,57 @@ class ShapePipeline:
                     self._capture.n += 1
             return None
         flags = []
+        if reconnected:
+            self._reset_plausibility()  # the instrument may have been restarted: nothing to compare with
         lost = ~np.isfinite(grid)
         if lost.any():
             flags.append("lost_peaks")
+        implausible, why = self._implausible(frame, grid, index)
+        used = grid
+        if implausible.any():
+            flags.append("implausible")
+            self.implausible_samples += 1
+            used = np.where(implausible, np.nan, grid)
         if depth.stale:
             flags.append("depth_stale")
         if reconnected:
             flags.append("reconnected")
         theta0 = self.theta0_deg if depth.theta0_deg is None else float(depth.theta0_deg)
+        depth_mm = float(depth.depth_mm)
+        if self.depth_resolution_mm > 0 and math.isfinite(depth_mm):
+            depth_mm = round(depth_mm / self.depth_resolution_mm) * self.depth_resolution_mm
+        curv = self._decoder(used)  # NaN rows for AAs with a lost or implausible peak
+        result, message = None, why
+        if not (math.isfinite(theta0) and math.isfinite(depth_mm) and depth_mm > 0):
+            flags.append("estimation_failed")
+            message = f"no shape: depth {depth_mm} mm, theta0 {theta0} deg are not usable numbers"
+            return LiveShape(index, frame.timestamp_s, frame.receipt_s, time.perf_counter(), depth_mm, theta0,
+                             grid, curv, np.full(self.needle.n_aa, np.nan), tuple(flags), None, message)
         if theta0 != self._estimator_theta0:
             self._new_estimator(theta0)
-        curv = self._decoder(grid)  # NaN rows for AAs with a lost peak
-        result, message = None, ""
-        depth_mm = float(depth.depth_mm)
-        if self.depth_resolution_mm > 0:
-            depth_mm = round(depth_mm / self.depth_resolution_mm) * self.depth_resolution_mm
         try:
             result = self.estimator.update(curv, depth_mm)
             if self.rotations is not None:
                 from ..tissue import to_insertion_frame
 
                 result = to_insertion_frame(result, self.rotations)
-            message = result.message
+            if not _finite(result):
+                # never a NaN shape without a flag: it is an estimation failure, and the warm start
+                # must not carry it into the next sample
+                self.estimator.reset()
+                raise NeedleShapeError("the fit gave a non-finite shape")
+            message = "; ".join(m for m in (why, result.message) if m)
             if not result.converged:
                 flags.append("not_converged")
         except NeedleShapeError as exc:
+            result = None
             flags.append("estimation_failed")
-            message = str(exc)
+            message = "; ".join(m for m in (why, str(exc)) if m)
         return LiveShape(index, frame.timestamp_s, frame.receipt_s, time.perf_counter(), depth_mm, theta0,
                          grid, curv, self.needle.aa_s_mm(depth_mm), tuple(flags), result, message)
+
+
+def _finite(result) -> bool:
+    """Whether a shape is finite everywhere a caller reads it (positions, frames, eta)."""
+    return bool(np.isfinite(result.positions_mm).all() and np.isfinite(result.eta).all()
+                and np.isfinite(result.frames[-1]).all())
