@@ -95,12 +95,15 @@ def test_lost_peak_leaves_its_aa_out_and_is_flagged(needle, source):
 
 
 def test_temperature_drift_is_compensated(needle, source):
-    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    # a step of 0.8 nm from one sample to the next is far past the plausibility limit (tested
+    # below): here the compensation alone, without the jump check
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm, max_jump_nm=None)
     wl = source.clean_wavelengths(0.0)
     a = pipe.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
     b = pipe.process(PeakFrame.from_channels(list(wl + 0.8), 0.001), DepthReading(DEPTH))  # +0.8 nm on every grating
     assert np.allclose(a.curvatures, b.curvatures, atol=1e-12)
     assert np.linalg.norm(a.tip_mm - b.tip_mm) < 1e-6
+    assert a.flags == () and b.flags == ()
 
 
 def test_no_aa_inserted_gives_a_flagged_sample_not_an_exception(needle, source):
@@ -534,7 +537,7 @@ def test_reference_captured_at_start_and_on_command_then_insertion(needle, tmp_p
             await asyncio.sleep(0.5)
             first_reference = pipe.reference_nm.copy()
             async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes?max_hz=5", max_queue=None) as ws:
-                await ws.send(json.dumps({"command": "capture_reference", "n_samples": 100}))
+                await ws.send(json.dumps({"command": "capture_reference", "n_samples": 100, "token": server.token}))
                 for _ in range(40):
                     msg = json.loads(await asyncio.wait_for(ws.recv(), 2.0))
                     if msg["type"] == "status":
@@ -583,3 +586,492 @@ def test_silent_link_is_reopened(needle, source):
     # the new connection enables streaming again (the client always does), so shapes resume
     assert session.reconnects == 1 and session.shapes > quiet + 300
     assert any("no data" in e for e in session.connection_errors)
+
+
+# -- the WebSocket server under hostile clients ----------------------------------------------------------
+def _token_of(page: str) -> str:
+    import re
+
+    return re.search(r'<meta name="needleshape-token" content="([^"]+)">', page).group(1)
+
+
+async def _http_get(port: int, path: str = "/", host: str | None = None) -> tuple[int, str]:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET {path} HTTP/1.1\r\nHost: {host or f'127.0.0.1:{port}'}\r\nConnection: close\r\n\r\n".encode())
+    await writer.drain()
+    data = await reader.read()
+    writer.close()
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body.decode("utf-8", "replace")
+
+
+async def _refused_status(url: str, **kwargs) -> int | None:
+    """The HTTP status a WebSocket handshake is refused with (None: accepted)."""
+    try:
+        async with websockets.connect(url, **kwargs):
+            return None
+    except websockets.InvalidStatus as exc:
+        return exc.response.status_code
+
+
+def test_server_refuses_foreign_origins_and_rebound_host_names(needle, source):
+    async def main():
+        server = ShapeServer("127.0.0.1", 0, allow_origins=["http://dashboard.lab:8080"])
+        await server.start()
+        port = server.port
+        url = f"ws://127.0.0.1:{port}/shapes"
+        try:
+            verdicts = {
+                "no origin (a program)": await _refused_status(url),
+                "own page": await _refused_status(url, origin=f"http://127.0.0.1:{port}"),
+                "own page by name": await _refused_status(f"ws://localhost:{port}/shapes", origin=f"http://localhost:{port}"),
+                "allowed dashboard": await _refused_status(url, origin="http://dashboard.lab:8080"),
+                "foreign page": await _refused_status(url, origin="http://evil.example"),
+                "own host, other port": await _refused_status(url, origin=f"http://127.0.0.1:{port + 1}"),
+                "null origin": await _refused_status(url, origin="null"),
+                # DNS rebinding: evil.example resolves to 127.0.0.1, the browser names it in Host and Origin
+                "rebound name": await _refused_status(url, origin=f"http://evil.example:{port}",
+                                                      additional_headers={"Host": f"evil.example:{port}"}),
+            }
+            page_ok = await _http_get(port)
+            page_rebound = await _http_get(port, host=f"evil.example:{port}")
+        finally:
+            await server.stop()
+        return verdicts, page_ok, page_rebound, server
+
+    verdicts, (status_ok, page), (status_rebound, body_rebound), server = asyncio.run(main())
+    assert verdicts == {"no origin (a program)": None, "own page": None, "own page by name": None,
+                        "allowed dashboard": None, "foreign page": 403, "own host, other port": 403,
+                        "null origin": 403, "rebound name": 403}
+    assert status_ok == 200 and _token_of(page) == server.token
+    assert status_rebound == 403 and server.token not in body_rebound  # a rebinding page never sees the token
+    assert server.refused["origin"] == 3 and server.refused["host"] == 2
+
+
+def test_commands_need_the_token_and_valid_fields(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+
+    async def main():
+        server = ShapeServer("127.0.0.1", 0)
+        session = LiveSession(lambda: None, pipe, FixedDepth(DEPTH), server=server)
+        await server.start()
+        replies = {}
+        try:
+            _, page = await _http_get(server.port)
+            token = _token_of(page)
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes") as ws:
+                async def ask(name, message):
+                    await ws.send(message if isinstance(message, str) else json.dumps(message))
+                    replies[name] = (json.loads(await asyncio.wait_for(ws.recv(), 2.0)), session._pending_capture)
+
+                await ask("no token", {"command": "capture_reference"})
+                await ask("wrong token", {"command": "capture_reference", "token": token[:-1] + "x"})
+                await ask("token not a string", {"command": "capture_reference", "token": 1})
+                await ask("huge n", {"command": "capture_reference", "n_samples": 1e12, "token": token})
+                await ask("zero n", {"command": "capture_reference", "n_samples": 0, "token": token})
+                await ask("bool n", {"command": "capture_reference", "n_samples": True, "token": token})
+                await ask("text n", {"command": "capture_reference", "n_samples": "100", "token": token})
+                await ask("fractional n", {"command": "capture_reference", "n_samples": 10.5, "token": token})
+                await ask("unknown field", {"command": "capture_reference", "depth": 3, "token": token})
+                await ask("unknown command", {"command": "shutdown", "token": token})
+                await ask("not an object", "[1, 2]")
+                await ask("not JSON", "capture_reference")
+                await ask("NaN", '{"command": "capture_reference", "n_samples": NaN, "token": "%s"}' % token)
+                await ask("deep", "[" * 2000 + "]" * 2000)
+                await ask("good", {"command": "capture_reference", "n_samples": 150, "token": token})
+                await ask("default n", {"command": "capture_reference", "token": token})
+                try:  # past the 4 KiB limit of a client message: the server hangs up
+                    await ws.send(json.dumps({"command": "capture_reference", "pad": "x" * 10_000, "token": token}))
+                    await asyncio.wait_for(ws.recv(), 2.0)
+                    too_big = "answered"
+                except websockets.ConnectionClosed as exc:
+                    too_big = exc.rcvd.code if exc.rcvd else "closed"
+        finally:
+            await server.stop()
+        return replies, server, too_big
+
+    replies, server, too_big = asyncio.run(main())
+    for name, (reply, pending) in replies.items():
+        if name in ("good", "default n"):
+            assert reply == {"type": "reply", "command": "capture_reference", "ok": True}, name
+        else:
+            assert reply["type"] == "error" and reply["message"], name
+    assert all(pending is None for name, (_, pending) in replies.items() if name not in ("good", "default n"))
+    assert replies["good"][1] == 150 and replies["default n"][1] == pipe.reference_samples
+    assert "token" in replies["no token"][0]["message"] and "token" in replies["wrong token"][0]["message"]
+    assert "1..60000" in replies["huge n"][0]["message"]
+    assert server.rejected_commands == len(replies) - 2 and server.commands == 2
+    assert too_big == 1009  # message too big
+
+
+def test_read_only_server_and_command_rate(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+
+    async def main():
+        server = ShapeServer("127.0.0.1", 0, allow_commands=False)
+        session = LiveSession(lambda: None, pipe, FixedDepth(DEPTH), server=server)
+        await server.start()
+        try:
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes") as ws:
+                await ws.send(json.dumps({"command": "capture_reference", "token": server.token}))
+                read_only = json.loads(await asyncio.wait_for(ws.recv(), 2.0))
+            server.allow_commands = True
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes") as ws:
+                for _ in range(30):  # a burst past 20 commands per second
+                    await ws.send(json.dumps({"command": "capture_reference", "token": server.token}))
+                burst = [json.loads(await asyncio.wait_for(ws.recv(), 2.0)) for _ in range(30)]
+        finally:
+            await server.stop()
+        return read_only, burst, session
+
+    read_only, burst, session = asyncio.run(main())
+    assert read_only["type"] == "error" and "read-only" in read_only["message"]
+    assert [m["type"] for m in burst].count("reply") == 20
+    assert all("too many commands" in m["message"] for m in burst if m["type"] == "error")
+
+
+def test_client_limit(needle, source):
+    async def main():
+        server = ShapeServer("127.0.0.1", 0, max_clients=2)
+        await server.start()
+        url = f"ws://127.0.0.1:{server.port}/shapes"
+        try:
+            async with websockets.connect(url), websockets.connect(url):
+                await asyncio.sleep(0.05)
+                third = await _refused_status(url)
+            await asyncio.sleep(0.05)
+            after = await _refused_status(url)  # room again once they left
+        finally:
+            await server.stop()
+        return third, after
+
+    assert asyncio.run(main()) == (503, None)
+
+
+def test_a_client_that_does_not_read_is_dropped_and_the_others_keep_up(needle, source):
+    """One client completes the handshake, asks for the biggest messages and never reads; a second
+    one reads every shape. The first is dropped within a few seconds, the server never buffers more
+    than its limit for it, and the second one sees every shape in order."""
+    import base64
+    import os
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        server = ShapeServer("127.0.0.1", 0, max_buffer_bytes=256 << 10, slow_client_timeout_s=0.5)
+        most_buffered = 0
+
+        def watch(_shape):
+            nonlocal most_buffered
+            for c in list(server._subscribers):
+                if c.transport is not None:
+                    most_buffered = max(most_buffered, c.transport.get_write_buffer_size())
+
+        async with HyperionSimulator(source, rate_hz=1000) as sim:
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, FixedDepth(DEPTH),
+                                  server=server, on_shape=watch)
+            task = asyncio.create_task(session.run(3.0))
+            await asyncio.sleep(0.2)
+            reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+            key = base64.b64encode(os.urandom(16)).decode()
+            writer.write((f"GET /shapes?points=1001&curvature=1 HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+                          f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                          "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+            await writer.drain()
+            handshake = await reader.readuntil(b"\r\n\r\n")
+            writer.transport.pause_reading()  # and never read again
+            import socket as _socket
+
+            writer.get_extra_info("socket").setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, 4096)
+            got = []
+            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes?max_hz=200", max_queue=None) as ws:
+                t_end = time.perf_counter() + 2.2
+                while time.perf_counter() < t_end:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 2.0))
+                    if msg["type"] == "shape":
+                        got.append(msg["index"])
+            session.stop()
+            await task
+            writer.close()
+        return server, handshake, got, most_buffered, session
+
+    server, handshake, got, most_buffered, session = asyncio.run(main())
+    assert handshake.startswith(b"HTTP/1.1 101")
+    assert server.dropped_clients == 1
+    assert most_buffered < (256 << 10) + 200_000  # the limit, plus at most a turn of the loop's messages
+    assert len(got) > 50 and np.all(np.diff(got) > 0)  # the reader kept getting shapes, in order
+    assert session.shapes == session.samples
+
+
+# -- hostile inputs: the depth stage, options, frames ------------------------------------------------------
+HOSTILE_DEPTH_LINES = [
+    b'{"depth_mm": 50.0, "pad": "' + b"x" * 5000 + b'"}',   # too long
+    b"x" * 200_000,                                        # far too long, no newline for a while
+    b'{"depth_mm": 1e400}',                                # overflows to inf
+    b'{"depth_mm": ' + b"9" * 400 + b"}",                  # a 400-digit integer
+    b"[" * 500 + b"]" * 500,                               # nested (within the line limit)
+    b'{"depth_mm": {"depth_mm": 3}}',
+    b'{"depth_mm": 50.0, "theta0_deg": NaN}',              # NaN theta0
+    b'{"depth_mm": NaN}',
+    b'{"depth_mm": Infinity}',
+    b'{"depth_mm": true}',
+    b'{"depth_mm": "50"}',
+    b'{"depth_mm": 50.0, "theta0_deg": 1e300}',
+    b'{"depth_mm": -1}',
+    b'{"depth_mm": 50.0, "theta0_deg": "x"}',
+    b"\xff\xfe\x00garbage",
+    b"null",
+]
+
+
+def test_stream_depth_rejects_each_bad_line_and_stays_alive():
+    async def main():
+        async def serve(reader, writer):
+            writer.write(b'{"depth_mm": 40.0}\n')
+            for line in HOSTILE_DEPTH_LINES:
+                writer.write(line + b"\n")
+            writer.write(b'{"depth_mm": 42.0, "theta0_deg": 5}\n')
+            await writer.drain()
+            await asyncio.sleep(5)
+
+        stage = await asyncio.start_server(serve, "127.0.0.1", 0)
+        src = StreamDepth(f"tcp://127.0.0.1:{stage.sockets[0].getsockname()[1]}")
+        task = asyncio.create_task(src.run())
+        for _ in range(200):
+            await asyncio.sleep(0.01)
+            if src.messages == 2:
+                break
+        alive = not task.done()
+        task.cancel()
+        stage.close()
+        return src, alive
+
+    src, alive = asyncio.run(main())
+    assert alive and src.messages == 2 and src.bad_messages == len(HOSTILE_DEPTH_LINES)
+    assert src.read(0.0) == DepthReading(42.0, 5.0, False)  # the good line after them was taken
+
+
+def test_hostile_depth_lines_never_reach_the_shape(needle, source):
+    """Each hostile line fed directly: rejected, the held depth unchanged, the shape made with it."""
+    s = StreamDepth("udp://127.0.0.1:9")
+    s.feed(b'{"depth_mm": 90.0}')
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = list(source.clean_wavelengths(0.0))
+    for i, line in enumerate(HOSTILE_DEPTH_LINES):
+        s.feed(line)
+        shape = pipe.process(PeakFrame.from_channels(wl, i * 1e-3), s.read(0.0))
+        assert shape.flags == () and np.isfinite(shape.tip_mm).all() and shape.depth_mm == 90.0
+    assert s.bad_messages == len(HOSTILE_DEPTH_LINES) and s.last_rejection
+
+
+def test_live_cli_bounds_its_options(tmp_path, capsys):
+    from needleshape.needle import example_needle_path
+
+    base = ["live", "--needle", str(example_needle_path()), "--depth", "90", "--serve", "none"]
+    cases = {
+        ("--interrogator", "hyperion://[::1"): "not a valid URL",
+        ("--interrogator", "hyperion://127.0.0.1:99999"): "not a valid URL",
+        ("--interrogator", "hyperion://127.0.0.1:0"): "port 0",
+        ("--interrogator", "hyperion://127.0.0.1/x?y"): "without path",
+        ("--theta0", "nan"): "--theta0",
+        ("--theta0", "inf"): "--theta0",
+        ("--stale-after", "-1"): "--stale-after",
+        ("--stale-after", "nan"): "--stale-after",
+        ("--stale-after", "1e9"): "--stale-after",
+        ("--reference-samples", "100000000"): "--reference-samples",
+        ("--reference-samples", "0"): "--reference-samples",
+        ("--max-clients", "0"): "--max-clients",
+        ("--status-every", "nan"): "--status-every",
+        ("--depth-resolution", "nan"): "--depth-resolution",
+        ("--allow-origin", "evil"): "not an origin",
+    }
+    for extra, expected in cases.items():
+        args = list(base) + list(extra)
+        if extra[0] != "--interrogator":
+            args += ["--interrogator", "hyperion://127.0.0.1:9"]
+        if extra[0] == "--allow-origin":
+            args[args.index("--serve") + 1] = "127.0.0.1:0"
+        assert cli_main(args) == 2, extra
+        err = capsys.readouterr().err
+        assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (extra, err)
+    # --reference-samples 1e20 is not an integer: argparse says so in one line
+    with pytest.raises(SystemExit) as exc:
+        cli_main(base + ["--interrogator", "hyperion://127.0.0.1:9", "--reference-samples", "1e20"])
+    assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err
+    depth_too_deep = ["live", "--needle", str(example_needle_path()), "--depth", "500", "--serve", "none",
+                      "--interrogator", "hyperion://127.0.0.1:9"]
+    assert cli_main(depth_too_deep) == 2 and "--depth" in capsys.readouterr().err
+
+
+def test_no_nan_shape_is_ever_published_unflagged(needle, source, monkeypatch):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = list(source.clean_wavelengths(0.0))
+    with pytest.raises(NeedleShapeError, match="theta0"):
+        ShapePipeline(needle, reference_nm=source.reference_nm, theta0_deg=float("nan"))
+    with pytest.raises(NeedleShapeError, match="theta0"):
+        FixedDepth(90.0, float("nan"))
+    for depth in (DepthReading(DEPTH, float("nan")), DepthReading(DEPTH, float("inf")), DepthReading(float("nan")),
+                  DepthReading(float("inf")), DepthReading(-5.0)):
+        shape = pipe.process(PeakFrame.from_channels(wl, 0.0), depth)
+        assert "estimation_failed" in shape.flags and shape.result is None, depth
+        assert np.isnan(shape.tip_mm).all()
+    # a fit that comes back non-finite (whatever the cause) is an estimation failure
+    good = pipe.process(PeakFrame.from_channels(wl, 0.001), DepthReading(DEPTH))
+    assert good.flags == ()
+    real_update = pipe.estimator.update
+
+    def nan_update(curv, depth_mm):
+        r = real_update(curv, depth_mm)
+        r.positions_mm[-1, 0] = np.nan
+        return r
+
+    monkeypatch.setattr(pipe.estimator, "update", nan_update)
+    bad = pipe.process(PeakFrame.from_channels(wl, 0.002), DepthReading(DEPTH))
+    assert "estimation_failed" in bad.flags and bad.result is None and "non-finite" in bad.message
+    from needleshape.live.server import encode_shape, shape_message
+
+    assert shape_message(bad)["tip_mm"] is None and "NaN" not in encode_shape(bad)
+    monkeypatch.undo()
+    assert pipe.process(PeakFrame.from_channels(wl, 0.003), DepthReading(DEPTH)).flags == ()  # and it recovers
+
+
+def _no_constant(name):
+    raise AssertionError(f"{name} in a published message")
+
+
+def test_random_frames_never_give_an_unflagged_non_finite_shape(needle, source):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from needleshape.live.server import encode_shape
+
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    base = source.clean_wavelengths(0.0)
+    values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1.0, 1.0),
+                       st.sampled_from([0.0, 1e308, -1e308, 5e-324]))
+
+    @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(st.lists(st.tuples(st.integers(0, 2), st.integers(0, 2), values), max_size=4),
+           st.lists(st.integers(0, 2), max_size=2), st.floats(allow_nan=True, allow_infinity=True))
+    def check(changes, dropped, depth):
+        wl = base.copy()
+        for c, a, v in changes:
+            wl[c, a] = v if abs(v) > 1.0 or not np.isfinite(v) else wl[c, a] + v
+        peaks = [np.delete(wl[c], [a for a in dropped[:1]]) if c in dropped else wl[c] for c in range(3)]
+        shape = pipe.process(PeakFrame.from_channels(peaks, 0.0), DepthReading(depth))
+        if shape.result is not None:
+            assert np.isfinite(shape.tip_mm).all() and np.isfinite(shape.result.positions_mm).all()
+        else:
+            assert "estimation_failed" in shape.flags
+        json.loads(encode_shape(shape), parse_constant=_no_constant)  # strict JSON: no NaN, no Infinity
+
+    check()
+
+
+def _corrupted_stream_verdicts(needle, protocol: str, n_frames: int = 3000, seed: int = 7):
+    """Frames of a noisy, drifting insertion, 1 % of them with one byte changed, parsed as the client
+    parses them and processed; returns counts and the tip errors of the corrupted frames accepted
+    with flags 0 (against the same frame uncorrupted)."""
+    from needleshape.interrogators import sm130
+
+    src = ScenarioSource(needle, Scenario(keyframes=((0.0, 85.0), (3.0, 95.0)), noise_nm=2e-4,
+                                          temperature_drift_nm_per_s=1e-3, seed=seed))
+    rng = np.random.default_rng(seed)
+    live = ShapePipeline(needle, reference_nm=src.reference_nm)
+    clean = ShapePipeline(needle, reference_nm=src.reference_nm, max_jump_nm=None)
+    counts = {"corrupted": 0, "framing": 0, "protocol": 0, "flagged": 0, "accepted": 0}
+    errors = []
+    for k in range(n_frames):
+        t = k * 1e-3
+        frame = PeakFrame.from_channels(src.peaks(t), 1000.0 + t)
+        depth = DepthReading(float(src.depth_mm(t)))
+        if protocol == "hyperion":
+            data = bytearray(hyperion.encode_response(hyperion.encode_peaks(frame, 1)))
+        else:
+            data = bytearray(sm130.encode_reply(sm130.encode_data(frame, 1)))
+        corrupt = rng.random() < 0.01
+        if corrupt:
+            counts["corrupted"] += 1
+            i = int(rng.integers(len(data)))
+            data[i] = (data[i] + int(rng.integers(1, 256))) % 256
+        reference = clean.process(frame, depth)
+        try:
+            if protocol == "hyperion":
+                status, _, msg_len, content_len = struct.unpack_from("<BBHI", data)
+                if 8 + msg_len + content_len != len(data) or content_len > hyperion.MAX_CONTENT_BYTES:
+                    raise ConnectionError("out of step")  # the client reconnects: the frame is not used
+                if status != 0:
+                    raise ValueError("status")
+                got = hyperion.decode_peaks(bytes(data[8 + msg_len:]))
+            else:
+                try:
+                    n = int(bytes(data[:10]).decode("ascii").strip())
+                except (UnicodeDecodeError, ValueError):
+                    raise ConnectionError("prefix") from None
+                if n != len(data) - 10:
+                    raise ConnectionError("out of step")
+                got = sm130.decode_data(bytes(data[10:]))
+        except ConnectionError:
+            counts["framing"] += 1
+            continue
+        except (ValueError, hyperion.InterrogatorProtocolError, sm130.SM130Error):
+            counts["protocol"] += 1
+            continue
+        shape = live.process(got, depth)
+        if not corrupt:
+            continue
+        if shape.flags:
+            counts["flagged"] += 1
+        else:
+            counts["accepted"] += 1
+            errors.append(float(np.linalg.norm(shape.tip_mm - reference.tip_mm)))
+    return counts, np.array(errors), live
+
+
+@pytest.mark.parametrize("protocol", ["hyperion", "sm130"])
+def test_corrupted_frames_are_never_accepted_with_a_wrong_tip(needle, protocol):
+    counts, errors, live = _corrupted_stream_verdicts(needle, protocol)
+    assert counts["corrupted"] > 15
+    assert sum(v for k, v in counts.items() if k != "corrupted") == counts["corrupted"]
+    # what got through unflagged is a byte that hardly moved a peak (its low-order bytes)
+    assert errors.size == counts["accepted"]
+    assert errors.size == 0 or errors.max() < 0.25, errors  # MAX_JUMP_NM x the most sensitive grating
+    # and the clean frames were not flagged: nearly every flag is a corrupted frame (plus the one
+    # after it at most)
+    assert live.implausible_samples <= 2 * (counts["flagged"] + counts["accepted"]) + 2
+
+
+def test_a_frame_with_thousands_of_peaks_is_left_out_cheaply(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = source.clean_wavelengths(0.0)
+    pipe.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    # 3 x 32,767 peaks, the most the counts can say: each channel's true peaks buried in them
+    flood = [np.r_[wl[c], np.linspace(1500, 1600, 32_767 - 3)] for c in range(3)]
+    content = hyperion.encode_peaks(PeakFrame.from_channels(flood, 1.0), 1)
+    frame = hyperion.decode_peaks(content)
+    assert frame.counts.tolist() == [32_767] * 3
+    shape = pipe.process(frame, DepthReading(DEPTH))
+    assert "implausible" in shape.flags and "estimation_failed" in shape.flags and shape.result is None
+    assert "32767 peaks" in shape.message
+    # a single channel flooded: that channel's gratings are left out, the frame is not accepted as is
+    one = [flood[0], wl[1], wl[2]]
+    shape = pipe.process(PeakFrame.from_channels(one, 1.001), DepthReading(DEPTH))
+    assert "implausible" in shape.flags and shape.result is None
+    assert pipe.process(PeakFrame.from_channels(list(wl), 1.002), DepthReading(DEPTH)).flags == ()
+
+
+def test_jump_check_flags_a_spike_and_follows_a_real_step(needle, source):
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wl = source.clean_wavelengths(0.0)
+    f = lambda w, t: PeakFrame.from_channels(list(w), t)  # noqa: E731
+    assert pipe.process(f(wl, 0.0), DepthReading(DEPTH)).flags == ()
+    spike = wl.copy()
+    spike[0, 2] += 0.2
+    s = pipe.process(f(spike, 0.001), DepthReading(DEPTH))
+    assert s.flags == ("implausible",) and 2 not in s.result.aa_used.tolist() and "channel 1, AA 3" in s.message
+    assert pipe.process(f(wl, 0.002), DepthReading(DEPTH)).flags == ()  # the spike is over
+    # a real step (the needle moved, the stage jumped): held for confirm_samples - 1 samples, then followed
+    step = source.clean_wavelengths(0.0) + np.array([0.1, -0.05, -0.05])[:, None]
+    flags = [pipe.process(f(step, 0.003 + i * 1e-3), DepthReading(DEPTH)).flags for i in range(4)]
+    assert all("implausible" in fl for fl in flags[:2]) and flags[2:] == [(), ()]
+    assert pipe.implausible_samples == 3

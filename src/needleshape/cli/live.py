@@ -17,6 +17,7 @@ import io
 import math
 import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -85,8 +86,20 @@ def register(subparsers) -> None:
                       help="rotations of the needle about its axis at given depths")
     live.add_argument("--depth-resolution", type=float, default=0.0, metavar="MM",
                       help="round the depth to this step before fitting (default 0: exact)")
+    live.add_argument("--max-jump", type=float, default=None, metavar="NM",
+                      help="plausibility: a peak moving more than NM nm between consecutive samples is left out "
+                           "of the fit and the shape flagged 'implausible' (default 0.02; 0: no check)")
     live.add_argument("--serve", default="127.0.0.1:8765", metavar="HOST:PORT",
                       help="WebSocket/HTTP address (default 127.0.0.1:8765; 'none' to disable)")
+    live.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                      help="a web origin (http://HOST[:PORT]) whose pages may also subscribe; repeatable "
+                           "(default: only the served page; programs without an Origin header may always subscribe)")
+    live.add_argument("--read-only", action="store_true",
+                      help="accept no command from any client (default: commands carrying the page's token)")
+    live.add_argument("--max-clients", type=int, default=16, metavar="N",
+                      help="WebSocket subscribers at a time (default 16)")
+    live.add_argument("--status-every", type=float, default=5.0, metavar="S",
+                      help="print a one-line status on stderr every S seconds (default 5; 0: never)")
     live.add_argument("--zmq", default=None, metavar="URL", help="also publish on a ZeroMQ PUB socket, e.g. tcp://127.0.0.1:5556")
     live.add_argument("--record", type=Path, default=None, metavar="FILE", help="HDF5 recording of every sample and shape")
     live.add_argument("--stale-after", type=float, default=0.5, metavar="S", help="silence that marks output stale (default 0.5)")
@@ -160,6 +173,72 @@ def _simulate_interrogator(args) -> int:
 
 
 # -- live ----------------------------------------------------------------------------------------------
+def _finite_in(value: float, lo: float, hi: float, option: str, unit: str, *, open_lo: bool = True) -> float:
+    ok = math.isfinite(value) and (lo < value if open_lo else lo <= value) and value <= hi
+    if not ok:
+        raise NeedleShapeError(f"{option} {value}: must be a number in {'(' if open_lo else '['}{lo:g}, {hi:g}] {unit}")
+    return value
+
+
+class _Console:
+    """What ``live`` says on stderr: each state change of the link, and a periodic status line."""
+
+    def __init__(self, url: str, stream=None) -> None:
+        self.url = url
+        self.stream = stream if stream is not None else sys.stderr
+        self._last_retry: tuple | None = None
+        self._last_retry_t = -math.inf
+        self._last = None  # (time, samples, shapes, implausible) at the previous status line
+
+    def say(self, text: str) -> None:
+        print(f"needleshape live: {text}", file=self.stream, flush=True)
+
+    def on_event(self, kind: str, detail: dict) -> None:
+        if kind == "connecting":
+            self.say(f"connecting to {self.url}")
+        elif kind == "connected":
+            self._last_retry = None
+            self.say(f"connected to {self.url}")
+        elif kind == "disconnected":
+            self.say(f"lost {self.url} ({detail.get('reason', 'closed')})")
+        elif kind == "retrying":
+            key = (detail.get("reason"), detail.get("delay_s"))
+            now = time.monotonic()
+            # the backoff settles at 2 s: say an unchanged retry again only every 30 s
+            if key != self._last_retry or now - self._last_retry_t >= 30:
+                self._last_retry, self._last_retry_t = key, now
+                self.say(f"no link to {self.url} ({detail.get('reason')}); retrying in {detail.get('delay_s', 0):.1f} s")
+        elif kind == "stale":
+            self.say(f"no data from {self.url} for {detail.get('silent_s', 0):.2f} s: shapes are stale")
+        elif kind == "silent":
+            self.say(f"{self.url} silent for {detail.get('silent_s', 0):.1f} s: reopening the link")
+        elif kind == "capture_reference":
+            self.say(f"capturing a reference over the next {detail.get('n_samples')} samples (needle straight, unloaded)")
+        elif kind == "reference_ready":
+            self.say("reference ready")
+
+    def status_line(self, session) -> str:
+        """One line: rate, latency, samples without a shape, stale, rejects, clients."""
+        now = time.perf_counter()
+        samples, shapes = session.samples, session.shapes
+        implausible = session.pipeline.implausible_samples
+        t0, s0, h0, i0 = self._last if self._last is not None else (session._t0, 0, 0, 0)
+        self._last = (now, samples, shapes, implausible)
+        dt = max(now - t0, 1e-9)
+        lat = session.latencies_s.latest(shapes - h0) * 1e3
+        lat_txt = f"latency {np.median(lat):.2f} / p99 {np.percentile(lat, 99):.2f} ms" if lat.size else "latency -"
+        status = session.status()
+        text = (f"{(samples - s0) / dt:.0f} samples/s, {lat_txt}, {samples - s0 - (shapes - h0)} without a shape, "
+                f"{'STALE' if session.stale else 'live'}{', depth stale' if status['depth_stale'] else ''}; "
+                f"rejected: {status['depth_rejects']} depth messages, {status['bad_frames']} frames, "
+                f"{implausible - i0} implausible samples")
+        if session.server is not None:
+            stats = session.server.stats()
+            text += (f"; {stats['clients']} clients, {stats['dropped_clients']} dropped, "
+                     f"{stats['rejected_commands']} commands refused")
+        return text
+
+
 def _live(args) -> int:
     from .. import fbg
     from ..interrogators import open_client, parse_url
@@ -170,10 +249,33 @@ def _live(args) -> int:
         ShapePipeline,
         StreamDepth,
     )
+    from ..live.pipeline import MAX_JUMP_NM, MAX_REFERENCE_SAMPLES
+    from ..live.session import MAX_SILENCE_S
 
-    needle = _load_needle(args.needle)
+    # every option is checked before anything is opened or computed
     parse_url(args.interrogator)
+    _finite_in(args.stale_after, 0, MAX_SILENCE_S, "--stale-after", "s")
+    _finite_in(args.theta0, -3600, 3600, "--theta0", "degrees", open_lo=False)
+    _finite_in(args.depth_resolution, 0, 10, "--depth-resolution", "mm", open_lo=False)
+    _finite_in(args.status_every, 0, 3600, "--status-every", "s", open_lo=False)
+    if args.duration is not None:
+        _finite_in(args.duration, 0, 1e7, "--duration", "s")
+    if args.max_jump is not None:
+        _finite_in(args.max_jump, 0, 100, "--max-jump", "nm", open_lo=False)
+    if not 1 <= args.reference_samples <= MAX_REFERENCE_SAMPLES:
+        raise NeedleShapeError(f"--reference-samples {args.reference_samples}: must be in 1..{MAX_REFERENCE_SAMPLES}")
+    if not 1 <= args.max_clients <= 256:
+        raise NeedleShapeError(f"--max-clients {args.max_clients}: must be in 1..256")
+    serve = None
+    if args.serve.lower() != "none":
+        from ..live.server import normalize_origin
+
+        serve = _host_port(args.serve, "--serve")
+        for origin in args.allow_origin:
+            normalize_origin(origin)
+    needle = _load_needle(args.needle)
     if args.depth is not None:
+        _finite_in(args.depth, 0, float(needle.length_mm), "--depth", "mm (the needle's length)")
         depth_source = FixedDepth(args.depth)
     elif args.depth_schedule is not None:
         depth_source = ScheduleDepth(args.depth_schedule)
@@ -192,42 +294,57 @@ def _live(args) -> int:
         raise NeedleShapeError("--fit-kappa-c needs --tissue")
     pipeline = ShapePipeline(needle, reference_nm=reference, reference_samples=args.reference_samples,
                              theta0_deg=args.theta0, tissue=tissue, rotations=rotations, fit_kappa_c=args.fit_kappa_c,
-                             depth_resolution_mm=args.depth_resolution, method=args.method)
+                             depth_resolution_mm=args.depth_resolution, method=args.method,
+                             max_jump_nm=MAX_JUMP_NM if args.max_jump is None else (args.max_jump or None))
     recorder = server = zmq = None
     if args.record is not None:
         from ..live.recording import Recorder
 
         recorder = Recorder(args.record, needle, pipeline.config(), n_eta=pipeline.n_eta,
                             inputs=[args.needle, args.reference, args.tissue, args.rotations])
-    if args.serve.lower() != "none":
+    if serve is not None:
         from ..live.server import ShapeServer
 
-        host, port = _host_port(args.serve, "--serve")
-        server = ShapeServer(host, port)
+        server = ShapeServer(*serve, allow_origins=args.allow_origin, allow_commands=not args.read_only,
+                             max_clients=args.max_clients)
     if args.zmq:
         from ..live.server import ZmqPublisher
 
         zmq = ZmqPublisher(args.zmq)
     warm_depth = args.depth if args.depth is not None else needle.length_mm / 2
     pipeline.warm_up(warm_depth)
+    console = _Console(args.interrogator)
     session = LiveSession(lambda: open_client(args.interrogator), pipeline, depth_source, recorder=recorder,
-                          server=server, zmq=zmq, stale_after_s=args.stale_after, describe=args.interrogator)
+                          server=server, zmq=zmq, stale_after_s=args.stale_after, describe=args.interrogator,
+                          on_event=console.on_event)
+
+    async def report():
+        while True:
+            await asyncio.sleep(args.status_every)
+            console.say(console.status_line(session))
 
     async def main():
         _on_signals(session.stop)  # Ctrl-C or SIGTERM: stop cleanly, the recording is closed
         task = asyncio.create_task(session.run(args.duration))
+        reporter = asyncio.create_task(report()) if args.status_every > 0 else None
         await asyncio.sleep(0.2)
         if server is not None and not task.done():
-            print(f"needleshape live: {args.interrogator} -> http://{server.host}:{server.port}/ "
-                  f"(ws://{server.host}:{server.port}/shapes)", file=sys.stderr, flush=True)
-        await task
+            console.say(f"{args.interrogator} -> http://{server.host}:{server.port}/ "
+                        f"(ws://{server.host}:{server.port}/shapes{'; read-only' if args.read_only else ''})")
+        try:
+            await task
+        finally:
+            if reporter is not None:
+                reporter.cancel()
 
     try:
         asyncio.run(main())
     except KeyboardInterrupt:
         pass
-    print(f"needleshape live: {session.samples} samples, {session.shapes} shapes, {session.reconnects} reconnects, "
-          f"{session.bad_frames} bad frames" + (f"; recorded to {args.record}" if args.record else ""), file=sys.stderr)
+    console.say(f"{session.samples} samples, {session.shapes} shapes, {session.reconnects} reconnects, "
+                f"{session.bad_frames} bad frames, {pipeline.implausible_samples} implausible samples, "
+                f"{getattr(depth_source, 'bad_messages', 0)} depth messages rejected"
+                + (f"; recorded to {args.record}" if args.record else ""))
     return 0
 
 

@@ -17,18 +17,24 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import math
 import time
 from collections.abc import Callable
 
 import numpy as np
 
+from ..errors import NeedleShapeError
 from ..interrogators.frame import PeakFrame
-from .pipeline import DepthReading, LiveShape, ShapePipeline
+from .pipeline import MAX_REFERENCE_SAMPLES, DepthReading, LiveShape, ShapePipeline
+from .server import CommandRejected
+from .window import Window
 
 log = logging.getLogger(__name__)
 
 #: Latencies kept for statistics (10 min at 1 kHz); older ones are forgotten, memory stays bounded.
 LATENCY_WINDOW = 600_000
+#: The longest silence thresholds (``stale_after_s``, ``reconnect_after_s``) accepted, s.
+MAX_SILENCE_S = 3600.0
 
 
 class LiveSession:
@@ -50,13 +56,20 @@ class LiveSession:
         (a pulled cable) would otherwise wait forever.
     on_shape : callable(LiveShape), optional
         Called after each shape is published (tests, benchmarks).
+    on_event : callable(str, dict), optional
+        Called with every state change: ``connecting``, ``connected``, ``disconnected`` (with
+        ``reason``), ``retrying`` (with ``delay_s`` and ``reason``), ``stale``, ``silent``,
+        ``capture_reference``, ``reference_ready`` (the terminal reporter of ``live``).
     describe : str
         How the interrogator is named in status messages.
     """
 
     def __init__(self, client_factory: Callable, pipeline: ShapePipeline, depth_source, *, recorder=None, server=None,
                  zmq=None, stale_after_s: float = 0.5, reconnect_after_s: float = 3.0, on_shape: Callable[[LiveShape], None] | None = None,
-                 describe: str = "") -> None:
+                 on_event: Callable[[str, dict], None] | None = None, describe: str = "") -> None:
+        for name, value in (("stale_after_s", stale_after_s), ("reconnect_after_s", reconnect_after_s)):
+            if not (math.isfinite(value) and 0 < value <= MAX_SILENCE_S):
+                raise NeedleShapeError(f"{name} must be in (0, {MAX_SILENCE_S:g}] s, got {value}")
         self.client_factory = client_factory
         self.pipeline = pipeline
         self.depth_source = depth_source
@@ -66,6 +79,7 @@ class LiveSession:
         self.stale_after_s = float(stale_after_s)
         self.reconnect_after_s = float(reconnect_after_s)
         self.on_shape = on_shape
+        self.on_event = on_event
         self.describe = describe
         if server is not None and server.on_command is None:
             server.on_command = self.command
@@ -75,9 +89,10 @@ class LiveSession:
         self.shapes = 0
         self.reconnects = 0
         self.processing_errors = 0
-        self.connection_errors: list[str] = []
+        self.connection_errors: collections.deque[str] = collections.deque(maxlen=100)  # the latest
+        self._errors_seen = 0
         # receipt -> shape computed and queued for publishing, of the last LATENCY_WINDOW shapes
-        self.latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
+        self.latencies_s = Window(LATENCY_WINDOW)
         self.last_shape: LiveShape | None = None
         self._bad_frames_done = 0
         self._client = None
@@ -92,17 +107,40 @@ class LiveSession:
 
     # -- control ---------------------------------------------------------------------------------------
     def command(self, command: dict) -> None:
-        """Handle a client command (``{"command": "capture_reference", "n_samples": 200}``)."""
-        if command.get("command") == "capture_reference":
-            n = command.get("n_samples")
-            try:
-                n = int(n) if n is not None else self.pipeline.reference_samples
-            except (TypeError, ValueError):
-                return
-            self._pending_capture = max(1, n)
+        """Carry out a client command, after checking every field.
+
+        ``{"command": "capture_reference", "n_samples": N}`` (``n_samples`` optional, an integer in
+        1..MAX_REFERENCE_SAMPLES; default the pipeline's ``reference_samples``): average the next N
+        samples into a new reference.
+
+        Raises
+        ------
+        CommandRejected
+            If the command is unknown, has unknown fields, or a field of the wrong type or out of
+            its bounds; nothing is changed then.
+        """
+        if not isinstance(command, dict):
+            raise CommandRejected("a command is a JSON object")
+        name = command.get("command")
+        if name != "capture_reference":
+            raise CommandRejected(f"unknown command {str(name)[:40]!r} (known: capture_reference)")
+        unknown = sorted(set(command) - {"command", "n_samples"})
+        if unknown:
+            raise CommandRejected(f"capture_reference: unknown field {str(unknown[0])[:40]!r} (known: n_samples)")
+        n = command.get("n_samples", self.pipeline.reference_samples)
+        if isinstance(n, float) and n.is_integer():
+            n = int(n)
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_REFERENCE_SAMPLES:
+            raise CommandRejected(f"capture_reference: n_samples must be an integer in 1..{MAX_REFERENCE_SAMPLES}, "
+                                  f"got {str(n)[:40]}")
+        self._pending_capture = n
 
     def stop(self) -> None:
         self._stop.set()
+
+    def _connection_error(self, message: str) -> None:
+        self.connection_errors.append(message)
+        self._errors_seen += 1
 
     @property
     def bad_frames(self) -> int:
@@ -115,6 +153,8 @@ class LiveSession:
                 "depth_source": self.depth_source.describe(), "depth_stale": bool(depth is None or depth.stale),
                 "samples": self.samples, "shapes": self.shapes, "bad_frames": self.bad_frames,
                 "processing_errors": self.processing_errors, "reconnects": self.reconnects,
+                "depth_rejects": int(getattr(self.depth_source, "bad_messages", 0)),
+                "implausible": self.pipeline.implausible_samples,
                 "interrogator": self.describe, "needle_length_mm": float(self.pipeline.needle.length_mm),
                 "needle": self.pipeline.needle.serial}
 
@@ -125,10 +165,15 @@ class LiveSession:
         if self.zmq is not None:
             self.zmq.publish({"type": "status", **status})
 
-    def _event(self, kind: str, **detail) -> None:
+    def _event(self, kind: str, record: bool = True, **detail) -> None:
         log.info("%s %s", kind, detail)
-        if self.recorder is not None:
+        if self.recorder is not None and record:
             self.recorder.add_event(kind, self.pipeline.samples, **detail)
+        if self.on_event is not None:
+            try:
+                self.on_event(kind, detail)
+            except Exception as exc:  # a reporter must not take the session down
+                log.warning("event callback failed: %s", exc)
 
     # -- per frame -------------------------------------------------------------------------------------
     def handle_frame(self, frame: PeakFrame) -> LiveShape | None:
@@ -187,10 +232,15 @@ class LiveSession:
     # -- tasks -----------------------------------------------------------------------------------------
     async def _interrogator(self) -> None:
         backoff = 0.1
+        announce = True  # "connecting" once at the start and once after each loss, not every retry
         while not self._stop.is_set():
             client = self.client_factory()
             self._client = client
             last_yield = time.perf_counter()
+            if announce:
+                self._event("connecting", record=False, interrogator=self.describe)
+                announce = False
+            errors_before = self._errors_seen
             try:
                 async for frame in client.stream():
                     if not self.connected:
@@ -214,7 +264,7 @@ class LiveSession:
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # refused, reset, timed out, out-of-step frames: reconnect
-                self.connection_errors.append(f"{type(exc).__name__}: {exc}")
+                self._connection_error(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
             finally:
                 self._bad_frames_done += getattr(client, "bad_frames", 0)
                 self._client = None
@@ -222,12 +272,16 @@ class LiveSession:
                     await client.close()
                 except Exception:
                     pass
+            # what ended this attempt: an error (the watchdog's "no data" counts), or a clean close
+            reason = self.connection_errors[-1] if self._errors_seen > errors_before else "closed by the instrument"
             if self.connected:
                 self.connected = False
-                self._event("disconnected", reason=self.connection_errors[-1] if self.connection_errors else "closed")
+                self._event("disconnected", reason=reason)
                 self._publish_status()
+                announce = True
             if self._stop.is_set():
                 break
+            self._event("retrying", record=False, delay_s=backoff, reason=reason)
             await asyncio.sleep(backoff)
             backoff = min(2.0, backoff * 2)
 
@@ -245,7 +299,7 @@ class LiveSession:
             if (self.connected and client is not None and now - self._last_frame > self.reconnect_after_s
                     and hasattr(client, "abort")):
                 self._event("silent", silent_s=round(now - self._last_frame, 3))
-                self.connection_errors.append(f"no data for {now - self._last_frame:.1f} s")
+                self._connection_error(f"no data for {now - self._last_frame:.1f} s")
                 self._last_frame = now  # once per silence
                 client.abort()
             if now - last_status >= 0.25:

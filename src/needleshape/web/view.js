@@ -3,6 +3,9 @@
 "use strict";
 
 const TIP_COLOR = "rgb(220,30,30)";
+const RADIUS_COLOR = "rgb(20,110,200)";
+// the session's command token, embedded in this page by the server; pages of other origins cannot read it
+const TOKEN = (document.querySelector('meta[name="needleshape-token"]') || {}).content || "";
 const state = {
   latest: null, status: null, messages: 0, connected: false,
   zMax: 10, yMax: 2, xMax: 2, cMax: 1e-3,
@@ -21,6 +24,10 @@ function connect() {
   ws.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
     if (msg.type === "shape") { state.latest = msg; state.messages += 1; }
+    else if (msg.type === "reply" || msg.type === "error") {
+      state.reply = msg;
+      pill(el("reply"), msg.type === "error" ? "refused: " + msg.message : msg.command + ": ok", msg.type === "error" ? "bad" : "ok");
+    }
     else if (msg.type === "status") {
       state.status = msg;
       // a fixed z axis (the needle's length) so that the drawing shows the insertion progressing
@@ -46,6 +53,7 @@ function fmt(v, d) { return v === null || v === undefined ? "–" : Number(v).to
 function renderText(m) {
   el("depth").textContent = fmt(m.depth_mm, 1) + (state.status && state.status.depth_stale ? " (held)" : "");
   el("tip").textContent = m.tip_mm ? m.tip_mm.map((v) => fmt(v, 2)).join(", ") : "–";
+  el("radius").textContent = fmt(m.tip_radius95_mm, 2);
   el("kc").textContent = m.kappa_c_per_mm ? m.kappa_c_per_mm.map((v) => v.toExponential(2)).join(", ") : "–";
   el("latency").textContent = fmt(m.latency_ms, 2);
   el("count").textContent = String(m.index);
@@ -82,8 +90,19 @@ function planePlot(id, m, comp, limKey) {
   polyline(ctx, pts, X, Y, "#333", 2);
   const t = pts[pts.length - 1];
   const px = [X(t[0]), Y(t[1])];
+  // the 95 % region of the tip: a circle of that radius in mm (an ellipse on the screen, the two
+  // axes of a plane having different scales), labelled
+  const r = m.tip_radius95_mm;
+  let radiusPx = null;
+  if (typeof r === "number" && isFinite(r) && r > 0) {
+    radiusPx = [Math.abs(X(t[0] + r) - X(t[0])), Math.abs(Y(t[1] + r) - Y(t[1]))];
+    ctx.strokeStyle = RADIUS_COLOR; ctx.lineWidth = 1.5; ctx.beginPath();
+    ctx.ellipse(px[0], px[1], Math.max(radiusPx[0], 1), Math.max(radiusPx[1], 1), 0, 0, 2 * Math.PI); ctx.stroke();
+    ctx.fillStyle = RADIUS_COLOR; ctx.font = "11px sans-serif";
+    ctx.fillText(`95 %: ${r.toFixed(2)} mm`, px[0] + radiusPx[0] + 4, px[1] - radiusPx[1] - 2);
+  }
   dot(ctx, px[0], px[1], 5, TIP_COLOR);
-  return px;
+  return { x: px[0], y: px[1], radiusPx };
 }
 
 function curvaturePlot(m) {
@@ -131,6 +150,12 @@ function view3d(m) {
   if (!m.points_mm.length) return;
   polyline(ctx, m.points_mm.map(project), X, Y, "#333", 2);
   const t = project(m.points_mm[m.points_mm.length - 1]);
+  const r = m.tip_radius95_mm;
+  if (typeof r === "number" && isFinite(r) && r > 0) {  // a sphere seen from anywhere: a circle
+    ctx.strokeStyle = RADIUS_COLOR; ctx.lineWidth = 1.5; ctx.beginPath();
+    ctx.arc(X(t[0]), Y(t[1]), Math.max(s * r, 1), 0, 2 * Math.PI); ctx.stroke();
+    ctx.fillStyle = RADIUS_COLOR; ctx.fillText(`95 %: ${r.toFixed(2)} mm`, X(t[0]) + s * r + 4, Y(t[1]) - s * r - 2);
+  }
   dot(ctx, X(t[0]), Y(t[1]), 5, TIP_COLOR);
 }
 
@@ -172,7 +197,7 @@ function setupControls() {
     drawnIndex = -1;
   });
   el("capture").addEventListener("click", () => {
-    if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify({ command: "capture_reference" }));
+    if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify({ command: "capture_reference", token: TOKEN }));
   });
 }
 
