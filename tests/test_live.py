@@ -171,6 +171,15 @@ async def _stage_server(lines_then_silence):
     return server, server.sockets[0].getsockname()[1]
 
 
+def _subscribe(url: str, seconds: float, out: list) -> None:
+    from websockets.sync.client import connect
+
+    with connect(url, max_size=None) as ws:
+        t_end = time.perf_counter() + seconds
+        while time.perf_counter() < t_end:
+            out.append(json.loads(ws.recv(timeout=1.0)))
+
+
 def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_path):
     path = tmp_path / "run.h5"
     received = []
@@ -185,10 +194,9 @@ def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_
                                   recorder=recorder, server=server)
             task = asyncio.create_task(session.run(1.2))
             await asyncio.sleep(0.2)
-            async with websockets.connect(f"ws://127.0.0.1:{server.port}/shapes?curvature=1", max_queue=None) as ws:
-                t_end = time.perf_counter() + 0.5
-                while time.perf_counter() < t_end:
-                    received.append(json.loads(await asyncio.wait_for(ws.recv(), 1.0)))
+            # the subscriber reads in its own thread (as another program would), not in the
+            # session's event loop, where it would get one message per turn of the loop
+            await asyncio.to_thread(_subscribe, f"ws://127.0.0.1:{server.port}/shapes?curvature=1", 0.5, received)
             await task
         return session
 
@@ -1068,7 +1076,7 @@ def test_jump_check_flags_a_spike_and_follows_a_real_step(needle, source):
     spike = wl.copy()
     spike[0, 2] += 0.2
     s = pipe.process(f(spike, 0.001), DepthReading(DEPTH))
-    assert s.flags == ("implausible",) and 2 not in s.result.aa_used.tolist() and "channel 1, AA 3" in s.message
+    assert s.flags == ("implausible",) and 2 not in s.result.aa_index.tolist() and "channel 1, AA 3" in s.message
     assert pipe.process(f(wl, 0.002), DepthReading(DEPTH)).flags == ()  # the spike is over
     # a real step (the needle moved, the stage jumped): held for confirm_samples - 1 samples, then followed
     step = source.clean_wavelengths(0.0) + np.array([0.1, -0.05, -0.05])[:, None]
