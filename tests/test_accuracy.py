@@ -217,3 +217,20 @@ def test_runner_writes_between_markers(tmp_path):
 
 def _table(text):
     return [ln for ln in text.splitlines() if ln.startswith("|")]
+
+
+def test_bad_requests_and_a_broken_cache_file(tmp_path):
+    with pytest.raises(NeedleShapeError, match="unknown family"):
+        acc.draw_cases("nope", "A", n=1, cache_dir=False)
+    with pytest.raises(NeedleShapeError, match="truth model"):
+        acc.draw_cases("paper-90", "C", n=1, cache_dir=False)
+    with pytest.raises(NeedleShapeError, match="at least one"):
+        acc.draw_cases("paper-90", "A", n=0, cache_dir=False)
+    first = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]
+    (path,) = tmp_path.glob("*.npz")
+    good = path.read_bytes()
+    for bad in (b"not an npz", good[: len(good) // 2]):  # a foreign or truncated file: drawn again, not trusted
+        path.write_bytes(bad)
+        again = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]
+        assert np.array_equal(first.curvatures, again.curvatures)
+    assert np.load(path)["curvatures"].shape == (3, 2)  # and rewritten

@@ -188,3 +188,19 @@ def test_demo_primary_tables_take_theta0_from_the_other_trials(deep_run):
     assert "peeks at" in res.tables["errors_paper_protocol"]
     rows = list(csv.DictReader((res.out_dir / "results.csv").open()))
     assert {"theta0_loo_deg", "tip_error_loo_mm", "tip_error_fit_mm"} <= set(rows[0])
+
+
+def test_the_library_default_method_joins_the_tables(tmp_path, monkeypatch):
+    from needleshape import baselines, methods
+
+    monkeypatch.setitem(methods.METHODS, "test-default", baselines.interpolation_shape)
+    monkeypatch.setattr(methods, "DEFAULT_METHOD", "test-default")
+    res = demo.run_demo(tmp_path, n_trials=2, figures=False, progress=None, scenarios=(Scenario("soft", 60.0),),
+                        stdout=None)
+    rows = res.select(method="default (test-default)")
+    assert len(rows) == 2 * len(demo.CALIBRATIONS)
+    # it is the interpolation under another name: the same shapes and errors
+    for r in rows:
+        twin = next(x for x in res.select(r.scenario, r.calibration, "interpolation") if x.trial is r.trial)
+        assert np.allclose(r.shape_loo.positions_mm, twin.shape_loo.positions_mm)
+    assert "default (test-default) (jig)" in res.tables["errors_depths"].split("\n")[4]  # listed first

@@ -33,8 +33,10 @@ import math
 import os
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -272,6 +274,7 @@ def _sim_tissue(fam: Family, rng: np.random.Generator) -> tuple[sm.Tissue, tm.Ti
     return sm.TISSUES[name], None
 
 
+@lru_cache(maxsize=1)
 def _source_hash() -> str:
     """Changes whenever the simulator or the family definitions change (the cache key)."""
     h = hashlib.sha256()
@@ -423,7 +426,7 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
             try:
                 out.append(_load(path))
                 continue
-            except (OSError, ValueError, KeyError, NeedleShapeError):
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, NeedleShapeError):
                 pass  # a stale or broken cache file: draw again
         case = draw_case(family, truth, i, seed, noise_pm=noise_pm, calibration_error=calibration_error,
                          relaxation=relaxation)
@@ -474,6 +477,8 @@ def _registry_adapter(name: str, fn: Callable) -> Callable[[Case], object]:
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
         params = {}
+    # a tissue model is extra knowledge a method may ignore (it then fits one layer); rotations are not:
+    # a method that cannot take them would report the shape in the wrong frame
     takes = {k for k in ("tissue", "rotations", "noise_pm") if k in params}
 
     def call(case: Case):
