@@ -12,7 +12,10 @@ from needleshape.cli.sense import default_example
 
 
 def run(argv, capsys):
-    code = main(argv)
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # usage errors (argparse): bad option values
+        code = exc.code
     out = capsys.readouterr()
     return code, out.out, out.err
 

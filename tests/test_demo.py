@@ -112,8 +112,10 @@ def test_cli_simulate_then_evaluate(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "truth" in err
     assert main(["simulate", "--tissue", str(tmp_path / "none.json"), "-o", str(sim)]) == 2
-    assert main(["simulate", "--trials", "0", "-o", str(sim)]) == 2
-    assert main(["demo", "--trials", "1", "-o", str(tmp_path / "d")]) == 2
+    for argv in (["simulate", "--trials", "0", "-o", str(sim)], ["demo", "--trials", "1", "-o", str(tmp_path / "d")]):
+        with pytest.raises(SystemExit) as exc:  # a usage error: argparse exits
+            main(argv)
+        assert exc.value.code == 2
     assert "error" in capsys.readouterr().err
 
 

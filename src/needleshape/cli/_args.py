@@ -34,16 +34,19 @@ def _show(text: str, limit: int = 40) -> str:
     return repr(text if len(text) <= limit else text[:limit] + "...")
 
 
+def _num(v: float) -> str:
+    return str(v) if isinstance(v, int) else f"{v:g}"
+
+
 def _bound(lo_open: bool, hi_open: bool, lo: float | None, hi: float | None) -> str:
-    left = "any" if lo is None else f"{lo:g}"
-    right = "any" if hi is None else f"{hi:g}"
     if lo is not None and hi is not None:
-        a = "more than" if lo_open else "from"
-        b = "less than" if hi_open else "to"
-        return f"{a} {left} {b} {right}"
+        if not lo_open and not hi_open:
+            return f"from {_num(lo)} to {_num(hi)}"
+        return (f"{'more than' if lo_open else 'at least'} {_num(lo)} and "
+                f"{'less than' if hi_open else 'at most'} {_num(hi)}")
     if lo is not None:
-        return f"{'>' if lo_open else '>='} {left}"
-    return f"{'<' if hi_open else '<='} {right}"
+        return f"{'more than' if lo_open else 'at least'} {_num(lo)}"
+    return f"{'less than' if hi_open else 'at most'} {_num(hi)}"
 
 
 def integer(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
@@ -93,14 +96,7 @@ def real(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
 
 def port(*, allow_zero: bool = False) -> Callable[[str], int]:
     """A TCP/UDP port 1-65535 (``allow_zero``: 0 asks the system for a free one)."""
-    inner = integer(0 if allow_zero else 1, 65535)
-
-    def parse(text: str) -> int:
-        try:
-            return inner(text)
-        except argparse.ArgumentTypeError as exc:
-            raise argparse.ArgumentTypeError(f"{exc} (a port is {0 if allow_zero else 1}-65535)") from None
-
+    parse = integer(0 if allow_zero else 1, 65535)
     parse.__name__ = "port"
     return parse
 

@@ -28,27 +28,33 @@ def register(subparsers) -> None:
         description="Fit FBG calibration matrices from a manifest of recordings (jig grooves or a "
                     "cantilever beam) and validate them like Table I of Kim et al.")
     sub = parser.add_subparsers(dest="calibrate_command", metavar="METHOD", parser_class=type(parser))
-    sub.required = True
 
     def common(p: argparse.ArgumentParser, *, output: bool) -> None:
-        p.add_argument("manifest", type=Path, help="manifest CSV of the recordings")
-        p.add_argument("--needle", type=Path, required=True, help="needle file (lab JSON or needleshape)")
+        p.add_argument("manifest", type=Path, metavar="MANIFEST.csv",
+                       help="manifest CSV of the recordings (`needleshape docs calibration`)")
+        p.add_argument("--needle", type=Path, required=True, metavar="NEEDLE.json",
+                       help="needle file (the lab's JSON or needleshape's own)")
         if output:
-            p.add_argument("-o", "--output", type=Path, required=True, help="new needle file (never the input)")
+            p.add_argument("-o", "--output", type=Path, required=True, metavar="NEW_NEEDLE.json",
+                           help="new needle file (never an input)")
             p.add_argument("--format", choices=("jhu", "needleshape"), default=None,
-                           help="format of the new needle file (default: the input's)")
+                           help="format of the new needle file (default: the input needle's)")
             p.add_argument("--aa-weights", default=None, metavar="W1,W2,...|residual",
-                           help="per-AA weights to store: numbers, or 'residual' for inverse residual variance")
-            p.add_argument("--report", type=Path, default=None, help="also write the report (markdown) here")
-        p.add_argument("--csv", type=Path, default=None, help="write the validation table as CSV")
+                           help="per-AA weights to store, AA1 first: numbers, or 'residual' for inverse residual "
+                                "variance (default: keep the input's)")
+            p.add_argument("--report", type=Path, default=None, metavar="REPORT.md",
+                           help="also write the report (markdown) here (default: stdout only)")
+        p.add_argument("--csv", type=Path, default=None, metavar="TABLE.csv",
+                       help="also write the validation table as CSV (default: none)")
         p.add_argument("--plot", type=Path, default=None, metavar="DIR",
-                       help="write shift-vs-curvature plots (Fig. 4) into DIR (needs matplotlib)")
+                       help="write shift-vs-curvature plots (Fig. 4) into DIR, created if missing (needs "
+                            "needleshape[plot]; default: none)")
 
     jig = sub.add_parser("jig", help="grooves of known constant curvature at several bending angles")
     common(jig, output=True)
     jig.add_argument("--angles", default=cal.DEFAULT_ANGLE_CONVENTION, metavar="CONVENTION",
-                     help=f"curvature direction at 0 and 90 deg, e.g. '{cal.DEFAULT_ANGLE_CONVENTION}' "
-                          "(the lab's; 'lab' is an alias)")
+                     help=f"curvature direction at 0 and 90 deg (default '{cal.DEFAULT_ANGLE_CONVENTION}', the "
+                          "lab's; 'lab' is an alias)")
     jig.set_defaults(handler=_fit)
 
     beam = sub.add_parser("beam", help="cantilever with known tip deflections in two perpendicular planes")
@@ -57,10 +63,10 @@ def register(subparsers) -> None:
 
     val = sub.add_parser("validate", help="Table I style validation of a needle's calibration")
     common(val, output=False)
-    val.add_argument("--compare", type=Path, default=None, metavar="OTHER_NEEDLE",
-                     help="a second calibration to compare on the same validation rows")
+    val.add_argument("--compare", type=Path, default=None, metavar="OTHER_NEEDLE.json",
+                     help="a second calibration to compare on the same validation rows (default: none)")
     val.add_argument("--angles", default=cal.DEFAULT_ANGLE_CONVENTION, metavar="CONVENTION",
-                     help="jig angle convention (as for 'calibrate jig')")
+                     help=f"jig angle convention, as for 'calibrate jig' (default '{cal.DEFAULT_ANGLE_CONVENTION}')")
     val.add_argument("--on", choices=("validation", "calibration"), default="validation",
                      help="rows to validate on (default: validation)")
     val.set_defaults(handler=_validate)

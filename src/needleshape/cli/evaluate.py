@@ -10,7 +10,6 @@ Examples::
 from __future__ import annotations
 
 import json
-import math
 import re
 import sys
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from .._io import atomic_folder, atomic_write_text, check_outputs
 from ..errors import InputFileError, NeedleShapeError
+from ._args import integer, real
 
 
 def register(subparsers) -> None:
@@ -30,17 +30,18 @@ def register(subparsers) -> None:
                     "paths after it (model= m/*.csv interpolation= i/*.csv); otherwise the method is the "
                     "file name without a trailing trial number (model_03.csv -> model).")
     ev.add_argument("shapes", nargs="+", metavar="SHAPE", help="shape CSV files; LABEL=PATH, or LABEL= before a group of paths")
-    ev.add_argument("--truth", nargs="+", required=True, type=Path, metavar="TRUTH",
+    ev.add_argument("--truth", nargs="+", required=True, type=Path, metavar="TRUTH.csv",
                     help="ground truth CSVs: one for all shapes, one per shape, or one per shape of each method")
     ev.add_argument("--match", choices=("z", "arclength", "closest"), default="z",
                     help="how truth points meet the shape (default z, as eq. 10)")
     ev.add_argument("--register", action="store_true",
-                    help="rigidly align each shape to its truth first (off by default: it hides errors)")
-    ev.add_argument("--sample", type=int, default=None, help="sample of multi-sample shape files (default last)")
+                    help="rigidly align each shape to its truth first (default: off, it hides errors)")
+    ev.add_argument("--sample", type=integer(0, 10**9), default=None, metavar="K",
+                    help="sample K (numbered from 0, the sample column) of multi-sample shape files (default: the last)")
     ev.add_argument("-o", "--output", type=Path, default=None, metavar="DIR",
                     help="write summary.md, summary.csv and errors.csv into DIR (created; a rerun replaces it whole; "
                          "default: print the table only)")
-    ev.add_argument("--digits", type=int, default=4, help="decimals in the tables (default 4)")
+    ev.add_argument("--digits", type=integer(0, 12), default=4, metavar="N", help="decimals in the tables (0-12, default 4)")
     ev.set_defaults(handler=_evaluate)
 
     sim = subparsers.add_parser(
@@ -48,23 +49,29 @@ def register(subparsers) -> None:
         description="Simulate needle insertions with a Kirchhoff rod in tissue (no intrinsic-curvature model) "
                     "and write interrogator logs, a needle file with a realistically erroneous calibration, "
                     "and the ground truth.")
-    sim.add_argument("--needle", type=Path, default=None, help="needle file (default: the paper's needle)")
+    sim.add_argument("--needle", type=Path, default=None, metavar="NEEDLE.json",
+                     help="needle file (default: the bundled example, the paper's needle)")
     sim.add_argument("--tissue", default="soft", metavar="PHANTOM|PHANTOM.json",
                      help="physical phantom the simulated needle is pushed through (stiffness, tissue load, bevel "
                           "force; not the model's kappa_c): soft, hard, soft-hard (soft to 45 mm, then hard), or a "
                           "simulator tissue JSON file (default soft)")
-    sim.add_argument("--depth", type=float, default=90.0, metavar="MM", help="insertion depth (default 90)")
-    sim.add_argument("--trials", type=int, default=10, metavar="N", help="number of insertions (default 10)")
+    sim.add_argument("--depth", type=real(0.0, 10_000.0, lo_open=True), default=90.0, metavar="MM",
+                     help="insertion depth (mm, default 90)")
+    sim.add_argument("--trials", type=integer(1, 10_000), default=10, metavar="N",
+                     help="number of insertions (1-10000, default 10)")
     sim.add_argument("-o", "--output", type=Path, required=True, metavar="DIR",
                      help="output folder (created; a rerun replaces it whole)")
-    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sim.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, metavar="S", help="random seed (default 0)")
     sim.add_argument("--calibration", choices=("jig", "beam", "exact"), default="jig",
                      help="how the written needle file was calibrated (default jig; exact = no error)")
-    sim.add_argument("--samples", type=int, default=200, help="interrogator samples per trial (default 200)")
-    sim.add_argument("--noise-pm", type=float, default=1.0, help="interrogator noise, pm (default 1)")
-    sim.add_argument("--grating-mm", type=float, default=5.0, help="grating length, mm (default 5)")
-    sim.add_argument("--image-noise-mm", type=float, default=0.05,
-                     help="noise of the image-like truth, mm (default 0.05)")
+    sim.add_argument("--samples", type=integer(1, 1_000_000), default=200, metavar="N",
+                     help="interrogator samples per trial (1-1000000, default 200)")
+    sim.add_argument("--noise-pm", type=real(0.0, 1000.0), default=1.0, metavar="PM",
+                     help="interrogator noise, standard deviation (pm, default 1)")
+    sim.add_argument("--grating-mm", type=real(0.0, 50.0), default=5.0, metavar="MM",
+                     help="grating length the curvature is averaged over (mm, default 5)")
+    sim.add_argument("--image-noise-mm", type=real(0.0, 10.0), default=0.05, metavar="MM",
+                     help="noise of the image-like truth, standard deviation (mm, default 0.05)")
     sim.set_defaults(handler=_simulate)
 
     demo = subparsers.add_parser(
@@ -75,10 +82,11 @@ def register(subparsers) -> None:
     demo.add_argument("-o", "--output", type=Path, default=Path("needleshape-demo"), metavar="DIR",
                       help="output folder (created; a rerun replaces it whole, an interrupted run leaves the previous "
                            "one; default ./needleshape-demo)")
-    demo.add_argument("--trials", type=int, default=10, metavar="N", help="insertions per scenario (default 10)")
-    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    demo.add_argument("--no-figures", action="store_true", help="tables only")
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument("--trials", type=integer(2, 1000), default=10, metavar="N",
+                      help="insertions per scenario (2-1000, default 10)")
+    demo.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, metavar="S", help="random seed (default 0)")
+    demo.add_argument("--no-figures", action="store_true", help="tables only (default: tables and figures)")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar (default: a progress bar on stderr)")
     demo.set_defaults(handler=_demo)
 
 
@@ -174,12 +182,6 @@ def _simulate(args) -> int:
     from .. import simulate as sm
     from ..needle import Needle, example_needle
 
-    if args.trials < 1:
-        raise NeedleShapeError(f"--trials must be >= 1, got {args.trials}")
-    if not (args.depth > 0 and math.isfinite(args.depth)):
-        raise NeedleShapeError(f"--depth must be a positive number of mm, got {args.depth}")
-    if args.samples < 1 or args.noise_pm < 0 or args.grating_mm < 0 or args.image_noise_mm < 0:
-        raise NeedleShapeError("--samples must be >= 1 and the noise and grating options >= 0")
     tissue_file = args.tissue if Path(args.tissue).is_file() else None
     inputs = [args.needle, tissue_file]
     check_outputs(inputs, [], records=[args.output])
@@ -258,8 +260,6 @@ def _simulation_summary(args, needle, tissue, trials) -> None:
 def _demo(args) -> int:
     from .. import demo
 
-    if args.trials < 2:
-        raise NeedleShapeError(f"--trials must be >= 2 (statistics need two), got {args.trials}")
     demo.run_demo(args.output, n_trials=args.trials, seed=args.seed, figures=not args.no_figures,
                   progress=None if args.quiet else sys.stderr)
     return 0

@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, check_output_path
+from .._io import atomic_write_bytes, atomic_write_text, check_output_path, check_outputs
 from ..errors import NeedleShapeError
+from ._args import integer, real
 
 
 def _imaging():
@@ -46,21 +47,15 @@ def _board(text: str) -> tuple[int, int]:
     return cols, rows
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not a number") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive number")
-    return value
+_positive = real(0.0, 1e6, lo_open=True)  # sizes and scales: mm, px/mm
+_PX = real(-1e6, 1e6)  # image coordinates (px), may lie outside the image
 
 
 def _extraction_options(ext: argparse.ArgumentParser) -> None:
     """Options of the needle extraction shared by extract-needle and extract-needle-stereo."""
     ext.add_argument(
         "--threshold",
-        type=float,
+        type=real(0.0, 65535.0),
         default=None,
         metavar="T",
         help="threshold on the darkness above local background, grey levels (default: automatic, Otsu)",
@@ -69,14 +64,14 @@ def _extraction_options(ext: argparse.ArgumentParser) -> None:
         "--bright-needle", action="store_true", help="the needle is brighter than the background (default: darker)"
     )
     ext.add_argument(
-        "--min-area-px", type=int, default=40, metavar="N", help="dark regions smaller than this are noise (default 40)"
+        "--min-area-px", type=integer(1, 10**8), default=40, metavar="N", help="dark regions smaller than this are noise (px, default 40)"
     )
     ext.add_argument(
         "--max-gap-px",
-        type=float,
+        type=real(0.0, 1e5),
         default=20.0,
         metavar="D",
-        help="bridge gaps in the needle up to this long (default 20)",
+        help="bridge gaps in the needle up to this long (px, default 20)",
     )
     ext.add_argument(
         "--step-mm",
@@ -128,7 +123,7 @@ def register(subparsers) -> None:
         type=_positive,
         default=None,
         metavar="X",
-        help="image scale in the needle plane (the paper: 5.5 px/mm)",
+        help="image scale in the needle plane (px/mm; the paper: 5.5)",
     )
     scale.add_argument(
         "--board",
@@ -147,7 +142,7 @@ def register(subparsers) -> None:
     )
     ext.add_argument(
         "--origin-px",
-        type=float,
+        type=_PX,
         nargs=2,
         required=True,
         metavar=("U", "V"),
@@ -156,14 +151,14 @@ def register(subparsers) -> None:
     axis = ext.add_mutually_exclusive_group(required=True)
     axis.add_argument(
         "--axis-deg",
-        type=float,
+        type=real(-360.0, 360.0),
         default=None,
         metavar="A",
         help="insertion direction in the image, degrees counter-clockwise from +u (0 = right, 90 = up)",
     )
     axis.add_argument(
         "--axis-px",
-        type=float,
+        type=_PX,
         nargs=2,
         default=None,
         metavar=("U", "V"),
@@ -221,7 +216,7 @@ def _register_stereo(subparsers) -> None:
     ext.add_argument("--stereo", type=Path, required=True, metavar="STEREO.json", help="from stereo-calibrate")
     ext.add_argument(
         "--origin-px",
-        type=float,
+        type=_PX,
         nargs=4,
         required=True,
         metavar=("UL", "VL", "UR", "VR"),
@@ -229,7 +224,7 @@ def _register_stereo(subparsers) -> None:
     )
     ext.add_argument(
         "--axis-px",
-        type=float,
+        type=_PX,
         nargs=4,
         required=True,
         metavar=("UL", "VL", "UR", "VR"),
@@ -273,7 +268,8 @@ def _stereo_calibrate(args) -> int:
 
 def _extract_needle_stereo(args) -> int:
     imaging = _imaging()
-    out = check_output_path(args.output, [args.left, args.right, args.stereo])
+    out = args.output
+    check_outputs([args.left, args.right, args.stereo], [out], folders=[args.debug])
     stereo = imaging.StereoCalibration.load(args.stereo)
     o, a = args.origin_px, args.axis_px
     truth = imaging.stereo_ground_truth(
@@ -313,7 +309,7 @@ def _write_debug(imaging, folder: Path | None, truth, protected: list) -> None:
     if folder is None:
         return
     pictures = imaging.debug_images(truth)
-    folder.mkdir(parents=True, exist_ok=True)  # the folder the user asked for, before its files are checked
+    folder.mkdir(exist_ok=True)  # one level, checked up front like every output folder
     for name in pictures:
         check_output_path(folder / f"{name}.png", protected)
     for name, picture in pictures.items():
@@ -351,7 +347,8 @@ def _camera_calibrate(args) -> int:
 
 def _extract_needle(args) -> int:
     imaging = _imaging()
-    out = check_output_path(args.output, [args.image, args.camera, args.board_image])
+    out = args.output
+    check_outputs([args.image, args.camera, args.board_image], [out], folders=[args.debug])
     if args.board is not None and args.square is None:
         raise NeedleShapeError("--board needs --square MM")
     if args.board is None and (args.square is not None or args.board_image is not None):

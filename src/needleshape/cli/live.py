@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_text, check_output_path
+from .._io import atomic_write_text, check_output_path, check_outputs
+from . import _args
 from ..errors import NeedleShapeError
 
 
@@ -45,19 +46,27 @@ def register(subparsers) -> None:
         description="Serve the real wire protocol of a Hyperion (command port PORT, peak stream PORT+1) or an "
                     "sm130 (PORT) with peaks of a needle in a scripted insertion (elastic-rod model, temperature "
                     "drift, noise, lost peaks, disconnects), plus the insertion stage's depth as JSON lines.")
-    sim.add_argument("--protocol", choices=("hyperion", "sm130"), default="hyperion")
-    sim.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    sim.add_argument("--port", type=int, default=None, help="command port (default 51971 hyperion, 1852 sm130)")
-    sim.add_argument("--needle", type=Path, default=None, help="needle file (default: the paper's needle)")
+    sim.add_argument("--protocol", choices=("hyperion", "sm130"), default="hyperion",
+                     help="wire protocol to serve (default hyperion)")
+    sim.add_argument("--host", default="127.0.0.1", metavar="ADDR", help="address to bind (default 127.0.0.1)")
+    sim.add_argument("--port", type=_args.port(), default=None, metavar="PORT",
+                     help="command port, 1-65535 (default 51971 hyperion, 1852 sm130)")
+    sim.add_argument("--needle", type=Path, default=None, metavar="NEEDLE.json",
+                     help="needle file (default: the bundled example, the paper's needle)")
     where = sim.add_mutually_exclusive_group()
-    where.add_argument("--depth", type=float, default=None, metavar="MM", help="steady insertion depth (default 90)")
-    where.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="scenario JSON file")
-    sim.add_argument("--rate-hz", type=float, default=1000.0, help="sample rate (default 1000)")
-    sim.add_argument("--stage-port", type=int, default=None,
+    where.add_argument("--depth", type=_args.real(0.0, 10_000.0, lo_open=True), default=None, metavar="MM",
+                       help="steady insertion depth (mm, default 90)")
+    where.add_argument("--scenario", type=Path, default=None, metavar="SCENARIO.json",
+                       help="scenario JSON file (default: a steady insertion at --depth)")
+    sim.add_argument("--rate-hz", type=_args.real(0.0, 100_000.0, lo_open=True), default=1000.0, metavar="HZ",
+                     help="sample rate (Hz, default 1000)")
+    sim.add_argument("--stage-port", type=_args.integer(-1, 65535), default=None, metavar="PORT",
                      help="port of the simulated insertion stage's depth stream (default PORT+2; -1: none)")
-    sim.add_argument("--write-reference", type=Path, default=None, metavar="FILE",
-                     help="write the unstrained wavelengths as an interrogator log (for `live --reference`)")
-    sim.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    sim.add_argument("--write-reference", type=Path, default=None, metavar="REF.txt",
+                     help="write the unstrained wavelengths as an interrogator log, for `live --reference` "
+                          "(default: none)")
+    sim.add_argument("--duration", type=_args.real(0.0, 1e7, lo_open=True), default=None, metavar="S",
+                     help="stop after S seconds (s, default: run until Ctrl-C)")
     sim.set_defaults(handler=_simulate_interrogator)
 
     live = subparsers.add_parser(
@@ -144,9 +153,13 @@ def _simulate_interrogator(args) -> int:
         raise NeedleShapeError(f"--rate-hz {args.rate_hz}: must be > 0")
     port = PROTOCOLS[args.protocol][2] if args.port is None else args.port
     stage = port + 2 if args.stage_port is None else (None if args.stage_port < 0 else args.stage_port)
+    highest = max(port + (1 if args.protocol == "hyperion" else 0), stage or 0)
+    if highest > 65535:
+        raise NeedleShapeError(f"--port {port}: the {args.protocol} simulator also uses port {highest} (peak stream "
+                               "PORT+1, stage PORT+2), above 65535; give a lower --port or --stage-port")
     source = ScenarioSource(needle, scenario)
     if args.write_reference is not None:
-        check_output_path(args.write_reference, [args.needle, args.scenario])
+        check_outputs([args.needle, args.scenario], [args.write_reference])
         fbg.write_interrogator_log(args.write_reference, source.reference_nm[None])
     simulator_cls = PROTOCOLS[args.protocol][1]
     try:

@@ -1,11 +1,9 @@
-"""``needleshape sense``: FBG recording -> needle shape CSV."""
+"""``needleshape sense``: FBG recording -> needle shape (CSV, .npz, .mat, .h5) and a figure."""
 
 from __future__ import annotations
 
 import argparse
-import io
 import json
-import math
 import sys
 
 import numpy as np
@@ -15,25 +13,47 @@ from .._io import atomic_write_text, check_outputs
 from ..methods import DEFAULT_METHOD, METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
+from ..shape_files import shape_csv, shape_format, write_shapes
+from . import EXIT_NOT_CONVERGED
+from ._args import real
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "sense", help="needle shape from an FBG recording",
-        description="Estimate the inserted needle's shape from FBG wavelengths (eqs. 1-9 of Kim et al.).")
-    p.add_argument("fbg", metavar="FBG", help="recording: interrogator log or CSV with CH{c}_AA{a} columns")
+        "sense", help="needle shape from an FBG recording (file -> shape CSV, .npz, .mat, .h5, figure)",
+        description="Estimate the inserted needle's shape from FBG wavelengths (eqs. 1-9 of Kim et al.): "
+                    "the average of all samples, or one shape per sample (--each). Shapes run from the "
+                    "insertion point (s = 0) to the tip, in mm in the insertion frame "
+                    "(`needleshape docs conventions`).",
+        epilog=f"Exit code {EXIT_NOT_CONVERGED}: a fit did not converge; the shape is still written and stderr "
+               "says which sample and why. Exit code 2: bad input, nothing written.")
+    p.add_argument("fbg", metavar="FBG", help="recording: the lab's interrogator log, or CSV with CH{c}_AA{a} columns "
+                                             "(optional time_s, depth_mm)")
     p.add_argument("--needle", required=True, metavar="NEEDLE.json", help="needle file (the lab's JSON or needleshape's own)")
-    p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's reference wavelengths)")
-    p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: the recording's depth_mm column")
-    p.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle theta0 (deg), R(0) = Rot_x(theta0)")
+    p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle, averaged "
+                                                      "(default: the needle file's reference wavelengths)")
+    p.add_argument("--depth", type=real(0.0, 10_000.0, lo_open=True), metavar="MM",
+                   help="insertion depth L (mm; default: the recording's depth_mm column)")
+    p.add_argument("--theta0", type=real(-180.0, 180.0), default=0.0, metavar="DEG",
+                   help="initial rotation angle theta0, R(0) = Rot_x(theta0) (deg, default 0)")
     p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
-                   help=f"shape method (default {DEFAULT_METHOD}; see needleshape.methods)")
-    p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
-    p.add_argument("--each", action="store_true", help="one shape per sample instead of the average of all samples")
-    p.add_argument("-o", "--output", metavar="SHAPE.csv", help="write the shape here (default: stdout)")
-    p.add_argument("--params-json", metavar="FILE", help="write kappa_c, w_init, cost, AAs used, uncertainty as JSON")
-    p.add_argument("--sigma", type=float, metavar="PER_MM",
-                   help="curvature noise (1/mm) for the uncertainty in --params-json (default: from the residuals)")
+                   help=f"shape method (default {DEFAULT_METHOD})")
+    p.add_argument("--ds", type=real(0.01, 10.0), default=0.5, metavar="MM",
+                   help="spacing of the output points along the needle (mm, 0.01-10, default 0.5)")
+    p.add_argument("--each", action="store_true",
+                   help="one shape per sample, numbered from 0 (default: one shape from the average of all samples)")
+    p.add_argument("-o", "--output", metavar="SHAPE.csv|.npz|.mat|.h5",
+                   help="write the shape here; the extension picks the format (CSV s_mm,x_mm,y_mm,z_mm; NumPy, MATLAB "
+                        "or HDF5 with the same table plus curvatures: `needleshape docs conventions`; default: CSV "
+                        "on stdout)")
+    p.add_argument("--params-json", metavar="FILE.json",
+                   help="also write kappa_c, w_init, cost, AAs used (numbered from 1), uncertainty as JSON (default: none)")
+    p.add_argument("--plot", metavar="FIGURE.png",
+                   help="also draw the shape in three views (yz, xz, xy; mm) as PNG (needs needleshape[plot]; default: none)")
+    p.add_argument("--truth", metavar="POINTS.csv",
+                   help="ground truth drawn in --plot: CSV z_mm,y_mm (image) or x_mm,y_mm,z_mm (default: none)")
+    p.add_argument("--sigma", type=real(0.0, 1.0, lo_open=True), metavar="1/MM",
+                   help="curvature noise for the uncertainty in --params-json (1/mm; default: from the residuals)")
     from .tissue import add_model_options
 
     add_model_options(p)  # --tissue, --rotations, --fit-kappa-c
@@ -62,14 +82,20 @@ def _model_kwargs(args, needle, depth_mm: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not (math.isfinite(args.ds) and args.ds > 0):
-        raise NeedleShapeError(f"--ds: the integration step must be > 0 mm, got {args.ds}")
-    if args.depth is not None and not (math.isfinite(args.depth) and args.depth > 0):
-        raise DepthError(f"--depth: the insertion depth must be > 0 mm, got {args.depth}")
-    inputs = [args.needle, args.fbg, args.reference, args.tissue_file, args.rotations_file]
-    check_outputs(inputs, [args.output, args.params_json])
-    out, pjson = args.output, args.params_json
+    inputs = [args.needle, args.fbg, args.reference, args.truth, args.tissue_file, args.rotations_file]
+    check_outputs(inputs, [args.output, args.params_json, args.plot])
+    if args.output is not None:
+        shape_format(args.output)  # an unknown extension, or .h5 without h5py: before any work
+    if args.truth is not None and args.plot is None:
+        raise NeedleShapeError("--truth is drawn in the --plot figure; give --plot FIGURE.png too")
+    if args.plot is not None:
+        _plot_ready(args.plot)
     needle = Needle.from_file(args.needle)
+    truth = None
+    if args.truth is not None:
+        from ..evaluate import read_truth
+
+        truth = read_truth(args.truth)
     rec = fbg.read_recording(args.fbg, needle.n_channels, needle.n_aa)
     if args.reference:
         # a grating lost in every sample averages to NaN, which the decoder refuses, naming it
@@ -88,8 +114,10 @@ def run(args: argparse.Namespace) -> int:
         depths = _depths(args, rec, 1)
     method = METHODS[args.method]
     results = []
+    not_converged = []
     previous = None
-    for i, (sample, depth) in enumerate(zip(samples, depths)):
+    for i, (sample, depth) in enumerate(zip(samples, depths)):  # samples are numbered from 0
+        where = f"sample {i}: " if args.each else ""
         kappa = decode(sample)
         kw = dict(theta0_deg=args.theta0, ds_mm=args.ds, **_model_kwargs(args, needle, depth))
         if args.method == "lie-group" and previous is not None:
@@ -99,31 +127,62 @@ def run(args: argparse.Namespace) -> int:
         try:
             res = method(needle, kappa, depth, **kw)
         except (TypeError, ValueError) as exc:
-            raise NeedleShapeError(f"sample {i + 1}: {exc}") from None
+            raise NeedleShapeError(f"{args.fbg}: {where}{exc}") from None
         except NeedleShapeError as exc:
-            raise type(exc)(f"{args.fbg}: sample {i + 1}: {exc}" if args.each else f"{args.fbg}: {exc}") from None
+            raise type(exc)(f"{args.fbg}: {where}{exc}") from None
         if args.method == "lie-group" and getattr(args, "rotations", None) is not None:
             from ..tissue import to_insertion_frame
 
             res = to_insertion_frame(res, args.rotations)  # the fit ran in the needle's turned frame
-        if res.message not in ("converged", "no fit"):  # lost peaks, too few AAs, no convergence
-            where = f"sample {i + 1}: " if args.each else ""
+        if not res.converged:
+            not_converged.append(i)
+        elif res.message not in ("converged", "no fit"):  # lost peaks, too few AAs
             print(f"needleshape sense: warning: {where}{res.message}", file=sys.stderr)
         previous = res
         results.append(res)
     for note in needle.assumptions:
         print(f"needleshape sense: note: {note}", file=sys.stderr)
 
-    text = _shape_csv(results, each=args.each)
-    if pjson is not None:
+    if args.params_json is not None:
         payload = [_params(r, args.sigma) for r in results]
-        payload = payload if args.each else payload[0]
-        atomic_write_text(pjson, json.dumps(payload, indent=2) + "\n")
-    if out is not None:
-        atomic_write_text(out, text)
+        if args.each:
+            for i, item in enumerate(payload):
+                item["sample"] = i
+        atomic_write_text(args.params_json, json.dumps(payload if args.each else payload[0], indent=2) + "\n")
+    if args.output is not None:
+        write_shapes(args.output, results, with_sample=args.each)
     else:
-        sys.stdout.write(text)
+        sys.stdout.write(shape_csv(results, with_sample=args.each))
+    if args.plot is not None:
+        from ..plot import save_three_view
+
+        name = f"{args.fbg} ({args.method}" + (f", {len(results)} samples)" if args.each else ")")
+        save_three_view(args.plot, results, truth, title=name)
+    if not_converged:
+        _report_not_converged(args, results, not_converged)
+        return EXIT_NOT_CONVERGED
     return 0
+
+
+def _report_not_converged(args, results, indices: list[int]) -> None:
+    """One line on stderr: which fits did not converge, why it matters, what was written."""
+    first = results[indices[0]]
+    which = (f"{len(indices)} of {len(results)} samples (first: sample {indices[0]})" if args.each
+             else "the fit")
+    detail = first.message.removeprefix("did not converge").strip("; ")
+    print(f"needleshape sense: warning: {which} did not converge after {first.iterations} iterations "
+          f"(cost {first.cost:.3g}{'; ' + detail if detail else ''}): the measured curvatures do not fit the model; "
+          "check that the reference is the unstrained needle and the depth is right. The shape was written anyway; "
+          f"exit code {EXIT_NOT_CONVERGED}", file=sys.stderr)
+
+
+def _plot_ready(path) -> None:
+    if not str(path).lower().endswith(".png"):
+        raise NeedleShapeError(f"--plot {path}: the figure is written as PNG; give a .png file name")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise NeedleShapeError("--plot needs matplotlib: pip install needleshape[plot]") from None
 
 
 def _params(result, sigma) -> dict:
@@ -138,7 +197,7 @@ def _params(result, sigma) -> dict:
     out["uncertainty"] = {
         "sigma_per_mm": unc.sigma_per_mm,
         "sigma_estimated_from_residuals": unc.sigma_estimated,
-        "eta_std": unc.eta_std.tolist(),
+        "eta_std_per_mm": unc.eta_std.tolist(),
         "tip_std_mm": unc.tip_std_mm.tolist(),
         "note": "linearised around the fit; model error is not included",
     }
@@ -155,16 +214,6 @@ def _depths(args, rec: fbg.Recording, n: int) -> list[float]:
             raise DepthError(f"{args.fbg}: the depth changes during the recording ({rec.depth_mm.min()}-{rec.depth_mm.max()} mm); use --each or --depth")
         return [float(rec.depth_mm[0])]
     return [float(d) for d in rec.depth_mm]
-
-
-def _shape_csv(results, each: bool) -> str:
-    buf = io.StringIO()
-    buf.write(("sample," if each else "") + "s_mm,x_mm,y_mm,z_mm\n")
-    for i, r in enumerate(results):
-        table = np.column_stack([r.s_mm, r.positions_mm])
-        for row in table:
-            buf.write((f"{i + 1}," if each else "") + ",".join(f"{v:.6f}" for v in row) + "\n")
-    return buf.getvalue()
 
 
 def default_example() -> tuple[str, str, str]:

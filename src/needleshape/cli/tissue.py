@@ -15,10 +15,10 @@ import numpy as np
 from .. import fbg
 from .. import tissue as tm
 from .._io import atomic_folder, atomic_write_text, check_outputs
-from ..baselines import METHODS
+from ..methods import DEFAULT_METHOD, METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle
-from ._args import LoadAction
+from ._args import LoadAction, real
 
 
 #: The simulator's physical phantoms (``needleshape simulate --tissue``), named here to point users
@@ -62,17 +62,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         "fit-theta0", help="fit the initial rotation angle theta0 to ground-truth points",
         description="Fit theta0 (R(0) = Rot_x(theta0)) of one or more trials by minimising the RMSE (eq. 10) "
                     "between the model shape and ground-truth points (Kim et al., Fig. 8 and Table V).")
-    p.add_argument("fbg", metavar="FBG", nargs="+", help="recording(s), one per trial")
+    p.add_argument("fbg", metavar="FBG", nargs="+", help="recording(s), one per trial (interrogator log or CSV)")
     p.add_argument("--needle", required=True, metavar="NEEDLE.json", help="needle file (the lab's JSON or needleshape's own)")
     p.add_argument("--truth", metavar="POINTS.csv", nargs="+", required=True,
                    help="ground truth per trial, in the order of FBG: CSV z_mm,y_mm (images) or x_mm,y_mm,z_mm")
-    p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle (default: the needle file's)")
-    p.add_argument("--depth", type=float, metavar="MM", help="insertion depth (mm); default: each recording's depth_mm column")
-    p.add_argument("--method", choices=sorted(METHODS), default="lie-group",
-                   help="shape method whose theta0 is fitted (default lie-group)")
+    p.add_argument("--reference", metavar="REF", help="recording of the unstrained needle, averaged "
+                                                      "(default: the needle file's reference wavelengths)")
+    p.add_argument("--depth", type=real(0.0, 10_000.0, lo_open=True), metavar="MM",
+                   help="insertion depth L (mm; default: each recording's depth_mm column)")
+    p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
+                   help=f"shape method whose theta0 is fitted (default {DEFAULT_METHOD})")
     add_model_options(p)
-    p.add_argument("--bound", type=float, default=10.0, metavar="DEG", help="search theta0 in [-DEG, DEG] (default 10)")
-    p.add_argument("--ds", type=float, default=0.5, metavar="MM", help="integration step (mm, default 0.5)")
+    p.add_argument("--bound", type=real(0.0, 90.0, lo_open=True, hi_open=True), default=10.0, metavar="DEG",
+                   help="search theta0 in [-DEG, DEG] (deg, default 10)")
+    p.add_argument("--ds", type=real(0.01, 10.0), default=0.5, metavar="MM",
+                   help="spacing of the shapes' points along the needle (mm, 0.01-10, default 0.5)")
     p.add_argument("-o", "--output", type=Path, metavar="DIR",
                    help="write theta0.json (per-trial fits, statistics) and shape_NN.csv (trial NN's shape at its "
                         "fitted theta0) into DIR (created; a rerun replaces it whole)")
