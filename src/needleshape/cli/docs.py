@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("docs", help="print the documentation (installed with the package)",
                        description="Print a documentation topic as markdown; without TOPIC, list the topics.")
     p.add_argument("topic", nargs="?", metavar="TOPIC", help="e.g. conventions, tissue, live (default: list them)")
-    p.add_argument("--path", action="store_true", help="print the file's path instead of its text")
+    p.add_argument("--path", action="store_true", help="print the file's path instead of its text (default: the text)")
     p.set_defaults(handler=run)
 
 

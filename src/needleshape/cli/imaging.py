@@ -95,7 +95,8 @@ def register(subparsers) -> None:
     )
     cal.add_argument("--square", type=_positive, required=True, metavar="MM", help="square size, mm")
     cal.add_argument(
-        "--fit-k3", action="store_true", help="also fit the sixth-order radial term (needs many well-spread views)"
+        "--fit-k3", action="store_true",
+        help="also fit the sixth-order radial term (needs many well-spread views; default: k3 = 0)"
     )
     cal.add_argument(
         "-o", "--output", type=Path, required=True, metavar="CAMERA.json", help="camera calibration file to write"
@@ -115,7 +116,7 @@ def register(subparsers) -> None:
         type=Path,
         default=None,
         metavar="CAMERA.json",
-        help="camera calibration (from camera-calibrate) to undistort with",
+        help="camera calibration (from camera-calibrate) to undistort with (default: none, the image as recorded)",
     )
     scale = ext.add_mutually_exclusive_group(required=True)
     scale.add_argument(
@@ -132,7 +133,8 @@ def register(subparsers) -> None:
         metavar="COLSxROWS",
         help="a checkerboard lying in the needle plane gives the scale (homography)",
     )
-    ext.add_argument("--square", type=_positive, default=None, metavar="MM", help="square size of --board, mm")
+    ext.add_argument("--square", type=_positive, default=None, metavar="MM",
+                     help="square size of --board (mm; no default: required with --board)")
     ext.add_argument(
         "--board-image",
         type=Path,
@@ -168,9 +170,9 @@ def register(subparsers) -> None:
         "--recorded-coords",
         action="store_true",
         help="--origin-px and --axis-deg/--axis-px are read off the recorded image, not the undistorted one "
-        "(needs --camera)",
+        "(needs --camera; default: the undistorted image)",
     )
-    ext.add_argument("--flip-y", action="store_true", help="+y towards image down")
+    ext.add_argument("--flip-y", action="store_true", help="+y towards image down (default: +y towards image up)")
     _extraction_options(ext)
     ext.add_argument(
         "-o", "--output", type=Path, required=True, metavar="TRUTH.csv", help="ground-truth CSV to write (z_mm,y_mm)"
@@ -180,7 +182,8 @@ def register(subparsers) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="write intermediate images (mask, skeleton, overlay, ...) as PNG here",
+        help="write intermediate images (mask, skeleton, overlay, ...) as PNG into DIR, created if missing "
+        "(default: none)",
     )
     ext.set_defaults(handler=_extract_needle)
     _register_stereo(subparsers)
@@ -200,8 +203,8 @@ def _register_stereo(subparsers) -> None:
         "--board", type=_board, required=True, metavar="COLSxROWS", help="inner corners per row and column"
     )
     cal.add_argument("--square", type=_positive, required=True, metavar="MM", help="square size, mm")
-    cal.add_argument("--left-camera", type=Path, default=None, metavar="CAMERA.json", help="left intrinsics")
-    cal.add_argument("--right-camera", type=Path, default=None, metavar="CAMERA.json", help="right intrinsics")
+    cal.add_argument("--left-camera", type=Path, default=None, metavar="CAMERA.json", help="left intrinsics (default: calibrated from the --left images)")
+    cal.add_argument("--right-camera", type=Path, default=None, metavar="CAMERA.json", help="right intrinsics (default: calibrated from the --right images)")
     cal.add_argument("-o", "--output", type=Path, required=True, metavar="STEREO.json", help="file to write")
     cal.set_defaults(handler=_stereo_calibrate)
 
@@ -211,8 +214,8 @@ def _register_stereo(subparsers) -> None:
         description="Extract the needle in both images, triangulate it and write it in the insertion frame: "
         "z along the insertion axis, y perpendicular to it towards the left image's up, x = y cross z.",
     )
-    ext.add_argument("left", type=Path, metavar="LEFT", help="left image")
-    ext.add_argument("right", type=Path, metavar="RIGHT", help="right image")
+    ext.add_argument("left", type=Path, metavar="LEFT", help="left camera's image")
+    ext.add_argument("right", type=Path, metavar="RIGHT", help="right camera's image, same instant")
     ext.add_argument("--stereo", type=Path, required=True, metavar="STEREO.json", help="from stereo-calibrate")
     ext.add_argument(
         "--origin-px",
@@ -231,12 +234,15 @@ def _register_stereo(subparsers) -> None:
         help="a second point on the insertion axis, towards the tip, in both images (px)",
     )
     ext.add_argument(
-        "--recorded-coords", action="store_true", help="the points are read off the recorded (distorted) images"
+        "--recorded-coords", action="store_true",
+        help="the points are read off the recorded (distorted) images (default: the undistorted images)"
     )
-    ext.add_argument("--flip-y", action="store_true", help="turn x and y by 180 degrees about z")
+    ext.add_argument("--flip-y", action="store_true",
+                     help="turn x and y by 180 degrees about z (default: y towards the left image's up)")
     _extraction_options(ext)
     ext.add_argument("-o", "--output", type=Path, required=True, metavar="TRUTH.csv", help="CSV x_mm,y_mm,z_mm")
-    ext.add_argument("--debug", type=Path, default=None, metavar="DIR", help="write intermediate images as PNG here")
+    ext.add_argument("--debug", type=Path, default=None, metavar="DIR",
+                     help="write intermediate images as PNG into DIR, created if missing (default: none)")
     ext.set_defaults(handler=_extract_needle_stereo)
 
 

@@ -18,6 +18,7 @@ from .._io import atomic_folder, atomic_write_text, check_outputs
 from ..methods import DEFAULT_METHOD, METHODS
 from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle
+from . import EXIT_NOT_CONVERGED
 from ._args import LoadAction, real
 
 
@@ -79,7 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="spacing of the shapes' points along the needle (mm, 0.01-10, default 0.5)")
     p.add_argument("-o", "--output", type=Path, metavar="DIR",
                    help="write theta0.json (per-trial fits, statistics) and shape_NN.csv (trial NN's shape at its "
-                        "fitted theta0) into DIR (created; a rerun replaces it whole)")
+                        "fitted theta0) into DIR (created; a rerun replaces it whole; default: print the table only)")
     p.set_defaults(handler=run)
 
 
@@ -119,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     if args.method != "lie-group" and (args.tissue is not None or args.rotations is not None):
         print(f"needleshape fit-theta0: note: --tissue/--rotations apply to the lie-group method only; "
               f"{args.method} ignores them", file=sys.stderr)
-    rows, shapes = [], []
+    rows, shapes, not_converged = [], [], []
     from .. import evaluate  # scipy.interpolate: imported only when this command runs
 
     for i, (fbg_path, truth_path) in enumerate(zip(args.fbg, args.truth), start=1):
@@ -139,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         except NeedleShapeError as exc:
             raise type(exc)(f"trial {i} ({fbg_path}): {exc}") from None
         if not fit.result.converged:
+            not_converged.append(i)
             print(f"needleshape fit-theta0: warning: trial {i}: the fit {fit.result.message}", file=sys.stderr)
         if abs(abs(fit.theta0_deg) - args.bound) < 1e-2 * args.bound:
             print(f"needleshape fit-theta0: warning: trial {i}: theta0 at the search bound {args.bound} deg", file=sys.stderr)
@@ -166,4 +168,9 @@ def run(args: argparse.Namespace) -> int:
                 evaluate.write_shape(folder / r["shape"], shape.s_mm, shape.positions_mm)
         lines.append(f"wrote {args.output}/theta0.json and {len(rows)} shape(s) at the fitted theta0")
     sys.stdout.write("\n".join(lines) + "\n")
+    if not_converged:
+        print(f"needleshape fit-theta0: warning: the fit of trial(s) {', '.join(map(str, not_converged))} did not "
+              f"converge; their theta0 is doubtful (everything was written; exit code {EXIT_NOT_CONVERGED})",
+              file=sys.stderr)
+        return EXIT_NOT_CONVERGED
     return 0
