@@ -38,6 +38,14 @@ def run(argv, capsys):
     (["evaluate", "a.csv", "--truth", "t.csv", "--digits", "-1"], "--digits"),
     (["extract-needle", "i.png", "--px-per-mm", "inf", "--origin-px", "0", "0", "--axis-deg", "0", "-o", "t.csv"],
      "--px-per-mm"),
+    # live's own options (checked by the live module): the cases of issue 13
+    (["live", "--interrogator", "hyperion://[::1", "--needle", "n.json", "--depth", "90"], "hyperion://[::1"),
+    (["live", "--interrogator", "hyperion://127.0.0.1", "--needle", "n.json", "--depth", "90", "--stale-after", "-1"],
+     "--stale-after"),
+    (["live", "--interrogator", "hyperion://127.0.0.1", "--needle", "n.json", "--depth", "90", "--stale-after", "nan"],
+     "--stale-after"),
+    (["live", "--interrogator", "hyperion://127.0.0.1", "--needle", "n.json", "--depth", "90",
+      "--reference-samples", "1e20"], "--reference-samples"),
 ])
 def test_out_of_range_arguments_are_one_line_naming_the_option(tmp_path, capsys, monkeypatch, argv, option):
     monkeypatch.chdir(tmp_path)

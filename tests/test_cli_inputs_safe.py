@@ -154,3 +154,39 @@ def test_calibrate_plot_folder_is_created_one_level(jig, tmp_path, capsys):
                         jig / "needle_params_3CH-4AA-0002.json", "--plot", plots], capsys)
     assert code == 0, err
     assert [p.suffix for p in plots.iterdir()] == [".png"]
+
+
+# ------------------------------------------------------------------------------------------- procfs
+def _procfs_cases(example, jig_dir, tmp_path):
+    needle, rec, ref = example
+    shape = tmp_path / "s.csv"
+    shape.write_text("s_mm,x_mm,y_mm,z_mm\n0,0,0,0\n1,0,0,1\n")
+    truth = tmp_path / "t.csv"
+    truth.write_text("z_mm,y_mm\n0,0\n1,0\n")
+    jig_needle = jig_dir / "needle_params_3CH-4AA-0002.json"
+    return {
+        "sense": ["sense", rec, "--needle", needle, "--reference", ref, "--depth", "90", "-o", "/proc/s.csv"],
+        "sense --plot": ["sense", rec, "--needle", needle, "--reference", ref, "--depth", "90", "--plot", "/proc/s.png"],
+        "fit-theta0": ["fit-theta0", rec, "--needle", needle, "--reference", ref, "--depth", "90", "--truth", truth,
+                       "-o", "/proc/fit"],
+        "evaluate": ["evaluate", shape, "--truth", truth, "-o", "/proc/rep"],
+        "simulate": ["simulate", "--trials", "1", "--samples", "2", "-o", "/proc/sim"],
+        "demo": ["demo", "--trials", "2", "-o", "/proc/demo"],
+        "calibrate jig": ["calibrate", "jig", jig_dir / "manifest.csv", "--needle", jig_needle, "-o", "/proc/n.json"],
+        "calibrate validate --plot": ["calibrate", "validate", jig_dir / "manifest.csv", "--needle", jig_needle,
+                                      "--plot", "/proc/plots"],
+        "simulate-interrogator": ["simulate-interrogator", "--write-reference", "/proc/ref.txt", "--duration", "0.1"],
+    }
+
+
+@pytest.mark.parametrize("case", ["sense", "sense --plot", "fit-theta0", "evaluate", "simulate", "demo",
+                                  "calibrate jig", "calibrate validate --plot", "simulate-interrogator"])
+def test_an_unwritable_folder_is_found_before_the_computation(tmp_path, example, jig_dir, capsys, case):
+    import time
+
+    argv = _procfs_cases(example, jig_dir, tmp_path)[case]
+    t0 = time.perf_counter()
+    code, out, err = run(argv, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "/proc" in err, err
+    assert err.startswith(f"needleshape {case.split(' --')[0]}: error:")
+    assert time.perf_counter() - t0 < 10  # refused up front (the demo alone computes for longer)
