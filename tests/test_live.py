@@ -38,7 +38,8 @@ from needleshape.needle import example_needle
 h5py = pytest.importorskip("h5py")
 websockets = pytest.importorskip("websockets")
 
-from needleshape.live.recording import Recorder, replay
+from needleshape.live.recording import Recorder
+from needleshape.live.replay import replay
 from needleshape.live.server import ShapeServer
 
 DEPTH = 90.0
@@ -222,12 +223,13 @@ def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_
         assert f["shapes/index"].shape[0] == session.shapes
         assert np.all(np.diff(f["raw/timestamp_s"][:]) > 0)
     result = replay(path)
-    assert len(result.shapes) == session.shapes
+    assert result.n_shapes == session.shapes == result.n_compared
     assert result.max_tip_difference_mm < 1e-9
     out = tmp_path / "shapes.csv"
     assert cli_main(["replay", str(path), "-o", str(out), "--every", "100"]) == 0
     lines = out.read_text().splitlines()
-    assert lines[0] == "sample,s_mm,x_mm,y_mm,z_mm" and len(lines) > 100
+    assert lines[0].startswith("sample,time_s,depth_mm,theta0_deg,tip_x_mm,tip_y_mm,tip_z_mm,flags")
+    assert len(lines) == 1 + -(-session.shapes // 100)  # the tip track of every 100th shape
     assert cli_main(["replay", str(path), "-o", str(path)]) == 2  # never overwrite the input
 
 
@@ -492,10 +494,11 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
         sim.wait(10)
     assert live.returncode == 0, live.stderr
     assert "0 bad frames" in live.stderr and f"recorded to {rec}" in live.stderr
-    result = replay(rec)
-    assert len(result.shapes) > 500, live.stderr
+    depths = []
+    result = replay(rec, on_shape=lambda s: depths.append(s.depth_mm))
+    assert result.n_shapes == len(depths) > 500, live.stderr
     assert result.max_tip_difference_mm < 1e-9
-    assert all(s.depth_mm == 80.0 for s in result.shapes)
+    assert set(depths) == {80.0}
     assert fbg.read_recording(ref, 3, 3).wavelengths_nm.shape == (1, 3, 3)
 
 
@@ -521,7 +524,7 @@ def test_tissue_and_rotations_match_the_tissue_module(needle, source, tmp_path):
         rec.add_shape(s)
     rec.close()
     out = replay(path)
-    assert len(out.shapes) == 5 and out.max_tip_difference_mm < 1e-9
+    assert out.n_shapes == out.n_compared == 5 and out.max_tip_difference_mm < 1e-9
     with h5py.File(path) as f:
         assert f["shapes/eta"].shape == (5, 3 + tissue.n_layers)
 

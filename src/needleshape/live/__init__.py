@@ -3,7 +3,8 @@
 - :mod:`.pipeline`: :class:`ShapePipeline` (reference capture, curvatures, warm-started shape per
   sample), :class:`LiveShape`, :class:`DepthReading`, the shape flags.
 - :mod:`.depth`: depth sources (fixed, schedule file, JSON-lines stream over TCP/UDP).
-- :mod:`.recording`: HDF5 recording of every raw sample and shape, and :func:`replay`.
+- :mod:`.recording`: HDF5 recording of every raw sample and shape (writer, checked reader).
+- :mod:`.replay`: :func:`~.replay.replay`, the pipeline again on a recording, streamed.
 - :mod:`.server`: WebSocket publishing (``/shapes``), the browser view (``/``), ZeroMQ.
 - :mod:`.session`: :class:`LiveSession`, the asyncio orchestration with reconnects and staleness.
 

@@ -1,10 +1,11 @@
-"""Recording of a live session to HDF5, and its offline replay.
+"""The recording of a live session: an HDF5 file written by :class:`Recorder`, read back by
+:class:`RecordingReader`.
 
 HDF5 (through h5py) because a session is a set of long numeric arrays appended at 1 kHz that
 must be readable by anyone (MATLAB, h5py, HDFView) and that compress well; chunked, resizable
 datasets take appends cheaply. The file is written as ``FILE.partial`` and flushed every few
 hundred milliseconds, so a crash loses at most the last block and leaves no file under the final
-name; :meth:`Recorder.close` renames it into place. :func:`replay` accepts both.
+name; :meth:`Recorder.close` renames it into place. :func:`needleshape.live.replay.replay` reads both.
 
 Layout (``n`` raw samples, ``m`` shapes, ``p`` peaks in all)::
 
@@ -28,26 +29,61 @@ Layout (``n`` raw samples, ``m`` shapes, ``p`` peaks in all)::
     /references        (r, n_channels, n_aa) f8 and /references_index (r,) i8
 
 Root attributes: ``needle`` (the needle as JSON, own format), ``config`` (pipeline settings as
-JSON), ``format`` = ``needleshape-live-recording``, ``version``.
+JSON), ``format`` = ``needleshape-live-recording``, ``version``, and ``finished`` (True, written by
+:meth:`Recorder.close`; absent from a file whose session did not end).
+
+Recordings never lose data (a session cannot be recomputed):
+
+- ``FILE`` is never overwritten: :func:`check_target` refuses an existing one, and
+  :meth:`Recorder.close` links the finished file into place, which fails rather than replace a
+  ``FILE`` that appeared meanwhile (the data then stay in ``FILE.partial``).
+- A ``FILE.partial`` left by a session that did not end (crash, SIGKILL, power loss) is moved aside
+  to ``STEM.unfinished-<its UTC time>SUFFIX.partial``, never truncated, and the new name is logged
+  (``needleshape live`` prints it). One still being written by a running session (HDF5's file lock)
+  is refused.
+- ``FILE`` and ``FILE.partial`` are checked against every input of the session and against
+  special files (FIFO, device, socket, symlink) before anything starts.
+- The finished file is fsynced before its rename, and the folder after it.
+
+Reading an untrusted file: :class:`RecordingReader` checks every dataset it reads before reading
+it (hard links inside the file only: no soft or external links; no external storage, no virtual
+datasets; the expected kind of number and shape; declared sizes no larger than the file itself,
+or 100 times it when compressed), then reads in blocks of bounded size, checking the values
+(channel and peak counts, the chain of peak offsets, shape indices) as it goes. Anything wrong is an
+:class:`~needleshape.errors.InputFileError` naming the file and the dataset or attribute.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
-from dataclasses import dataclass
+import stat
+import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from .._io import check_output_path
 from ..errors import InputFileError, NeedleShapeError
 from ..interrogators.frame import PeakFrame
-from .pipeline import DepthReading, LiveShape, ShapePipeline, flags_to_mask
+from .pipeline import DepthReading, LiveShape, flags_to_mask
+
+log = logging.getLogger(__name__)
 
 FORMAT = "needleshape-live-recording"
 VERSION = 1
 MAX_CHANNELS = 16
+#: Peaks a channel may report in one sample (the Hyperion's counts are 16-bit).
+MAX_PEAKS_PER_CHANNEL = 32767
+#: A compressed dataset may declare at most this many times the file's size.
+MAX_COMPRESSION = 100
+_MAX_ATTR_CHARS = 1 << 20    # needle and config JSON: a few kB in practice
+_MAX_EVENT_CHARS = 1 << 16
+_MAX_CAPTURE = 10_000_000    # samples of one reference capture
+ROWS_PER_BLOCK = 4096        # samples read at once
+PEAKS_PER_BLOCK = 1 << 20    # peaks read at once (8 MB)
 
 
 def _h5py():
@@ -58,26 +94,176 @@ def _h5py():
     return h5py
 
 
+def partial_path(path: str | os.PathLike) -> Path:
+    """``FILE.partial``: where the recording ``FILE`` is written until its session ends."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+# -- the target of a recording ---------------------------------------------------------------------------
+def _special(mode: int) -> str | None:
+    for test, name in ((stat.S_ISLNK, "a symlink"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder")):
+        if test(mode):
+            return name
+    return None
+
+
+def _lstat(path: Path) -> os.stat_result | None:
+    try:
+        return os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise NeedleShapeError(f"{path}: cannot check the recording target ({exc.strerror})") from None
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.resolve(strict=False) == b.resolve(strict=False):
+            return True
+        return os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
+    except (OSError, RuntimeError, ValueError):  # a symlink loop, a name too long: not the same file
+        return False
+
+
+def _in_use(partial: Path) -> bool:
+    """Whether a running session holds ``partial`` open for writing (HDF5's file lock)."""
+    h5py = _h5py()
+    try:
+        h5py.File(partial, "r").close()
+    except BlockingIOError:
+        return True
+    except Exception:  # not (yet) an HDF5 file, e.g. cut off right after its creation: not locked
+        return False
+    return False
+
+
+def check_target(path: str | os.PathLike, inputs: Sequence[str | os.PathLike | None] = ()) -> Path:
+    """Check where a recording will go, before anything starts; creates and moves nothing.
+
+    Parameters
+    ----------
+    path : path-like
+        The recording ``FILE`` (written as ``FILE.partial`` until the session ends).
+    inputs : paths
+        Every file the session reads (needle, reference, depth schedule, tissue, rotations, ...);
+        ``None`` and names that are not files are skipped.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    NeedleShapeError
+        If ``FILE`` exists (a recording is never overwritten), ``FILE`` or ``FILE.partial`` is an
+        input or a special file (FIFO, device, socket, symlink, folder), ``FILE.partial`` is being
+        written by a running session, or the folder is missing or not writable.
+    """
+    path = Path(path)
+    partial = partial_path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise NeedleShapeError(f"--record {path}: output folder {folder} does not exist")
+    for target, what in ((path, "the recording"), (partial, "its working file")):
+        for item in inputs:
+            if item is None or not isinstance(item, (str, os.PathLike)) or not os.path.lexists(item):
+                continue
+            if _same_file(Path(item), target):
+                raise NeedleShapeError(f"--record {path}: {what} {target} is an input of this session ({item}); "
+                                       "a recording never overwrites an input")
+        st = _lstat(target)
+        if st is not None and _special(st.st_mode):
+            raise NeedleShapeError(f"--record {path}: {what} {target} is {_special(st.st_mode)}; a recording is "
+                                   "written to a new regular file only")
+    if os.path.lexists(path):
+        raise NeedleShapeError(f"--record {path}: exists; a recording is never overwritten: give a new name")
+    if os.path.lexists(partial) and _in_use(partial):
+        raise NeedleShapeError(f"--record {path}: {partial} is being written by a running session")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise NeedleShapeError(f"--record {path}: output folder {folder} is not writable")
+    return path
+
+
+def _move_aside(partial: Path) -> Path:
+    """Give a previous session's ``FILE.partial`` a free name of its own (never replacing a file)."""
+    final = Path(str(partial)[: -len(".partial")])
+    try:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(os.lstat(partial).st_mtime))
+    except OSError:
+        stamp = "unknown-time"
+    for k in range(1, 10_000):
+        tag = stamp if k == 1 else f"{stamp}-{k}"
+        new = final.with_name(f"{final.stem}.unfinished-{tag}{final.suffix}.partial")
+        try:
+            os.link(partial, new)  # fails if the name is taken: nothing is ever replaced
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links on this file system
+            if os.path.lexists(new):
+                continue
+            os.rename(partial, new)
+            return new
+        os.unlink(partial)
+        return new
+    raise NeedleShapeError(f"{partial}: no free name to move this unfinished recording aside")
+
+
+def _fsync(path: Path, *, folder: bool = False) -> None:
+    flags = os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if folder else 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems do not sync folders
+        pass
+    finally:
+        os.close(fd)
+
+
+# -- writing ---------------------------------------------------------------------------------------------
 class Recorder:
     """Append raw samples, shapes and events of a session to an HDF5 file.
 
     Parameters
     ----------
     path : path-like
-        Final file name; data go to ``path + '.partial'`` until :meth:`close`.
+        Final file name; data go to ``path + '.partial'`` until :meth:`close`. Checked by
+        :func:`check_target`; a previous session's ``.partial`` is moved aside
+        (:attr:`moved_aside`), never truncated.
     needle : Needle
     config : dict
         Pipeline settings (JSON-serialisable) needed to replay.
-    inputs : paths that must not be overwritten (e.g. the needle file).
+    n_eta : int
+        Length of the recorded eta.
+    inputs : paths that must not be overwritten (the needle file, the reference, ...).
+
+    Attributes
+    ----------
+    moved_aside : Path or None
+        Where a previous session's ``.partial`` went.
+    final_path : Path or None
+        Where the recording is after :meth:`close`: ``path``, or ``path + '.partial'`` if a file
+        named ``path`` appeared meanwhile (it is not replaced).
     """
 
     def __init__(self, path, needle, config: dict, *, n_eta: int = 4, inputs=()) -> None:
         h5py = _h5py()
-        self.path = check_output_path(path, inputs)
-        if not self.path.parent.is_dir() and str(self.path.parent):
-            raise NeedleShapeError(f"{self.path}: output folder {self.path.parent} does not exist")
-        self.partial = self.path.with_name(self.path.name + ".partial")
-        self.file = h5py.File(self.partial, "w")
+        self.path = check_target(path, inputs)
+        self.partial = partial_path(self.path)
+        self.moved_aside: Path | None = None
+        if os.path.lexists(self.partial):
+            self.moved_aside = _move_aside(self.partial)
+            log.warning("%s is the unfinished recording of an earlier session: moved it to %s", self.partial,
+                        self.moved_aside)
+        try:
+            self.file = h5py.File(self.partial, "x")  # "x": fails rather than truncate a file that appeared
+        except OSError as exc:
+            raise NeedleShapeError(f"--record {self.path}: cannot create {self.partial} ({exc})") from None
+        self.final_path: Path | None = None
         self.file.attrs["format"] = FORMAT
         self.file.attrs["version"] = VERSION
         self.file.attrs["needle"] = json.dumps(needle.to_dict())
@@ -179,117 +365,463 @@ class Recorder:
         self.write(self.take())
 
     def close(self) -> Path:
-        """Flush, close and move the file to its final name."""
-        if not self.closed:
-            self.flush()
-            self.file.close()
-            os.replace(self.partial, self.path)
-            self.closed = True
-        return self.path
+        """Flush, mark finished, close, fsync and move the file to its final name (never replacing a file)."""
+        if self.closed:
+            return self.final_path
+        self.flush()
+        self.file.attrs["finished"] = True
+        self.file.close()
+        self.closed = True
+        _fsync(self.partial)  # the data reach the disk before the name says the recording is complete
+        folder = self.path.parent if str(self.path.parent) else Path(".")
+        try:
+            os.link(self.partial, self.path)  # fails if the name is taken: an existing file is never replaced
+            os.unlink(self.partial)
+            self.final_path = self.path
+        except FileExistsError:
+            log.warning("%s appeared during the session and is kept; the recording stays in %s", self.path, self.partial)
+            self.final_path = self.partial
+        except OSError:  # no hard links on this file system
+            if os.path.lexists(self.path):
+                log.warning("%s appeared during the session and is kept; the recording stays in %s", self.path,
+                            self.partial)
+                self.final_path = self.partial
+            else:
+                os.replace(self.partial, self.path)
+                self.final_path = self.path
+        _fsync(folder, folder=True)
+        return self.final_path
 
 
-@dataclass(frozen=True)
-class ReplayResult:
-    """Shapes recomputed from a recording, next to the recorded ones.
+# -- reading ---------------------------------------------------------------------------------------------
+def resolve_recording(path: str | os.PathLike) -> Path:
+    """The file that holds the recording ``path``: ``path`` itself or, if the session did not end
+    cleanly, ``path + '.partial'``."""
+    path = Path(path)
+    if not os.path.lexists(path) and os.path.lexists(partial_path(path)):
+        return partial_path(path)  # the session did not end cleanly: replay what was flushed
+    return path
+
+
+#: Dataset -> (kind of number, trailing shape) of what the reader uses. Kinds: "f" a float (integers
+#: accepted), "i" an integer, "b" a bool (integers accepted, nonzero is True). None: checked later.
+_RAW = {"timestamp_s": ("f", ()), "n_channels": ("i", ()), "counts": ("i", None), "peak_offset": ("i", ()),
+        "depth_mm": ("f", ()), "theta0_deg": ("f", ()), "depth_stale": ("b", ()), "reconnected": ("b", ())}
+_KINDS = {"f": "fiu", "i": "iu", "b": "biu"}
+_TYPE_NAMES = {"f": "numbers", "i": "integers", "b": "booleans"}
+
+
+class RecordingReader:
+    """A live recording opened for reading, its structure checked before any data is read.
+
+    Parameters
+    ----------
+    path : path-like
+        The recording ``FILE`` (or ``FILE.partial`` when its session did not end: see
+        :func:`resolve_recording`).
 
     Attributes
     ----------
-    shapes : list of LiveShape
-        Recomputed, in order.
-    recorded_index, recorded_tip_mm : ndarray (m,), (m, 3)
-        What the live session published.
-    max_tip_difference_mm : float
-        Largest distance between a recomputed and a recorded tip (NaN-free shapes only), mm.
+    path : Path
+        The file read.
     needle : Needle
-    n_samples : int
-    events : list of dict
-    """
-
-    shapes: list
-    recorded_index: np.ndarray
-    recorded_tip_mm: np.ndarray
-    max_tip_difference_mm: float
-    needle: object
-    n_samples: int
-    events: list
-
-
-def _frames(raw) -> list[tuple[PeakFrame, DepthReading | None, bool]]:
-    ts = raw["timestamp_s"][:]
-    nch = raw["n_channels"][:]
-    counts = raw["counts"][:]
-    off = raw["peak_offset"][:]
-    peaks = raw["peaks_nm"][:]
-    depth = raw["depth_mm"][:]
-    theta = raw["theta0_deg"][:]
-    stale = raw["depth_stale"][:]
-    rec = raw["reconnected"][:]
-    out = []
-    for i in range(ts.size):
-        c = counts[i, : nch[i]].astype(np.int64)
-        frame = PeakFrame(float(ts[i]), c, peaks[off[i] : off[i] + int(c.sum())].astype(float))
-        reading = None if np.isnan(depth[i]) else DepthReading(
-            float(depth[i]), None if np.isnan(theta[i]) else float(theta[i]), bool(stale[i]))
-        out.append((frame, reading, bool(rec[i])))
-    return out
-
-
-def replay(path: str | os.PathLike) -> ReplayResult:
-    """Recompute every shape of a recording with the same pipeline and settings.
+    config : dict
+        Pipeline settings (:meth:`needleshape.live.ShapePipeline.config`), checked.
+    finished : bool
+        False for the ``.partial`` of a session that did not end: its last block may be cut off,
+        and the complete samples before it are read.
+    n_samples, n_shapes, n_events : int
+        Raw samples, recorded shapes and events declared in the file.
+    captures : dict of int -> int
+        Reference captures requested during the session: sample index -> samples averaged.
 
     Raises
     ------
     InputFileError
-        If the file is missing or not a needleshape live recording.
+        If the file is missing, not a needleshape recording, or anything in it is malformed,
+        naming the file and the dataset or attribute.
     """
-    from ..needle import Needle
 
-    h5py = _h5py()
-    path = str(path)
-    if not os.path.exists(path) and os.path.exists(path + ".partial"):
-        path += ".partial"  # the session did not end cleanly: replay what was flushed
-    try:
-        f = h5py.File(path, "r")
-    except FileNotFoundError:
-        raise InputFileError(f"{path}: recording not found") from None
-    except OSError as exc:
-        raise InputFileError(f"{path}: not an HDF5 recording ({exc})") from None
-    with f:
-        if f.attrs.get("format") != FORMAT:
-            raise InputFileError(f"{path}: not a needleshape live recording")
+    def __init__(self, path: str | os.PathLike) -> None:
+        h5py = self._h5py = _h5py()
+        self.path = resolve_recording(path)
         try:
-            needle = Needle.from_dict(json.loads(f.attrs["needle"]), source=path)
-            config = json.loads(f.attrs["config"])
-            samples = _frames(f["raw"])
-            events = [json.loads(e) for e in f["events"].asstr()[:]]
-            rec_index = f["shapes/index"][:]
-            rec_tip = f["shapes/tip_mm"][:]
-        except (KeyError, ValueError, TypeError) as exc:
-            raise InputFileError(f"{path}: incomplete recording ({exc})") from None
-    try:
-        pipeline = ShapePipeline.from_config(needle, config)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputFileError(f"{path}: unusable pipeline settings ({exc})") from None
-    if config.get("initial_reference_nm") is None and not pipeline.capturing:
-        pipeline.capture_reference()
-    captures = {e["index"]: e.get("n_samples") for e in events if e["event"] == "capture_reference"}
-    shapes = []
-    for i, (frame, reading, reconnected) in enumerate(samples):
-        if i in captures:
-            pipeline.capture_reference(captures[i])
-        if reading is None:
-            if pipeline.capturing:
-                pipeline.process(frame, DepthReading(float(needle.length_mm)))
-            else:
-                pipeline.samples += 1
-            continue
-        shape = pipeline.process(frame, reading, reconnected=reconnected)
-        if shape is not None:
-            shapes.append(shape)
-    diff = np.nan
-    by_index = {s.index: s for s in shapes}
-    d = [np.linalg.norm(by_index[i].tip_mm - t) for i, t in zip(rec_index, rec_tip)
-         if i in by_index and np.all(np.isfinite(t))]
-    if d:
-        diff = float(np.max(d))
-    return ReplayResult(shapes, rec_index, rec_tip, diff, needle, len(samples), events)
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            raise InputFileError(f"{path}: recording not found") from None
+        except OSError as exc:
+            raise InputFileError(f"{path}: cannot read the recording ({exc.strerror})") from None
+        if not stat.S_ISREG(st.st_mode):
+            raise InputFileError(f"{self.path}: not a regular file ({_special(st.st_mode) or 'special file'})")
+        self.file_size = st.st_size
+        try:
+            self._f = h5py.File(self.path, "r")
+        except BlockingIOError:
+            raise InputFileError(f"{self.path}: locked by another program (a live session still recording it?)") from None
+        except Exception as exc:  # h5py raises OSError, and others on some corruptions
+            raise InputFileError(f"{self.path}: not an HDF5 recording ({_short(exc)})") from None
+        try:
+            self._check()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- context manager -------------------------------------------------------------------------------
+    def close(self) -> None:
+        try:
+            self._f.close()
+        except Exception:  # closing a damaged file: nothing left to save
+            pass
+
+    def __enter__(self) -> RecordingReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- structure ------------------------------------------------------------------------------------
+    def _error(self, where: str, what: str) -> InputFileError:
+        return InputFileError(f"{self.path}: {where}: {what}")
+
+    def _attr(self, name: str, *, required: bool = True):
+        try:
+            if name not in self._f.attrs:
+                if required:
+                    raise self._error(f"attribute {name!r}", "missing")
+                return None
+            value = self._f.attrs[name]
+        except InputFileError:
+            raise
+        except Exception as exc:
+            raise self._error(f"attribute {name!r}", f"cannot be read ({_short(exc)})") from None
+        return value
+
+    def _text_attr(self, name: str) -> str:
+        value = self._attr(name)
+        if isinstance(value, bytes):
+            try:
+                value = value.decode("utf-8")
+            except UnicodeDecodeError:
+                raise self._error(f"attribute {name!r}", "not UTF-8 text") from None
+        if not isinstance(value, str):
+            raise self._error(f"attribute {name!r}", f"expected text, found {type(value).__name__}")
+        if len(value) > _MAX_ATTR_CHARS:
+            raise self._error(f"attribute {name!r}", f"{len(value)} characters (at most {_MAX_ATTR_CHARS})")
+        return value
+
+    def _json_attr(self, name: str) -> dict:
+        text = self._text_attr(name)
+        try:
+            value = json.loads(text, parse_constant=_no_constant)
+        except RecursionError:
+            raise self._error(f"attribute {name!r}", "JSON nested too deeply") from None
+        except ValueError as exc:
+            raise self._error(f"attribute {name!r}", f"not valid JSON ({exc})") from None
+        if not isinstance(value, dict):
+            raise self._error(f"attribute {name!r}", "expected a JSON object")
+        return value
+
+    def _node(self, name: str):
+        """The object at ``name`` ('a/b'), reached through hard links inside the file only."""
+        h5py = self._h5py
+        node = self._f
+        parts = name.split("/")
+        for i, part in enumerate(parts):
+            here = "/".join(parts[: i + 1])
+            try:
+                link = node.get(part, getlink=True)
+            except Exception as exc:
+                raise self._error(here, f"cannot be read ({_short(exc)})") from None
+            if link is None:
+                raise self._error(here, "missing")
+            if isinstance(link, h5py.SoftLink):
+                raise self._error(here, f"is a soft link (to {link.path!r}); a recording holds its data itself")
+            if isinstance(link, h5py.ExternalLink):
+                raise self._error(here, f"is a link into another file ({link.filename!r}); a recording holds its "
+                                        "data itself")
+            if not isinstance(link, h5py.HardLink):
+                raise self._error(here, "is a user-defined link; a recording holds its data itself")
+            try:
+                node = node[part]
+            except Exception as exc:
+                raise self._error(here, f"cannot be opened ({_short(exc)})") from None
+            if i < len(parts) - 1 and not isinstance(node, h5py.Group):
+                raise self._error(here, "expected a group")
+        return node
+
+    def _dataset(self, name: str, kind: str | None, trailing: tuple | None):
+        h5py = self._h5py
+        ds = self._node(name)
+        if not isinstance(ds, h5py.Dataset):
+            raise self._error(name, "expected a dataset, found a group")
+        try:
+            plist = ds.id.get_create_plist()
+            layout = plist.get_layout()
+            n_external = plist.get_external_count()
+            n_filters = plist.get_nfilters()
+            shape, dtype = ds.shape, ds.dtype
+        except Exception as exc:
+            raise self._error(name, f"cannot be read ({_short(exc)})") from None
+        if layout == h5py.h5d.VIRTUAL:
+            raise self._error(name, "is a virtual dataset (its data live in other files); not a recording's")
+        if n_external:
+            raise self._error(name, "is stored in external files; a recording holds its data itself")
+        if layout not in (h5py.h5d.CONTIGUOUS, h5py.h5d.CHUNKED, h5py.h5d.COMPACT):
+            raise self._error(name, f"unknown storage layout {layout}")
+        if shape is None or len(shape) < 1:
+            raise self._error(name, "expected rows, found a scalar or empty dataset")
+        if trailing is not None and tuple(shape[1:]) != trailing:
+            raise self._error(name, f"shape {shape}, expected (rows, {', '.join(map(str, trailing))})"
+                              if trailing else f"shape {shape}, expected (rows,)")
+        if kind == "text":
+            if h5py.check_string_dtype(dtype) is None:
+                raise self._error(name, f"expected text, found {dtype}")
+        elif kind is not None and (dtype.kind not in _KINDS[kind] or dtype.fields is not None or dtype.subdtype):
+            raise self._error(name, f"expected {_TYPE_NAMES[kind]}, found {dtype}")
+        declared = math.prod(shape) * dtype.itemsize
+        limit = self.file_size * (MAX_COMPRESSION if n_filters else 1)
+        if declared > limit:
+            raise self._error(name, f"declares {shape[0]:,} rows ({declared:,} bytes) in a file of "
+                                    f"{self.file_size:,} bytes")
+        return ds
+
+    def _check(self) -> None:
+        from ..needle import Needle
+
+        fmt = self._attr("format", required=False)
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode("utf-8", "replace")
+        if not isinstance(fmt, str) or fmt != FORMAT:
+            raise InputFileError(f"{self.path}: not a needleshape live recording (attribute 'format' is not {FORMAT!r})")
+        version = self._attr("version")
+        if not (isinstance(version, (int, np.integer)) and not isinstance(version, (bool, np.bool_))
+                and int(version) == VERSION):
+            raise self._error("attribute 'version'", f"{_clip(version)}; this needleshape reads version {VERSION}")
+        finished = self._attr("finished", required=False)
+        if finished is None:  # written before the attribute existed: the name tells
+            self.finished = not self.path.name.endswith(".partial")
+        elif isinstance(finished, (bool, np.bool_)):
+            self.finished = bool(finished)
+        else:
+            raise self._error("attribute 'finished'", f"expected true or false, found {_clip(finished)}")
+        needle_dict = self._json_attr("needle")
+        try:
+            self.needle = Needle.from_dict(needle_dict, source=f"{self.path}: attribute 'needle'")
+        except NeedleShapeError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
+            # the needle parser's own checks come first; this is the file boundary's safety net
+            raise self._error("attribute 'needle'", f"not a usable needle ({type(exc).__name__}: {_short(exc)})") from None
+        self.config = _checked_config(self._json_attr("config"), self.needle, lambda what: self._error(
+            "attribute 'config'", what))
+
+        self._raw = {name: self._dataset(f"raw/{name}", kind, trailing) for name, (kind, trailing) in _RAW.items()}
+        counts = self._raw["counts"]
+        if counts.ndim != 2 or not 1 <= counts.shape[1] <= MAX_CHANNELS:
+            raise self._error("raw/counts", f"shape {counts.shape}, expected (rows, at most {MAX_CHANNELS})")
+        self._peaks = self._dataset("raw/peaks_nm", "f", ())
+        rows = {name: ds.shape[0] for name, ds in self._raw.items()}
+        self.n_samples = min(rows.values())
+        self._index_limit = max(rows.values())  # shapes of an unfinished file may outlive its cut-off raw rows
+        if self.finished and len(set(rows.values())) > 1:
+            raise self._error("raw", f"datasets of different lengths ({_lengths(rows)}) in a finished recording")
+        self._index = self._dataset("shapes/index", "i", ())
+        self._tip = self._dataset("shapes/tip_mm", "f", (3,))
+        self.n_shapes = min(self._index.shape[0], self._tip.shape[0])
+        if self.finished and self._index.shape[0] != self._tip.shape[0]:
+            raise self._error("shapes", f"index has {self._index.shape[0]} rows, tip_mm {self._tip.shape[0]}")
+        events = self._dataset("events", "text", ())
+        self.n_events = events.shape[0]
+        self.captures = self._read_captures(events)
+
+    def _read(self, ds, name: str, a: int, b: int) -> np.ndarray:
+        try:
+            return ds[a:b]
+        except Exception as exc:  # h5py raises OSError, ValueError, RuntimeError, ... on damaged data
+            raise self._error(name, f"rows {a}-{b - 1} cannot be read ({_short(exc)})") from None
+
+    def _read_captures(self, events) -> dict[int, int]:
+        captures: dict[int, int] = {}
+        text = events.asstr()
+        for a in range(0, self.n_events, ROWS_PER_BLOCK):
+            b = min(self.n_events, a + ROWS_PER_BLOCK)
+            block = self._read(text, "events", a, b)
+            for i, line in enumerate(block, start=a):
+                where = f"events[{i}]"
+                if not isinstance(line, str) or len(line) > _MAX_EVENT_CHARS:
+                    raise self._error(where, f"expected a JSON line of at most {_MAX_EVENT_CHARS} characters")
+                try:
+                    event = json.loads(line, parse_constant=_no_constant)
+                except RecursionError:
+                    raise self._error(where, "JSON nested too deeply") from None
+                except ValueError as exc:
+                    raise self._error(where, f"not valid JSON ({exc})") from None
+                if not isinstance(event, dict) or not isinstance(event.get("event"), str) or not _is_int(event.get("index")):
+                    raise self._error(where, 'expected {"event": NAME, "index": SAMPLE, ...}')
+                if event["event"] != "capture_reference":
+                    continue
+                index, n = event["index"], event.get("n_samples")
+                if not 0 <= index <= self.n_samples:
+                    raise self._error(where, f"sample {index} is not in 0..{self.n_samples}")
+                if n is not None and not (_is_int(n) and 1 <= n <= _MAX_CAPTURE):
+                    raise self._error(where, f"n_samples {_clip(n)} is not an integer in 1..{_MAX_CAPTURE}")
+                captures[index] = self.config["reference_samples"] if n is None else n
+        return captures
+
+    # -- data -----------------------------------------------------------------------------------------
+    def samples(self) -> Iterator[tuple[PeakFrame, DepthReading | None, bool]]:
+        """The raw samples in order, as (frame, depth reading or None, reconnected), read in blocks.
+
+        Stops early (setting :attr:`torn`) at a sample whose peaks are cut off at the end of an
+        unfinished recording.
+
+        Raises
+        ------
+        InputFileError
+            At the first malformed sample, naming it.
+        """
+        self.torn = False
+        raw, n = self._raw, self.n_samples
+        n_peaks = self._peaks.shape[0]
+        expected = 0  # where the next sample's peaks start: the writer chains them
+        for a in range(0, n, ROWS_PER_BLOCK):
+            b = min(n, a + ROWS_PER_BLOCK)
+            col = {name: self._read(ds, f"raw/{name}", a, b) for name, ds in raw.items()}
+            nch = col["n_channels"].astype(np.int64)
+            bad = np.flatnonzero((nch < 0) | (nch > col["counts"].shape[1]))
+            if bad.size:
+                raise self._error(f"raw/n_channels[{a + bad[0]}]", f"{nch[bad[0]]} is not in 0..{col['counts'].shape[1]}")
+            used = np.arange(col["counts"].shape[1]) < nch[:, None]
+            counts = np.where(used, col["counts"], 0)
+            bad = np.flatnonzero(((counts < 0) | (counts > MAX_PEAKS_PER_CHANNEL)).any(axis=1))
+            if bad.size:
+                raise self._error(f"raw/counts[{a + bad[0]}]", f"peak counts {counts[bad[0]][used[bad[0]]].tolist()} "
+                                  f"not in 0..{MAX_PEAKS_PER_CHANNEL}")
+            counts = counts.astype(np.int64)
+            sums = counts.sum(axis=1)
+            offsets = col["peak_offset"]
+            starts = expected + np.concatenate(([0], np.cumsum(sums)[:-1]))
+            bad = np.flatnonzero(offsets != starts)
+            if bad.size:
+                raise self._error(f"raw/peak_offset[{a + bad[0]}]", f"{offsets[bad[0]]}, expected {starts[bad[0]]} "
+                                  "(the end of the previous sample's peaks)")
+            ends = starts + sums
+            complete = int(np.searchsorted(ends, n_peaks, side="right"))
+            if complete < b - a:
+                if self.finished:
+                    raise self._error(f"raw/peak_offset[{a + complete}]", f"peaks up to {ends[complete]}, beyond the "
+                                      f"{n_peaks} in raw/peaks_nm")
+                b, self.torn = a + complete, True
+            depth, theta = col["depth_mm"].astype(float), col["theta0_deg"].astype(float)
+            stale, rec = col["depth_stale"].astype(bool), col["reconnected"].astype(bool)
+            ts = col["timestamp_s"].astype(float)
+            # peaks in sub-blocks of at most PEAKS_PER_BLOCK (one sample may hold 16 x 32767)
+            i = 0
+            while i < b - a:
+                lo = starts[i]
+                j = max(i + 1, int(np.searchsorted(ends, lo + PEAKS_PER_BLOCK, side="right")))
+                j = min(j, b - a)
+                peaks = self._read(self._peaks, "raw/peaks_nm", int(lo), int(ends[j - 1])).astype(float)
+                for k in range(i, j):
+                    c = counts[k, : nch[k]]
+                    frame = PeakFrame(float(ts[k]), c, peaks[starts[k] - lo : ends[k] - lo])
+                    reading = None if math.isnan(depth[k]) else DepthReading(
+                        float(depth[k]), None if math.isnan(theta[k]) else float(theta[k]), bool(stale[k]))
+                    yield frame, reading, bool(rec[k])
+                i = j
+            if self.torn:
+                return
+            expected = int(ends[-1])
+
+    def recorded_tips(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The shapes published live, as blocks of (sample index (k,), tip (k, 3) mm), in order.
+
+        Raises
+        ------
+        InputFileError
+            If the indices are not increasing sample numbers of this recording.
+        """
+        previous = -1
+        for a in range(0, self.n_shapes, ROWS_PER_BLOCK):
+            b = min(self.n_shapes, a + ROWS_PER_BLOCK)
+            index = self._read(self._index, "shapes/index", a, b)
+            tip = self._read(self._tip, "shapes/tip_mm", a, b).astype(float)
+            index = index.astype(np.int64) if index.dtype.kind == "i" or index.max(initial=0) < 2**63 else None
+            if index is None:
+                raise self._error("shapes/index", f"rows {a}-{b - 1}: sample numbers beyond 2**63")
+            seq = np.concatenate(([previous], index))
+            bad = np.flatnonzero((np.diff(seq) <= 0) | (seq[1:] >= self._index_limit))
+            if bad.size:
+                raise self._error(f"shapes/index[{a + bad[0]}]", f"sample {index[bad[0]]}: indices must increase and "
+                                  f"be below {self._index_limit}")
+            previous = int(index[-1])
+            yield index, tip
+
+
+def _checked_config(cfg: dict, needle, error) -> dict:
+    """The pipeline settings of a recording, each checked for type and range."""
+
+    def number(key, lo=-math.inf, hi=math.inf, *, optional=False, default=None):
+        v = cfg.get(key, default)
+        if v is None and optional:
+            return None
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and lo <= v <= hi):
+            raise error(f"{key} {_clip(v)}: expected a number in [{lo:g}, {hi:g}]")
+        return v
+
+    out = dict(cfg)
+    out["reference_samples"] = cfg.get("reference_samples", 200)
+    if not (_is_int(out["reference_samples"]) and 1 <= out["reference_samples"] <= _MAX_CAPTURE):
+        raise error(f"reference_samples {_clip(out['reference_samples'])}: expected an integer in 1..{_MAX_CAPTURE}")
+    number("window_nm", 1e-6, 100.0, optional=True)
+    number("ds_mm", 0.01, 10.0, default=0.5)
+    number("theta0_deg", -1e6, 1e6, default=0.0)
+    number("depth_resolution_mm", 0.0, 1e3, default=0.0)
+    if not isinstance(cfg.get("fit_kappa_c", False), bool):
+        raise error(f"fit_kappa_c {_clip(cfg.get('fit_kappa_c'))}: expected true or false")
+    k = cfg.get("kappa_c")
+    if k is not None:
+        values = k if isinstance(k, list) else [k]
+        if not (0 < len(values) <= 1000 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                               and math.isfinite(x) for x in values)):
+            raise error(f"kappa_c {_clip(k)}: expected a finite number or a list of them (1/mm)")
+    r = cfg.get("rotations")
+    if r is not None and not (isinstance(r, str) and len(r) <= 65536):
+        raise error(f"rotations {_clip(r)}: expected DEPTH:DEG text")
+    t = cfg.get("tissue")
+    if t is not None and not isinstance(t, dict):
+        raise error(f"tissue {_clip(t)}: expected a tissue object")
+    ref = cfg.get("initial_reference_nm")
+    if ref is not None:
+        shape = (needle.n_channels, needle.n_aa)
+        ok = (isinstance(ref, list) and len(ref) == shape[0]
+              and all(isinstance(row, list) and len(row) == shape[1] for row in ref)
+              and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and 0 < x < 1e4
+                      for row in ref for x in row))
+        if not ok:
+            raise error(f"initial_reference_nm: expected {shape[0]} x {shape[1]} wavelengths in nm")
+    return out
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
+def _clip(value, n: int = 40) -> str:
+    if isinstance(value, (np.generic, np.ndarray)):
+        value = value.tolist()
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _short(exc: BaseException, n: int = 160) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _lengths(rows: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in rows.items())
