@@ -1,4 +1,4 @@
-"""``needleshape simulate-interrogator``, ``needleshape live`` and ``needleshape replay``.
+"""``needleshape simulate-interrogator`` and ``needleshape live`` (``needleshape replay``: :mod:`.replay`).
 
 Examples::
 
@@ -13,7 +13,6 @@ Examples::
 from __future__ import annotations
 
 import asyncio
-import io
 import math
 import signal
 import sys
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_text, check_output_path, check_outputs
+from .._io import check_outputs
 from . import _args
 from ..errors import NeedleShapeError
 
@@ -114,15 +113,6 @@ def register(subparsers) -> None:
     live.add_argument("--stale-after", type=float, default=0.5, metavar="S", help="silence that marks output stale (default 0.5)")
     live.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     live.set_defaults(handler=_live)
-
-    rep = subparsers.add_parser(
-        "replay", help="recompute the shapes of a live recording offline",
-        description="Run the live pipeline again on every raw sample of a recording and compare with the "
-                    "shapes published live; optionally write the shapes as CSV (sample,s_mm,x_mm,y_mm,z_mm).")
-    rep.add_argument("recording", type=Path, help="HDF5 file written by `needleshape live --record`")
-    rep.add_argument("-o", "--output", type=Path, default=None, help="shapes CSV to write")
-    rep.add_argument("--every", type=int, default=1, metavar="N", help="write every N-th shape (default 1)")
-    rep.set_defaults(handler=_replay)
 
 
 def _on_signals(callback) -> None:
@@ -286,6 +276,12 @@ def _live(args) -> int:
         serve = _host_port(args.serve, "--serve")
         for origin in args.allow_origin:
             normalize_origin(origin)
+    # the recording against every input and special files, before anything is read or started
+    inputs = [args.needle, args.reference, args.depth_schedule, args.tissue, args.rotations]
+    if args.record is not None:
+        from ..live.recording import check_target
+
+        check_target(args.record, inputs)
     needle = _load_needle(args.needle)
     if args.depth is not None:
         _finite_in(args.depth, 0, float(needle.length_mm), "--depth", "mm (the needle's length)")
@@ -310,11 +306,6 @@ def _live(args) -> int:
                              depth_resolution_mm=args.depth_resolution, method=args.method,
                              max_jump_nm=MAX_JUMP_NM if args.max_jump is None else (args.max_jump or None))
     recorder = server = zmq = None
-    if args.record is not None:
-        from ..live.recording import Recorder
-
-        recorder = Recorder(args.record, needle, pipeline.config(), n_eta=pipeline.n_eta,
-                            inputs=[args.needle, args.reference, args.tissue, args.rotations])
     if serve is not None:
         from ..live.server import ShapeServer
 
@@ -327,6 +318,13 @@ def _live(args) -> int:
     warm_depth = args.depth if args.depth is not None else needle.length_mm / 2
     pipeline.warm_up(warm_depth)
     console = _Console(args.interrogator)
+    if args.record is not None:  # created last, just before the session that closes it
+        from ..live.recording import Recorder
+
+        recorder = Recorder(args.record, needle, pipeline.config(), n_eta=pipeline.n_eta, inputs=inputs)
+        if recorder.moved_aside is not None:
+            console.say(f"warning: {recorder.partial} is the unfinished recording of an earlier session; moved it "
+                        f"to {recorder.moved_aside} (replay it with `needleshape replay {recorder.moved_aside}`)")
     session = LiveSession(lambda: open_client(args.interrogator), pipeline, depth_source, recorder=recorder,
                           server=server, zmq=zmq, stale_after_s=args.stale_after, describe=args.interrogator,
                           on_event=console.on_event)
@@ -357,31 +355,5 @@ def _live(args) -> int:
     console.say(f"{session.samples} samples, {session.shapes} shapes, {session.reconnects} reconnects, "
                 f"{session.bad_frames} bad frames, {pipeline.implausible_samples} implausible samples, "
                 f"{getattr(depth_source, 'bad_messages', 0)} depth messages rejected"
-                + (f"; recorded to {args.record}" if args.record else ""))
-    return 0
-
-
-# -- replay --------------------------------------------------------------------------------------------
-def _replay(args) -> int:
-    from ..live.recording import replay
-
-    if args.every < 1:
-        raise NeedleShapeError(f"--every {args.every}: must be >= 1")
-    if args.output is not None:
-        check_output_path(args.output, [args.recording])
-    result = replay(args.recording)
-    if args.output is not None:
-        buf = io.StringIO()
-        buf.write("sample,s_mm,x_mm,y_mm,z_mm\n")
-        for shape in result.shapes[:: args.every]:
-            if shape.result is None:
-                continue
-            r = shape.result
-            block = np.column_stack([np.full(r.s_mm.size, shape.index), r.s_mm, r.positions_mm])
-            np.savetxt(buf, block, fmt=["%d", "%.4f", "%.6f", "%.6f", "%.6f"], delimiter=",")
-        atomic_write_text(args.output, buf.getvalue())
-    diff = result.max_tip_difference_mm
-    print(f"{args.recording}: {result.n_samples} samples, {len(result.shapes)} shapes recomputed, "
-          f"{len(result.recorded_index)} recorded; largest tip difference "
-          f"{'n/a' if math.isnan(diff) else f'{diff:.3g} mm'}")
+                + (f"; recorded to {recorder.final_path}" if recorder is not None else ""))
     return 0

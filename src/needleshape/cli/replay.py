@@ -1,0 +1,278 @@
+"""``needleshape replay``: recompute the shapes of a live recording offline, streamed.
+
+Examples::
+
+    needleshape replay run.h5                         # compare with the shapes published live
+    needleshape replay run.h5 -o track.csv            # the tip track, one row per shape
+    needleshape replay run.h5 -o shapes.csv --shapes --every 100   # full shapes, every 100th
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .._io import check_output_path
+from ..errors import NeedleShapeError
+
+
+def register(subparsers) -> None:
+    rep = subparsers.add_parser(
+        "replay", help="recompute the shapes of a live recording offline",
+        description="Run the live pipeline again on every raw sample of a recording (streamed: memory does not "
+                    "grow with its length) and compare with the shapes published live. With -o, write the tip "
+                    "track as CSV: sample (from 0), time_s (instrument), depth_mm, theta0_deg, tip_x_mm, tip_y_mm, "
+                    "tip_z_mm, flags (bit mask: 1 lost_peaks, 2 depth_stale, 4 reconnected, 8 not_converged, "
+                    "16 estimation_failed) and tip_radius95_mm (when the method gives one); with --shapes, the "
+                    "full shapes (sample, s_mm, x_mm, y_mm, z_mm) instead.")
+    rep.add_argument("recording", type=Path, help="HDF5 file written by `needleshape live --record` (or its .partial)")
+    rep.add_argument("-o", "--output", type=Path, default=None, metavar="FILE.csv",
+                     help="CSV to write (default: none, only the comparison is printed)")
+    rep.add_argument("--shapes", action="store_true",
+                     help="write the full shapes (a point every ds along the needle) instead of the tip track; "
+                          "about 10 kB per shape")
+    rep.add_argument("--every", type=int, default=1, metavar="N", help="write every N-th shape (default 1: all)")
+    rep.set_defaults(handler=_replay)
+
+
+# -- replay --------------------------------------------------------------------------------------------
+_TRACK_COLUMNS = "sample,time_s,depth_mm,theta0_deg,tip_x_mm,tip_y_mm,tip_z_mm,flags"
+_SHAPE_COLUMNS = "sample,s_mm,x_mm,y_mm,z_mm"
+
+
+def _has_tip_radius() -> bool:
+    import dataclasses
+
+    from ..estimate import ShapeResult
+
+    return dataclasses.is_dataclass(ShapeResult) and any(f.name == "tip_radius95_mm" for f in dataclasses.fields(ShapeResult))
+
+
+class _Progress:
+    """A one-line progress bar on a terminal (nothing when the stream is not one), at most 4 updates/s."""
+
+    def __init__(self, total: int, stream, label: str = "replay") -> None:
+        self.total, self.stream, self.label = max(1, int(total)), stream, label
+        self.on = bool(getattr(stream, "isatty", lambda: False)())
+        self._t0 = time.perf_counter()
+        self._last = -1.0
+        self._shown = False
+
+    def update(self, done: int) -> None:
+        if not self.on:
+            return
+        now = time.perf_counter()
+        if now - self._last < 0.25:
+            return
+        self._last = now
+        frac = min(1.0, done / self.total)
+        elapsed = now - self._t0
+        eta = f"{(elapsed / frac - elapsed):5.0f} s left" if frac > 0.01 and elapsed > 1 else "          "
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r{self.label}: [{bar:<30}] {100 * frac:5.1f} % of {self.total:,} samples {eta}")
+        self.stream.flush()
+        self._shown = True
+
+    def close(self) -> None:
+        if self._shown:
+            self.stream.write("\r" + " " * 90 + "\r")
+            self.stream.flush()
+
+
+class _StreamedOutput:
+    """A text output written as it is produced, atomically: a hidden ``.<name>.<pid>.tmp`` beside it,
+    fsynced and renamed into place at the end; removed on an error. A leftover of a killed run
+    (its process gone) is removed by the next write of the same file."""
+
+    _LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.folder = self.path.parent if str(self.path.parent) else Path(".")
+        self._clean_leftovers()
+        self.tmp = self.folder / f".{self.path.name}.{os.getpid()}.tmp"
+        umask = os.umask(0)
+        os.umask(umask)
+        try:
+            fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 & ~umask)
+        except OSError as exc:
+            raise NeedleShapeError(f"{self.path}: cannot write in {self.folder} ({exc.strerror})") from None
+        self.fh = os.fdopen(fd, "w", encoding="utf-8", newline="\n", buffering=1 << 20)
+
+    def _clean_leftovers(self) -> None:
+        try:
+            names = os.listdir(self.folder)
+        except OSError:
+            return
+        for name in names:
+            m = self._LEFTOVER.match(name)
+            if m is None or m["name"] != self.path.name or int(m["pid"]) == os.getpid() or _alive(int(m["pid"])):
+                continue
+            try:
+                os.unlink(self.folder / name)
+            except OSError:
+                pass
+
+    def write(self, text: str) -> None:
+        self.fh.write(text)
+
+    def commit(self) -> None:
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+        self.fh.close()
+        os.replace(self.tmp, self.path)
+        try:
+            fd = os.open(self.folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass
+
+    def discard(self) -> None:
+        if not self.fh.closed:
+            self.fh.close()
+        try:
+            os.unlink(self.tmp)
+        except FileNotFoundError:
+            pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class _TrackWriter:
+    """The tip track: one CSV row per written shape."""
+
+    def __init__(self, out: _StreamedOutput, radius: bool) -> None:
+        self.out, self.radius, self._rows = out, radius, []
+        out.write(_TRACK_COLUMNS + (",tip_radius95_mm" if radius else "") + "\n")
+
+    def add(self, shape) -> None:
+        from ..live.pipeline import flags_to_mask
+
+        x, y, z = shape.tip_mm
+        row = (f"{shape.index},{shape.timestamp_s:.6f},{shape.depth_mm:.4f},{shape.theta0_deg:.4f},"
+               f"{x:.6f},{y:.6f},{z:.6f},{flags_to_mask(shape.flags)}")
+        if self.radius:
+            r = getattr(shape.result, "tip_radius95_mm", math.nan) if shape.result is not None else math.nan
+            row += f",{r:.6f}"
+        self._rows.append(row)
+        if len(self._rows) >= 4096:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._rows:
+            self.out.write("\n".join(self._rows) + "\n")
+            self._rows = []
+
+
+class _ShapesWriter:
+    """The full shapes: one CSV row per point along the needle."""
+
+    def __init__(self, out: _StreamedOutput) -> None:
+        self.out = out
+        out.write(_SHAPE_COLUMNS + "\n")
+
+    def add(self, shape) -> None:
+        r = shape.result
+        if r is None:
+            return
+        buf = io.StringIO()
+        block = np.column_stack([np.full(r.s_mm.size, shape.index), r.s_mm, r.positions_mm])
+        np.savetxt(buf, block, fmt=["%d", "%.4f", "%.6f", "%.6f", "%.6f"], delimiter=",")
+        self.out.write(buf.getvalue())
+
+    def flush(self) -> None:
+        pass
+
+
+def _check_replay_output(output: Path, given: Path, source: Path) -> None:
+    """``-o`` is neither the recording nor its ``.partial`` twin (the file read after a crash)."""
+    from ..live.recording import partial_path
+
+    twins = {given, source, partial_path(given), Path(str(source).removesuffix(".partial"))}
+    for twin in twins:
+        same = output.resolve(strict=False) == twin.resolve(strict=False)
+        if not same and output.exists() and twin.exists():
+            same = os.path.samefile(output, twin)
+        if same:
+            raise NeedleShapeError(f"-o {output}: is the recording {given} or its .partial twin; "
+                                   "replay never writes onto a recording")
+    check_output_path(output, [source])
+
+
+def _replay(args) -> int:
+    from ..live.recording import RecordingReader, resolve_recording
+    from ..live.replay import replay
+
+    if args.every < 1:
+        raise NeedleShapeError(f"--every {args.every}: must be >= 1")
+    if args.shapes and args.output is None:
+        raise NeedleShapeError("--shapes: give -o FILE.csv to write the shapes to")
+    source = resolve_recording(args.recording)
+    if args.output is not None:
+        _check_replay_output(args.output, args.recording, source)
+    with RecordingReader(source) as reader:
+        if source != args.recording:
+            print(f"needleshape replay: {args.recording} not found; replaying {source} (its session did not end)",
+                  file=sys.stderr)
+        out = writer = None
+        if args.output is not None:
+            every = "" if args.every == 1 else f"every {args.every}th of "
+            if args.shapes:
+                what = f"the full shapes (sample, s_mm, x_mm, y_mm, z_mm; about 10 kB each) of {every}the shapes"
+            else:
+                what = f"the tip track (sample, time_s, depth_mm, theta0_deg, tip xyz, flags) of {every}the shapes"
+            print(f"needleshape replay: {reader.n_samples:,} samples; writing {what} to {args.output}",
+                  file=sys.stderr, flush=True)
+            out = _StreamedOutput(args.output)
+            writer = _ShapesWriter(out) if args.shapes else _TrackWriter(out, _has_tip_radius())
+        progress = _Progress(reader.n_samples, sys.stderr)
+        count = 0
+
+        def on_shape(shape) -> None:
+            nonlocal count
+            if writer is not None and count % args.every == 0:
+                writer.add(shape)
+            count += 1
+            progress.update(shape.index)
+
+        try:
+            result = replay(reader, on_shape=on_shape)
+            if writer is not None:
+                writer.flush()
+                out.commit()
+        except BaseException:
+            if out is not None:
+                out.discard()
+            raise
+        finally:
+            progress.close()
+    diff = result.max_tip_difference_mm
+    notes = []
+    if not result.finished:
+        notes.append("unfinished recording" + (" (its cut-off last block left out)" if result.torn else ""))
+    if result.processing_errors:
+        notes.append(f"{result.processing_errors} samples not processed")
+    print(f"{source}: {result.n_samples} samples, {result.n_shapes} shapes recomputed, {result.n_recorded} recorded "
+          f"({result.n_compared} compared); largest tip difference {'n/a' if math.isnan(diff) else f'{diff:.3g} mm'}"
+          + (f"; {'; '.join(notes)}" if notes else ""))
+    if args.output is not None:
+        print(f"needleshape replay: wrote {args.output}", file=sys.stderr)
+    return 0
