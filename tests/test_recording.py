@@ -175,10 +175,13 @@ HOSTILE = {
     "attribute needle missing": (lambda f: f.attrs.__delitem__("needle"), "attribute 'needle': missing"),
     "attribute needle a number": (lambda f: f.attrs.__setitem__("needle", 3), "attribute 'needle': expected text"),
     "attribute needle an array": (lambda f: f.attrs.__setitem__("needle", np.arange(4)), "attribute 'needle': expected text"),
-    "attribute needle not JSON": (lambda f: f.attrs.__setitem__("needle", "{no"), "attribute 'needle': not valid JSON"),
-    "attribute needle nested": (lambda f: f.attrs.__setitem__("needle", _deep(100_000)), "attribute 'needle'"),
-    "attribute needle a list": (lambda f: f.attrs.__setitem__("needle", "[1, 2]"), "attribute 'needle': expected a JSON object"),
-    "attribute needle NaN": (lambda f: f.attrs.__setitem__("needle", '{"x": NaN}'), "attribute 'needle': not valid JSON"),
+    "attribute needle not JSON": (lambda f: f.attrs.__setitem__("needle", "{no"), "attribute 'needle' is not valid JSON"),
+    "attribute needle nested": (lambda f: f.attrs.__setitem__("needle", _deep(100_000)), "attribute 'needle' nests arrays/objects 100000 deep"),
+    "attribute needle a list": (lambda f: f.attrs.__setitem__("needle", "[1, 2]"), "attribute 'needle' must be a JSON object"),
+    "attribute needle NaN": (lambda f: f.attrs.__setitem__("needle", '{"x": NaN}'), "key 'x': NaN is not a finite number"),
+    "attribute config 1e400": (lambda f: f.attrs.__setitem__("config", '{"ds_mm": 1e400}'), "key 'ds_mm': 1e400 is beyond"),
+    "config method unknown": (lambda f: f.attrs.__setitem__("config", json.dumps(
+        {**json.loads(f.attrs["config"]), "method": "magic"})), "method 'magic': not one of lie-group"),
     "attribute needle wrong types": (lambda f: f.attrs.__setitem__("needle", json.dumps(
         {**json.loads(f.attrs["needle"]), "active_areas": 5})), "attribute 'needle'"),
     "attribute config missing": (lambda f: f.attrs.__delitem__("config"), "attribute 'config': missing"),
@@ -190,8 +193,8 @@ HOSTILE = {
         {**json.loads(f.attrs["config"]), "initial_reference_nm": [[1.0]]})), "initial_reference_nm"),
     "config tissue a list": (lambda f: f.attrs.__setitem__("config", json.dumps(
         {**json.loads(f.attrs["config"]), "tissue": [1]})), "tissue [1]"),
-    "config 1e400": (lambda f: f.attrs.__setitem__("config", f.attrs["config"].replace('"theta0_deg": 0.0', '"theta0_deg": 1e400')),
-                     "theta0_deg inf"),
+    "config theta0 1e300": (lambda f: f.attrs.__setitem__("config", json.dumps(
+        {**json.loads(f.attrs["config"]), "theta0_deg": 1e300})), "theta0_deg 1e+300"),
     "version 2": (lambda f: f.attrs.__setitem__("version", 2), "attribute 'version': 2"),
     "version text": (lambda f: f.attrs.__setitem__("version", "1"), "attribute 'version'"),
     "format missing": (lambda f: f.attrs.__delitem__("format"), "not a needleshape live recording"),
@@ -204,8 +207,9 @@ HOSTILE = {
     "huge offsets": (lambda f: f["raw/peak_offset"].__setitem__(slice(None), 2**62), "raw/peak_offset[0]"),
     "shape index backwards": (lambda f: f["shapes/index"].__setitem__(3, 1), "shapes/index[3]"),
     "shape index beyond samples": (lambda f: f["shapes/index"].__setitem__(-1, 10**9), "shapes/index"),
-    "event not JSON": (lambda f: f["events"].__setitem__(0, "{oops"), "events[0]: not valid JSON"),
-    "event not an object": (lambda f: f["events"].__setitem__(0, "[1]"), "events[0]: expected"),
+    "event not JSON": (lambda f: f["events"].__setitem__(0, "{oops"), "events[0] is not valid JSON"),
+    "event not an object": (lambda f: f["events"].__setitem__(0, "[1]"), "events[0] must be a JSON object"),
+    "event nested": (lambda f: f["events"].__setitem__(0, '{"a": ' + _deep(5000) + "}"), "events[0] nests"),
     "event index text": (lambda f: f["events"].__setitem__(1, '{"event": "capture_reference", "index": "3"}'), "events[1]"),
     "capture of 1e12 samples": (lambda f: f["events"].__setitem__(
         1, '{"event": "capture_reference", "index": 3, "n_samples": 1000000000000}'), "events[1]: n_samples"),
@@ -450,7 +454,8 @@ def test_live_record_onto_its_depth_schedule_is_refused(tmp_path, capsys):
     before = schedule.read_bytes()
     assert cli_main(_live_args(example_needle_path(), schedule, "--depth-schedule", schedule)) == 2
     err = capsys.readouterr().err
-    assert "is an input of this session" in err and err.count("\n") == 1
+    assert f"--record {schedule}: {schedule}: is the input {schedule}; refusing to overwrite an input file" in err
+    assert err.count("\n") == 1
     assert schedule.read_bytes() == before and not partial_path(schedule).exists()
 
 
@@ -463,7 +468,7 @@ def test_live_record_whose_partial_is_the_reference_is_refused(tmp_path, capsys,
     fbg.write_interrogator_log(ref, src.reference_nm[None])
     before = ref.read_bytes()
     assert cli_main(_live_args(example_needle_path(), tmp_path / "A", "--depth", 90, "--reference", ref)) == 2
-    assert "its working file" in capsys.readouterr().err
+    assert f"{ref}: is the input {ref}; refusing to overwrite an input file" in capsys.readouterr().err
     assert ref.read_bytes() == before
 
 
@@ -472,7 +477,7 @@ def test_live_record_onto_the_needle_file_is_refused(tmp_path, capsys):
     shutil.copy(example_needle_path(), needle_file)
     before = needle_file.read_bytes()
     assert cli_main(_live_args(needle_file, needle_file, "--depth", 90)) == 2
-    assert "is an input of this session" in capsys.readouterr().err
+    assert "refusing to overwrite an input file" in capsys.readouterr().err
     assert needle_file.read_bytes() == before
 
 
@@ -726,6 +731,29 @@ def test_interrupted_replay_leaves_no_output_and_the_next_run_cleans_leftovers(c
     code, _ = replay_cli(copy("ok.h5"), capsys, "-o", out)
     assert code == 0 and not stale.exists() and alive.exists()
     assert out.read_text().startswith("sample,")
+
+
+def test_replay_takes_the_method_of_the_session_unless_told(tmp_path, needle, capsys):
+    from needleshape.methods import DEFAULT_METHOD
+
+    path = tmp_path / "interp.h5"
+    src = ScenarioSource(needle, Scenario.steady(90.0))
+    pipe = ShapePipeline(needle, reference_nm=src.reference_nm, method="interpolation")
+    rec = Recorder(path, needle, pipe.config(), n_eta=pipe.n_eta)
+    for i in range(20):
+        frame = PeakFrame.from_channels(list(src.clean_wavelengths(0.0) + 1e-4 * i), 1000.0 + i * 1e-3)
+        rec.add_sample(frame, DepthReading(90.0), 0.0, False)
+        rec.add_shape(pipe.process(frame, DepthReading(90.0)))
+    rec.close()
+    assert replay(path).max_tip_difference_mm == 0.0  # the session's own method
+    other = replay(path, method=DEFAULT_METHOD)
+    assert DEFAULT_METHOD != "interpolation" and other.n_compared == 20 and other.max_tip_difference_mm > 0.01
+    assert cli_main(["replay", str(path)]) == 0
+    assert "20 compared); largest tip difference 0 mm" in capsys.readouterr().out
+    assert cli_main(["replay", str(path), "--method", DEFAULT_METHOD]) == 0
+    assert "largest tip difference 0 mm" not in capsys.readouterr().out
+    with pytest.raises(NeedleShapeError, match="unknown method"):
+        replay(path, method="magic")
 
 
 # -- memory --------------------------------------------------------------------------------------------------

@@ -47,8 +47,8 @@ import numpy as np
 
 from .errors import InputFileError, NeedleShapeError, OutputError
 
-__all__ = ["check_outputs", "check_output_path", "atomic_write_text", "atomic_write_bytes", "atomic_folder",
-           "clean_stale", "MARKER", "read_bytes", "read_text", "read_json", "parse_json", "display_path", "shorten"]
+__all__ = ["check_outputs", "check_output_path", "atomic_write_text", "atomic_write_bytes", "atomic_writer",
+           "atomic_folder", "clean_stale", "MARKER", "read_bytes", "read_text", "read_json", "parse_json", "display_path", "shorten"]
 
 PathLike = str | os.PathLike
 
@@ -295,6 +295,27 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
     OutputError
         If the folder is missing or ``path`` is a special file.
     """
+    with atomic_writer(path, binary=True) as fh:
+        fh.write(data)
+    return Path(path)
+
+
+@contextmanager
+def atomic_writer(path: PathLike, *, binary: bool = False, buffering: int = 1 << 20):
+    """A file to write ``path`` through as it is produced (streamed), made atomic as
+    :func:`atomic_write_bytes`: the hidden ``.<name>.<pid>.tmp`` is fsynced and renamed into place
+    when the ``with`` block ends, and removed if it raises.
+
+    Yields
+    ------
+    file
+        Text (UTF-8, ``\\n`` line ends) or, with ``binary``, bytes.
+
+    Raises
+    ------
+    OutputError
+        If the folder is missing or ``path`` is a folder or a special file.
+    """
     path = Path(path)
     parent = _folder_of(path)
     if not parent.is_dir():
@@ -311,8 +332,9 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
     except OSError as exc:
         raise OutputError(f"{path}: cannot write in {parent} ({exc.strerror})") from None
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        mode = {"mode": "wb"} if binary else {"mode": "w", "encoding": "utf-8", "newline": "\n"}
+        with os.fdopen(fd, buffering=buffering, **mode) as fh:
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -323,7 +345,6 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
             pass
         raise
     _fsync_folder(parent)
-    return path
 
 
 # ------------------------------------------------------------------------------------------- folders

@@ -9,18 +9,17 @@ Examples::
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
-import os
-import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .._io import check_output_path
-from ..errors import NeedleShapeError
+from .._io import atomic_writer, check_outputs
+from ..errors import NeedleShapeError, OutputError
 
 
 def register(subparsers) -> None:
@@ -39,6 +38,11 @@ def register(subparsers) -> None:
                      help="write the full shapes (a point every ds along the needle) instead of the tip track; "
                           "about 10 kB per shape")
     rep.add_argument("--every", type=int, default=1, metavar="N", help="write every N-th shape (default 1: all)")
+    from ..methods import METHODS
+
+    rep.add_argument("--method", choices=list(METHODS), default=None,
+                     help="shape method (default: the one the session used, from the recording's settings, so "
+                          "that replay reproduces it)")
     rep.set_defaults(handler=_replay)
 
 
@@ -86,80 +90,10 @@ class _Progress:
             self.stream.flush()
 
 
-class _StreamedOutput:
-    """A text output written as it is produced, atomically: a hidden ``.<name>.<pid>.tmp`` beside it,
-    fsynced and renamed into place at the end; removed on an error. A leftover of a killed run
-    (its process gone) is removed by the next write of the same file."""
-
-    _LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
-
-    def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        self.folder = self.path.parent if str(self.path.parent) else Path(".")
-        self._clean_leftovers()
-        self.tmp = self.folder / f".{self.path.name}.{os.getpid()}.tmp"
-        umask = os.umask(0)
-        os.umask(umask)
-        try:
-            fd = os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 & ~umask)
-        except OSError as exc:
-            raise NeedleShapeError(f"{self.path}: cannot write in {self.folder} ({exc.strerror})") from None
-        self.fh = os.fdopen(fd, "w", encoding="utf-8", newline="\n", buffering=1 << 20)
-
-    def _clean_leftovers(self) -> None:
-        try:
-            names = os.listdir(self.folder)
-        except OSError:
-            return
-        for name in names:
-            m = self._LEFTOVER.match(name)
-            if m is None or m["name"] != self.path.name or int(m["pid"]) == os.getpid() or _alive(int(m["pid"])):
-                continue
-            try:
-                os.unlink(self.folder / name)
-            except OSError:
-                pass
-
-    def write(self, text: str) -> None:
-        self.fh.write(text)
-
-    def commit(self) -> None:
-        self.fh.flush()
-        os.fsync(self.fh.fileno())
-        self.fh.close()
-        os.replace(self.tmp, self.path)
-        try:
-            fd = os.open(self.folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        except OSError:
-            pass
-
-    def discard(self) -> None:
-        if not self.fh.closed:
-            self.fh.close()
-        try:
-            os.unlink(self.tmp)
-        except FileNotFoundError:
-            pass
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class _TrackWriter:
     """The tip track: one CSV row per written shape."""
 
-    def __init__(self, out: _StreamedOutput, radius: bool) -> None:
+    def __init__(self, out, radius: bool) -> None:
         self.out, self.radius, self._rows = out, radius, []
         out.write(_TRACK_COLUMNS + (",tip_radius95_mm" if radius else "") + "\n")
 
@@ -185,7 +119,7 @@ class _TrackWriter:
 class _ShapesWriter:
     """The full shapes: one CSV row per point along the needle."""
 
-    def __init__(self, out: _StreamedOutput) -> None:
+    def __init__(self, out) -> None:
         self.out = out
         out.write(_SHAPE_COLUMNS + "\n")
 
@@ -206,15 +140,12 @@ def _check_replay_output(output: Path, given: Path, source: Path) -> None:
     """``-o`` is neither the recording nor its ``.partial`` twin (the file read after a crash)."""
     from ..live.recording import partial_path
 
-    twins = {given, source, partial_path(given), Path(str(source).removesuffix(".partial"))}
+    twins = [given, source, partial_path(given), Path(str(source).removesuffix(".partial"))]
     for twin in twins:
-        same = output.resolve(strict=False) == twin.resolve(strict=False)
-        if not same and output.exists() and twin.exists():
-            same = os.path.samefile(output, twin)
-        if same:
-            raise NeedleShapeError(f"-o {output}: is the recording {given} or its .partial twin; "
-                                   "replay never writes onto a recording")
-    check_output_path(output, [source])
+        if output.resolve(strict=False) == twin.resolve(strict=False):
+            raise OutputError(f"-o {output}: is the recording {given} or its .partial twin; "
+                              "replay never writes onto a recording")
+    check_outputs(twins, [output])
 
 
 def _replay(args) -> int:
@@ -228,11 +159,11 @@ def _replay(args) -> int:
     source = resolve_recording(args.recording)
     if args.output is not None:
         _check_replay_output(args.output, args.recording, source)
-    with RecordingReader(source) as reader:
+    with RecordingReader(source) as reader, contextlib.ExitStack() as stack:
         if source != args.recording:
             print(f"needleshape replay: {args.recording} not found; replaying {source} (its session did not end)",
                   file=sys.stderr)
-        out = writer = None
+        writer = None
         if args.output is not None:
             every = "" if args.every == 1 else f"every {args.every}th of "
             if args.shapes:
@@ -241,9 +172,10 @@ def _replay(args) -> int:
                 what = f"the tip track (sample, time_s, depth_mm, theta0_deg, tip xyz, flags) of {every}the shapes"
             print(f"needleshape replay: {reader.n_samples:,} samples; writing {what} to {args.output}",
                   file=sys.stderr, flush=True)
-            out = _StreamedOutput(args.output)
+            out = stack.enter_context(atomic_writer(args.output))  # renamed into place only if all went well
             writer = _ShapesWriter(out) if args.shapes else _TrackWriter(out, _has_tip_radius())
         progress = _Progress(reader.n_samples, sys.stderr)
+        stack.callback(progress.close)
         count = 0
 
         def on_shape(shape) -> None:
@@ -253,17 +185,9 @@ def _replay(args) -> int:
             count += 1
             progress.update(shape.index)
 
-        try:
-            result = replay(reader, on_shape=on_shape)
-            if writer is not None:
-                writer.flush()
-                out.commit()
-        except BaseException:
-            if out is not None:
-                out.discard()
-            raise
-        finally:
-            progress.close()
+        result = replay(reader, on_shape=on_shape, method=args.method)
+        if writer is not None:
+            writer.flush()
     diff = result.max_tip_difference_mm
     notes = []
     if not result.finished:

@@ -66,8 +66,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputFileError, NeedleShapeError
+from .._io import check_outputs, parse_json
+from ..errors import InputFileError, NeedleShapeError, OutputError
 from ..interrogators.frame import PeakFrame
+from ..methods import METHODS
 from .pipeline import DepthReading, LiveShape, flags_to_mask
 
 log = logging.getLogger(__name__)
@@ -115,16 +117,7 @@ def _lstat(path: Path) -> os.stat_result | None:
     except FileNotFoundError:
         return None
     except OSError as exc:
-        raise NeedleShapeError(f"{path}: cannot check the recording target ({exc.strerror})") from None
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        if a.resolve(strict=False) == b.resolve(strict=False):
-            return True
-        return os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
-    except (OSError, RuntimeError, ValueError):  # a symlink loop, a name too long: not the same file
-        return False
+        raise OutputError(f"{path}: cannot check the recording target ({exc.strerror})") from None
 
 
 def _in_use(partial: Path) -> bool:
@@ -156,33 +149,27 @@ def check_target(path: str | os.PathLike, inputs: Sequence[str | os.PathLike | N
 
     Raises
     ------
-    NeedleShapeError
+    OutputError
         If ``FILE`` exists (a recording is never overwritten), ``FILE`` or ``FILE.partial`` is an
-        input or a special file (FIFO, device, socket, symlink, folder), ``FILE.partial`` is being
-        written by a running session, or the folder is missing or not writable.
+        input (:func:`needleshape._io.check_outputs`) or a special file (FIFO, device, socket,
+        symlink, folder), ``FILE.partial`` is being written by a running session, or the folder is
+        missing or not writable.
     """
     path = Path(path)
     partial = partial_path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise NeedleShapeError(f"--record {path}: output folder {folder} does not exist")
     for target, what in ((path, "the recording"), (partial, "its working file")):
-        for item in inputs:
-            if item is None or not isinstance(item, (str, os.PathLike)) or not os.path.lexists(item):
-                continue
-            if _same_file(Path(item), target):
-                raise NeedleShapeError(f"--record {path}: {what} {target} is an input of this session ({item}); "
-                                       "a recording never overwrites an input")
         st = _lstat(target)
         if st is not None and _special(st.st_mode):
-            raise NeedleShapeError(f"--record {path}: {what} {target} is {_special(st.st_mode)}; a recording is "
-                                   "written to a new regular file only")
+            raise OutputError(f"--record {path}: {what} {target} is {_special(st.st_mode)}; a recording is "
+                              "written to a new regular file only")
+    try:  # inputs (same path or same inode), the folder (exists, takes a new file)
+        check_outputs(list(inputs), [path, partial])
+    except OutputError as exc:
+        raise OutputError(f"--record {path}: {exc}") from None
     if os.path.lexists(path):
-        raise NeedleShapeError(f"--record {path}: exists; a recording is never overwritten: give a new name")
+        raise OutputError(f"--record {path}: exists; a recording is never overwritten: give a new name")
     if os.path.lexists(partial) and _in_use(partial):
-        raise NeedleShapeError(f"--record {path}: {partial} is being written by a running session")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise NeedleShapeError(f"--record {path}: output folder {folder} is not writable")
+        raise OutputError(f"--record {path}: {partial} is being written by a running session")
     return path
 
 
@@ -207,7 +194,7 @@ def _move_aside(partial: Path) -> Path:
             return new
         os.unlink(partial)
         return new
-    raise NeedleShapeError(f"{partial}: no free name to move this unfinished recording aside")
+    raise OutputError(f"{partial}: no free name to move this unfinished recording aside")
 
 
 def _fsync(path: Path, *, folder: bool = False) -> None:
@@ -262,7 +249,7 @@ class Recorder:
         try:
             self.file = h5py.File(self.partial, "x")  # "x": fails rather than truncate a file that appeared
         except OSError as exc:
-            raise NeedleShapeError(f"--record {self.path}: cannot create {self.partial} ({exc})") from None
+            raise OutputError(f"--record {self.path}: cannot create {self.partial} ({exc})") from None
         self.final_path: Path | None = None
         self.file.attrs["format"] = FORMAT
         self.file.attrs["version"] = VERSION
@@ -510,16 +497,8 @@ class RecordingReader:
         return value
 
     def _json_attr(self, name: str) -> dict:
-        text = self._text_attr(name)
-        try:
-            value = json.loads(text, parse_constant=_no_constant)
-        except RecursionError:
-            raise self._error(f"attribute {name!r}", "JSON nested too deeply") from None
-        except ValueError as exc:
-            raise self._error(f"attribute {name!r}", f"not valid JSON ({exc})") from None
-        if not isinstance(value, dict):
-            raise self._error(f"attribute {name!r}", "expected a JSON object")
-        return value
+        # the one JSON parser (bounded nesting, numbers within float range, no NaN, unique keys)
+        return parse_json(self._text_attr(name), str(self.path), f"attribute {name!r}")
 
     def _node(self, name: str):
         """The object at ``name`` ('a/b'), reached through hard links inside the file only."""
@@ -650,12 +629,7 @@ class RecordingReader:
                 where = f"events[{i}]"
                 if not isinstance(line, str) or len(line) > _MAX_EVENT_CHARS:
                     raise self._error(where, f"expected a JSON line of at most {_MAX_EVENT_CHARS} characters")
-                try:
-                    event = json.loads(line, parse_constant=_no_constant)
-                except RecursionError:
-                    raise self._error(where, "JSON nested too deeply") from None
-                except ValueError as exc:
-                    raise self._error(where, f"not valid JSON ({exc})") from None
+                event = parse_json(line, str(self.path), where)
                 if not isinstance(event, dict) or not isinstance(event.get("event"), str) or not _is_int(event.get("index")):
                     raise self._error(where, 'expected {"event": NAME, "index": SAMPLE, ...}')
                 if event["event"] != "capture_reference":
@@ -785,6 +759,9 @@ def _checked_config(cfg: dict, needle, error) -> dict:
         if not (0 < len(values) <= 1000 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                and math.isfinite(x) for x in values)):
             raise error(f"kappa_c {_clip(k)}: expected a finite number or a list of them (1/mm)")
+    m = cfg.get("method", "lie-group")  # a recording made before methods were named: the lie-group fit
+    if not (isinstance(m, str) and m in METHODS):
+        raise error(f"method {_clip(m)}: not one of {', '.join(METHODS)}")
     r = cfg.get("rotations")
     if r is not None and not (isinstance(r, str) and len(r) <= 65536):
         raise error(f"rotations {_clip(r)}: expected DEPTH:DEG text")
@@ -805,10 +782,6 @@ def _checked_config(cfg: dict, needle, error) -> dict:
 
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _no_constant(name: str):
-    raise ValueError(f"{name} is not a number JSON allows")
 
 
 def _clip(value, n: int = 40) -> str:

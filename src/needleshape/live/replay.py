@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputFileError
+from .. import methods
+from ..errors import EstimationError, InputFileError, NeedleShapeError
 from .pipeline import DepthReading, LiveShape, ShapePipeline
 from .recording import RecordingReader
 
@@ -100,8 +101,7 @@ class _TipComparison:
 
 
 def replay(recording: str | os.PathLike | RecordingReader, *,
-           on_shape: Callable[[LiveShape], None] | None = None,
-           pipeline: ShapePipeline | None = None) -> ReplayResult:
+           on_shape: Callable[[LiveShape], None] | None = None, method: str | None = None) -> ReplayResult:
     """Recompute every shape of a recording with the same pipeline and settings.
 
     Parameters
@@ -112,9 +112,10 @@ def replay(recording: str | os.PathLike | RecordingReader, *,
     on_shape : callable(LiveShape), optional
         Called with every recomputed shape, in order; the shape is not kept, so memory stays
         bounded however long the recording.
-    pipeline : ShapePipeline, optional
-        Run this pipeline instead of the one the recording's settings describe (e.g. another
-        method); its reference and captures follow the recording's.
+    method : str, optional
+        A key of :data:`needleshape.methods.METHODS`; default the method the session used (from
+        the recording's settings), so that replay reproduces it. Another method recomputes the
+        session with it (same reference, captures and depths) for comparison.
 
     Returns
     -------
@@ -126,21 +127,24 @@ def replay(recording: str | os.PathLike | RecordingReader, *,
         If the file is missing, not a needleshape live recording, or malformed (naming what).
     """
     if isinstance(recording, RecordingReader):
-        return _replay(recording, on_shape, pipeline)
+        return _replay(recording, on_shape, method)
     with RecordingReader(recording) as reader:
-        return _replay(reader, on_shape, pipeline)
+        return _replay(reader, on_shape, method)
 
 
-def _replay(reader: RecordingReader, on_shape, pipeline) -> ReplayResult:
+def _replay(reader: RecordingReader, on_shape, method: str | None) -> ReplayResult:
     needle, config = reader.needle, reader.config
-    if pipeline is None:
-        try:
-            pipeline = ShapePipeline.from_config(needle, config)
-        except InputFileError:
-            raise
-        except Exception as exc:  # the settings were checked; this is the file boundary's safety net
-            raise InputFileError(f"{reader.path}: attribute 'config': unusable pipeline settings "
-                                 f"({type(exc).__name__}: {exc})") from None
+    if method is not None:
+        if method not in methods.METHODS:
+            raise EstimationError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
+        config = {**config, "method": method}
+    try:
+        pipeline = ShapePipeline.from_config(needle, config)
+    except NeedleShapeError as exc:
+        raise InputFileError(f"{reader.path}: attribute 'config': unusable pipeline settings ({exc})") from None
+    except Exception as exc:  # the settings were checked; this is the file boundary's safety net
+        raise InputFileError(f"{reader.path}: attribute 'config': unusable pipeline settings "
+                             f"({type(exc).__name__}: {exc})") from None
     if config.get("initial_reference_nm") is None and not pipeline.capturing:
         pipeline.capture_reference()
     comparison = _TipComparison(reader.recorded_tips())
