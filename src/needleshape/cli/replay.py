@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_writer, check_outputs
+from . import _args
 from ..errors import NeedleShapeError, OutputError
 
 
@@ -29,7 +30,7 @@ def register(subparsers) -> None:
                     "grow with its length) and compare with the shapes published live. With -o, write the tip "
                     "track as CSV: sample (from 0), time_s (instrument), depth_mm, theta0_deg, tip_x_mm, tip_y_mm, "
                     "tip_z_mm, flags (bit mask: 1 lost_peaks, 2 depth_stale, 4 reconnected, 8 not_converged, "
-                    "16 estimation_failed) and tip_radius95_mm (when the method gives one); with --shapes, the "
+                    "16 estimation_failed, 32 implausible) and tip_radius95_mm (when the method gives one); with --shapes, the "
                     "full shapes (sample, s_mm, x_mm, y_mm, z_mm) instead.")
     rep.add_argument("recording", type=Path, help="HDF5 file written by `needleshape live --record` (or its .partial)")
     rep.add_argument("-o", "--output", type=Path, default=None, metavar="FILE.csv",
@@ -37,7 +38,8 @@ def register(subparsers) -> None:
     rep.add_argument("--shapes", action="store_true",
                      help="write the full shapes (a point every ds along the needle) instead of the tip track; "
                           "about 10 kB per shape")
-    rep.add_argument("--every", type=int, default=1, metavar="N", help="write every N-th shape (default 1: all)")
+    rep.add_argument("--every", type=_args.integer(1, 10**9), default=1, metavar="N",
+                     help="write every N-th shape (default 1: all)")
     from ..methods import METHODS
 
     rep.add_argument("--method", choices=list(METHODS), default=None,
@@ -152,8 +154,6 @@ def _replay(args) -> int:
     from ..live.recording import RecordingReader, resolve_recording
     from ..live.replay import replay
 
-    if args.every < 1:
-        raise NeedleShapeError(f"--every {args.every}: must be >= 1")
     if args.shapes and args.output is None:
         raise NeedleShapeError("--shapes: give -o FILE.csv to write the shapes to")
     source = resolve_recording(args.recording)

@@ -70,7 +70,7 @@ from .._io import check_outputs, parse_json
 from ..errors import InputFileError, NeedleShapeError, OutputError
 from ..interrogators.frame import PeakFrame
 from ..methods import METHODS
-from .pipeline import DepthReading, LiveShape, flags_to_mask
+from .pipeline import MAX_REFERENCE_SAMPLES, DepthReading, LiveShape, flags_to_mask
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +83,6 @@ MAX_PEAKS_PER_CHANNEL = 32767
 MAX_COMPRESSION = 100
 _MAX_ATTR_CHARS = 1 << 20    # needle and config JSON: a few kB in practice
 _MAX_EVENT_CHARS = 1 << 16
-_MAX_CAPTURE = 10_000_000    # samples of one reference capture
 ROWS_PER_BLOCK = 4096        # samples read at once
 PEAKS_PER_BLOCK = 1 << 20    # peaks read at once (8 MB)
 
@@ -637,8 +636,8 @@ class RecordingReader:
                 index, n = event["index"], event.get("n_samples")
                 if not 0 <= index <= self.n_samples:
                     raise self._error(where, f"sample {index} is not in 0..{self.n_samples}")
-                if n is not None and not (_is_int(n) and 1 <= n <= _MAX_CAPTURE):
-                    raise self._error(where, f"n_samples {_clip(n)} is not an integer in 1..{_MAX_CAPTURE}")
+                if n is not None and not (_is_int(n) and 1 <= n <= MAX_REFERENCE_SAMPLES):
+                    raise self._error(where, f"n_samples {_clip(n)} is not an integer in 1..{MAX_REFERENCE_SAMPLES}")
                 captures[index] = self.config["reference_samples"] if n is None else n
         return captures
 
@@ -745,8 +744,8 @@ def _checked_config(cfg: dict, needle, error) -> dict:
 
     out = dict(cfg)
     out["reference_samples"] = cfg.get("reference_samples", 200)
-    if not (_is_int(out["reference_samples"]) and 1 <= out["reference_samples"] <= _MAX_CAPTURE):
-        raise error(f"reference_samples {_clip(out['reference_samples'])}: expected an integer in 1..{_MAX_CAPTURE}")
+    if not (_is_int(out["reference_samples"]) and 1 <= out["reference_samples"] <= MAX_REFERENCE_SAMPLES):
+        raise error(f"reference_samples {_clip(out['reference_samples'])}: expected an integer in 1..{MAX_REFERENCE_SAMPLES}")
     number("window_nm", 1e-6, 100.0, optional=True)
     number("ds_mm", 0.01, 10.0, default=0.5)
     number("theta0_deg", -1e6, 1e6, default=0.0)
