@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -23,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_write_text, check_output_path, display_path, read_json
+from ._io import atomic_write_text, check_output_path, display_path, read_json, shorten
 from .errors import NeedleFileError
 
 FORMAT_NAME = "needleshape-needle"
@@ -40,16 +41,94 @@ _JHU_KNOWN = {
 }
 
 
+#: Bounds checked before anything is allocated (a file saying 39999999999 channels must not try):
+#: interrogators have at most 16 channels, with a few dozen gratings each.
+MAX_CHANNELS = 64
+MAX_AAS = 256
+
+
+def _holds_bool(value: Any) -> bool:
+    """True if nested lists hold a boolean (numpy would take True for 1)."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, bool):
+            return True
+        if isinstance(v, (list, tuple)):
+            stack.extend(v)
+    return False
+
+
 def _array(value: Any, shape: tuple[int, ...] | None, what: str, source: str) -> np.ndarray:
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise NeedleFileError(f"{source}: {what} is not numeric") from None
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "iuf" or _holds_bool(value):  # strings, booleans, null, ragged lists
+            raise TypeError
+        arr = arr.astype(float)
+    except (TypeError, ValueError, OverflowError):
+        raise NeedleFileError(f"{source}: {what} must be numbers (nested lists of numbers), got {shorten(value, 60)}") from None
     if shape is not None and arr.shape != shape:
         raise NeedleFileError(f"{source}: {what} has shape {arr.shape}, expected {shape}")
     if not np.all(np.isfinite(arr)):
         raise NeedleFileError(f"{source}: {what} contains NaN or inf")
     return arr
+
+
+def _number(value: Any, what: str, source: str, *, positive: bool = False) -> float:
+    """A finite JSON number (not a string, not a boolean), as float; the message names ``what``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise NeedleFileError(f"{source}: {what} must be a number, got {shorten(value, 60)}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x) or (positive and x <= 0):
+        raise NeedleFileError(f"{source}: {what} must be a {'positive' if positive else 'finite'} number, got {shorten(value, 60)}")
+    return x
+
+
+def _count(value: Any, what: str, source: str, high: int, low: int = 1) -> int:
+    """An integer in [low, high] (an integral float such as 3.0 is accepted)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise NeedleFileError(f"{source}: {what} must be an integer, got {shorten(value, 60)}")
+    try:
+        ok = float(value).is_integer() and low <= value <= high
+    except OverflowError:
+        ok = False
+    if not ok:
+        raise NeedleFileError(f"{source}: {what} must be an integer from {low} to {high}, got {shorten(value, 60)}")
+    return int(value)
+
+
+def _optional(d: dict, key: str, source: str, what: str | None = None) -> float | None:
+    v = d.get(key)
+    return None if v is None else _number(v, what or repr(key), source)
+
+
+def _is_location(key: str) -> bool:
+    try:
+        return math.isfinite(float(key))
+    except ValueError:
+        return False
+
+
+def _check_extra(extra: Any, source: str) -> dict:
+    """The lab-format state an own-format file carries for writing the lab's file back (``jhu_extra``)."""
+    if not isinstance(extra, dict):
+        raise NeedleFileError(f"{source}: 'jhu_extra' must be an object, got {shorten(extra, 60)}")
+    kinds = {"jhu": dict, "jhu_location_keys": list, "jhu_keys": list, "jhu_zero_weights": dict, "jhu_weights": dict}
+    for key, value in extra.items():
+        kind = kinds.get(key)
+        if value is None or kind is None:
+            continue
+        ok = isinstance(value, kind) and (kind is not list or all(isinstance(v, str) for v in value))
+        if ok and key == "jhu_location_keys":
+            ok = all(_is_location(v) for v in value)
+        if ok and key in ("jhu_zero_weights", "jhu_weights"):
+            ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in value.values())
+        if not ok:
+            raise NeedleFileError(f"{source}: 'jhu_extra' > {key!r} is not what needleshape writes there, got {shorten(value, 60)}")
+    return extra
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,11 +191,17 @@ class Needle:
         src = self.source
         if not (isinstance(self.length_mm, (int, float)) and math.isfinite(self.length_mm) and self.length_mm > 0):
             raise NeedleFileError(f"{src}: needle length must be a positive number, got {self.length_mm!r}")
-        if not isinstance(self.n_channels, (int, np.integer)) or self.n_channels < 1:
-            raise NeedleFileError(f"{src}: number of channels must be a positive integer, got {self.n_channels!r}")
+        if (not isinstance(self.n_channels, (int, np.integer)) or isinstance(self.n_channels, bool)
+                or not 1 <= self.n_channels <= MAX_CHANNELS):
+            raise NeedleFileError(f"{src}: number of channels must be an integer from 1 to {MAX_CHANNELS}, got {shorten(self.n_channels, 60)}")
         aa = _array(self.aa_from_tip_mm, None, "AA positions", src).reshape(-1)
         if aa.size == 0:
             raise NeedleFileError(f"{src}: the needle has no active areas")
+        if aa.size > MAX_AAS:
+            raise NeedleFileError(f"{src}: {aa.size} active areas, more than the {MAX_AAS} accepted")
+        cc = self.central_core_channel
+        if cc is not None and (not isinstance(cc, (int, np.integer)) or isinstance(cc, bool)):
+            raise NeedleFileError(f"{src}: central core channel must be an integer channel number, got {shorten(cc, 60)}")
         if np.any(aa < 0) or np.any(aa > self.length_mm):
             raise NeedleFileError(f"{src}: AA positions {aa.tolist()} mm from the tip lie outside the needle (length {self.length_mm} mm)")
         n_cal = self.n_channels - (1 if self.central_core_channel is not None else 0)
@@ -187,37 +272,49 @@ class Needle:
         """Build a needle from the lab's JSON structure (locations from the base)."""
         if not isinstance(d, dict):
             raise NeedleFileError(f"{source}: expected a JSON object at the top level")
-        try:
-            length = float(d["length"])
-            n_channels = int(d["# channels"])
-            locations = d["Sensor Locations"]
-        except KeyError as exc:
-            raise NeedleFileError(f"{source}: missing key {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
-            raise NeedleFileError(f"{source}: bad value ({exc})") from None
+        for key in ("length", "# channels", "Sensor Locations"):
+            if key not in d:
+                raise NeedleFileError(f"{source}: missing key {key!r}")
+        length = _number(d["length"], "'length' (mm)", source, positive=True)
+        n_channels = _count(d["# channels"], "'# channels'", source, MAX_CHANNELS)
+        locations = d["Sensor Locations"]
         if not isinstance(locations, dict) or not locations:
-            raise NeedleFileError(f"{source}: 'Sensor Locations' must be a non-empty object")
-        try:
-            order = sorted(locations, key=lambda k: int(k))
-            loc = np.array([float(locations[k]) for k in order])
-        except (TypeError, ValueError):
-            raise NeedleFileError(f"{source}: 'Sensor Locations' must map AA numbers to mm") from None
+            raise NeedleFileError(f"{source}: 'Sensor Locations' must be a non-empty object {{AA number: mm from the base}}")
+        if len(locations) > MAX_AAS:
+            raise NeedleFileError(f"{source}: 'Sensor Locations' has {len(locations)} entries, more than the {MAX_AAS} accepted")
+        numbered = {}
+        for key, value in locations.items():
+            try:
+                aa = int(key)
+            except ValueError:
+                raise NeedleFileError(f"{source}: 'Sensor Locations' key {shorten(repr(key), 40)} is not an AA number") from None
+            if aa in numbered:
+                raise NeedleFileError(f"{source}: 'Sensor Locations' numbers AA {aa} twice")
+            numbered[aa] = _number(value, f"'Sensor Locations' > {shorten(repr(key), 40)} (mm)", source)
+        loc = np.array([numbered[k] for k in sorted(numbered)])
+        if np.unique(loc).size != loc.size:
+            raise NeedleFileError(f"{source}: 'Sensor Locations' puts two AAs at the same place ({loc.tolist()} mm)")
         n_aa_declared = d.get("# active areas")
-        if n_aa_declared is not None and int(n_aa_declared) != loc.size:
+        if n_aa_declared is not None and _count(n_aa_declared, "'# active areas'", source, MAX_AAS) != loc.size:
             raise NeedleFileError(f"{source}: '# active areas' is {n_aa_declared} but {loc.size} sensor locations are given")
         central = d.get("Central Core CH")
-        central = int(central) if central is not None else None
+        central = None if central is None else _count(central, "'Central Core CH'", source, n_channels)
         n_cal = n_channels - (1 if central is not None else 0)
         assumptions: list[str] = []
 
-        def by_location(table: dict, what: str) -> list:
+        def by_location(table: Any, what: str) -> list:
             # the lab keys matrices by the location's string, written "65.0" or "99": match numerically
+            if not isinstance(table, dict):
+                raise NeedleFileError(f"{source}: {what} must be an object keyed by sensor location (mm), got {shorten(table, 60)}")
             numeric = {}
             for key, value in table.items():
                 try:
-                    numeric[float(key)] = value
+                    x = float(key)
                 except ValueError:
-                    raise NeedleFileError(f"{source}: {what} key {key!r} is not a sensor location") from None
+                    raise NeedleFileError(f"{source}: {what} key {shorten(repr(key), 40)} is not a sensor location") from None
+                if x in numeric:
+                    raise NeedleFileError(f"{source}: {what} has two entries for sensor location {x:g}")
+                numeric[x] = value
             missing = [float(x) for x in loc if float(x) not in numeric]
             if missing:
                 raise NeedleFileError(f"{source}: {what} has no entry for sensor location(s) {missing}")
@@ -226,7 +323,7 @@ class Needle:
                 raise NeedleFileError(f"{source}: {what} has entries for unknown location(s) {unknown}")
             return [numeric[float(x)] for x in loc]
 
-        calibrated = bool(d.get("Calibration Matrices"))
+        calibrated = d.get("Calibration Matrices") not in (None, {})
         if calibrated:
             mats = by_location(d["Calibration Matrices"], "'Calibration Matrices'")
             cal = _array(mats, None, "'Calibration Matrices'", source)
@@ -238,8 +335,8 @@ class Needle:
         weights = None
         zero_weights = None
         lab_weights = None
-        if d.get("weights"):
-            weights = np.array(by_location(d["weights"], "'weights'"), dtype=float)
+        if d.get("weights") not in (None, {}):
+            weights = _array(by_location(d["weights"], "'weights'"), (loc.size,), "'weights'", source)
             if np.all(weights == 0):
                 # the lab writes all-zero weights to mean "not set"; zero weights would discard every AA
                 assumptions.append("all weights are 0 in the file: treated as equal weights")
@@ -259,16 +356,19 @@ class Needle:
                 f"stiffness from E = {DEFAULT_YOUNGS_MODULUS:g} N/mm^2, nu = {DEFAULT_POISSON_RATIO}, d = 1 mm "
                 "(only GJ/EI shapes the needle)")
         extra = {k: v for k, v in d.items() if k not in _JHU_KNOWN}
+        serial = d.get("serial number", Path(source).stem)
+        if isinstance(serial, (dict, list, bool)) or serial is None:
+            raise NeedleFileError(f"{source}: 'serial number' must be a string, got {shorten(serial, 60)}")
         try:
             return cls(
-                serial=str(d.get("serial number", Path(source).stem)),
+                serial=str(serial),
                 length_mm=length,
                 n_channels=n_channels,
                 aa_from_tip_mm=length - loc,
                 calibration=cal,
-                diameter_mm=None if material["diameter"] is None else float(material["diameter"]),
-                youngs_modulus=None if material["Emod"] is None else float(material["Emod"]),
-                poisson_ratio=None if material["pratio"] is None else float(material["pratio"]),
+                diameter_mm=_optional(d, "diameter", source, "'diameter' (mm)"),
+                youngs_modulus=_optional(d, "Emod", source, "'Emod' (N/mm^2)"),
+                poisson_ratio=_optional(d, "pratio", source),
                 weights=weights,
                 reference_wavelengths_nm=None if ref is None else ref,
                 central_core_channel=central,
@@ -345,38 +445,61 @@ class Needle:
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> Needle:
         """Build a needle from needleshape's own JSON structure."""
+        if not isinstance(d, dict):
+            raise NeedleFileError(f"{source}: expected a JSON object at the top level")
         if d.get("format") != FORMAT_NAME:
-            raise NeedleFileError(f"{source}: not a needleshape needle file (format {d.get('format')!r})")
-        if d.get("version") != FORMAT_VERSION:
-            raise NeedleFileError(f"{source}: needle file version {d.get('version')!r} is not supported (expected {FORMAT_VERSION})")
-        try:
-            aas = d["active_areas"]
-            if not isinstance(aas, list) or not aas:
-                raise NeedleFileError(f"{source}: 'active_areas' must be a non-empty list")
-            has_w = ["weight" in a for a in aas]
-            if any(has_w) and not all(has_w):
-                raise NeedleFileError(f"{source}: either every active area has a 'weight' or none has")
-            return cls(
-                serial=str(d["serial"]),
-                length_mm=float(d["length_mm"]),
-                n_channels=int(d["n_channels"]),
-                aa_from_tip_mm=[float(a["distance_from_tip_mm"]) for a in aas],
-                calibration=[a["calibration_1_per_m_per_nm"] for a in aas],
-                diameter_mm=d.get("diameter_mm"),
-                youngs_modulus=d.get("youngs_modulus_n_per_mm2"),
-                poisson_ratio=d.get("poisson_ratio"),
-                weights=[a["weight"] for a in aas] if all(has_w) else None,
-                reference_wavelengths_nm=d.get("reference_wavelengths_nm"),
-                central_core_channel=d.get("central_core_channel"),
-                calibrated=bool(d.get("calibrated", True)),
-                assumptions=tuple(d.get("assumptions", ())),
-                extra=dict(d.get("jhu_extra") or {}),
-                source=source,
-            )
-        except KeyError as exc:
-            raise NeedleFileError(f"{source}: missing key {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
-            raise NeedleFileError(f"{source}: bad value ({exc})") from None
+            raise NeedleFileError(f"{source}: not a needleshape needle file (format {shorten(d.get('format'), 60)})")
+        if d.get("version") != FORMAT_VERSION or isinstance(d.get("version"), bool):
+            raise NeedleFileError(f"{source}: needle file version {shorten(d.get('version'), 60)} is not supported (expected {FORMAT_VERSION})")
+        for key in ("serial", "length_mm", "n_channels", "active_areas"):
+            if key not in d:
+                raise NeedleFileError(f"{source}: missing key {key!r}")
+        aas = d["active_areas"]
+        if not isinstance(aas, list) or not aas:
+            raise NeedleFileError(f"{source}: 'active_areas' must be a non-empty list")
+        if len(aas) > MAX_AAS:
+            raise NeedleFileError(f"{source}: 'active_areas' has {len(aas)} entries, more than the {MAX_AAS} accepted")
+        for i, a in enumerate(aas):
+            where = f"'active_areas' > [{i}]"
+            if not isinstance(a, dict):
+                raise NeedleFileError(f"{source}: {where} must be an object, got {shorten(a, 60)}")
+            for key in ("distance_from_tip_mm", "calibration_1_per_m_per_nm"):
+                if key not in a:
+                    raise NeedleFileError(f"{source}: {where} has no {key!r}")
+        has_w = ["weight" in a for a in aas]
+        if any(has_w) and not all(has_w):
+            raise NeedleFileError(f"{source}: either every active area has a 'weight' or none has")
+        serial = d["serial"]
+        if not isinstance(serial, (str, int, float)) or isinstance(serial, bool):
+            raise NeedleFileError(f"{source}: 'serial' must be a string, got {shorten(serial, 60)}")
+        calibrated = d.get("calibrated", True)
+        if not isinstance(calibrated, bool):
+            raise NeedleFileError(f"{source}: 'calibrated' must be true or false, got {shorten(calibrated, 60)}")
+        assumptions = d.get("assumptions", [])
+        if not isinstance(assumptions, list) or not all(isinstance(a, str) for a in assumptions):
+            raise NeedleFileError(f"{source}: 'assumptions' must be a list of strings")
+        extra = _check_extra(d.get("jhu_extra") or {}, source)
+        central = d.get("central_core_channel")
+        return cls(
+            serial=str(serial),
+            length_mm=_number(d["length_mm"], "'length_mm'", source, positive=True),
+            n_channels=_count(d["n_channels"], "'n_channels'", source, MAX_CHANNELS),
+            aa_from_tip_mm=[_number(a["distance_from_tip_mm"], f"'active_areas' > [{i}] > 'distance_from_tip_mm'", source)
+                            for i, a in enumerate(aas)],
+            calibration=_array([a["calibration_1_per_m_per_nm"] for a in aas], None,
+                               "'active_areas' > 'calibration_1_per_m_per_nm'", source),
+            diameter_mm=_optional(d, "diameter_mm", source),
+            youngs_modulus=_optional(d, "youngs_modulus_n_per_mm2", source),
+            poisson_ratio=_optional(d, "poisson_ratio", source),
+            weights=[_number(a["weight"], f"'active_areas' > [{i}] > 'weight'", source) for i, a in enumerate(aas)]
+            if all(has_w) else None,
+            reference_wavelengths_nm=d.get("reference_wavelengths_nm"),
+            central_core_channel=None if central is None else _count(central, "'central_core_channel'", source, MAX_CHANNELS),
+            calibrated=calibrated,
+            assumptions=tuple(assumptions),
+            extra=dict(extra),
+            source=source,
+        )
 
     # ------------------------------------------------------------------ files
     @classmethod
