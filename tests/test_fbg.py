@@ -94,7 +94,7 @@ def test_binary_and_missing(tmp_path):
     f.write_bytes(b"\x00\xff\xfe\x00" * 10)
     with pytest.raises(RecordingError, match="binary"):
         fbg.read_recording(f, 3, 3)
-    with pytest.raises(RecordingError, match="not found"):
+    with pytest.raises(RecordingError, match="no such recording"):
         fbg.read_recording(tmp_path / "none.txt", 3, 3)
 
 

@@ -18,11 +18,15 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from ._io import atomic_write_text
+from ._io import atomic_write_text, display_path, read_bytes, shorten
 from .errors import RecordingError
 
 #: Wavelengths outside this window (nm) are not FBG peaks of any interrogator band we know.
 PLAUSIBLE_NM = (500.0, 2000.0)
+
+#: Largest recording read as text (bytes): an hour at 1 kHz of a 4 x 4 needle is about 1 GB (longer
+#: sessions are recorded as HDF5).
+MAX_RECORDING_BYTES = 2 * 2**30
 
 _LOG_LINE = re.compile(r"^\s*(\d{1,2})[-:](\d{2})[-:](\d{2}(?:\.\d+)?)\s*:\s*(.*)$")
 
@@ -290,25 +294,20 @@ def read_recording(path: str | os.PathLike, n_channels: int, n_aa: int) -> Recor
     RecordingError
         Missing or unreadable file, wrong number of values, no samples, garbage.
     """
-    path = Path(path)
+    source = display_path(path)
+    raw = read_bytes(path, "recording", max_bytes=MAX_RECORDING_BYTES, error=RecordingError)
     try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise RecordingError(f"{path}: recording not found") from None
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read recording ({exc.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise RecordingError(f"{path}: not a text recording (binary data)") from None
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise RecordingError(f"{source}: not a text recording (binary data at byte {exc.start})") from None
     first = next((ln for ln in text.splitlines() if ln.strip()), "")
     if not first:
-        raise RecordingError(f"{path}: recording is empty")
+        raise RecordingError(f"{source}: recording is empty")
     if _LOG_LINE.match(first):
-        return _parse_log(text, n_channels, n_aa, str(path))
+        return _parse_log(text, n_channels, n_aa, source)
     if "CH1_AA1" in first.replace(" ", "").upper():
-        return _parse_csv(text, n_channels, n_aa, str(path))
-    raise RecordingError(f"{path}: neither an interrogator log (HH-MM-SS.ffffff: w1, ...) nor a CSV with CH{{c}}_AA{{a}} columns")
+        return _parse_csv(text, n_channels, n_aa, source)
+    raise RecordingError(f"{source}: neither an interrogator log (HH-MM-SS.ffffff: w1, ...) nor a CSV with CH{{c}}_AA{{a}} columns")
 
 
 def _parse_log(text: str, n_channels: int, n_aa: int, source: str) -> Recording:
@@ -321,6 +320,8 @@ def _parse_log(text: str, n_channels: int, n_aa: int, source: str) -> Recording:
         if not m:
             raise RecordingError(f"{source}:{lineno}: not a log line 'HH-MM-SS.ffffff: w1, ..., wN'")
         hh, mm, ss, rest = m.groups()
+        if not (int(hh) < 24 and int(mm) < 60 and float(ss) < 61):  # 60.x: a leap second
+            raise RecordingError(f"{source}:{lineno}: {hh}-{mm}-{ss} is not a time of day")
         fields = [f for f in re.split(r"[,\s]+", rest.strip()) if f]
         if len(fields) != n:
             raise RecordingError(f"{source}:{lineno}: {len(fields)} wavelengths, expected {n} ({n_channels} channels x {n_aa} AAs)")
@@ -334,9 +335,19 @@ def _parse_log(text: str, n_channels: int, n_aa: int, source: str) -> Recording:
 
 
 def _parse_csv(text: str, n_channels: int, n_aa: int, source: str) -> Recording:
-    reader = csv.reader(io.StringIO(text))
-    header = [h.strip() for h in next(reader)]
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        return _read_csv(reader, n_channels, n_aa, source)
+    except csv.Error as exc:  # a bare CR inside a field, a field over the csv module's 131,072 characters
+        raise RecordingError(f"{source}:{reader.line_num}: not a CSV row ({exc})") from None
+
+
+def _read_csv(reader, n_channels: int, n_aa: int, source: str) -> Recording:
+    header = [h.strip() for h in next(reader, [])]
     index = {h.upper(): i for i, h in enumerate(header)}
+    if len(index) != len(header):
+        twice = sorted({h for h in header if sum(g.upper() == h.upper() for g in header) > 1})
+        raise RecordingError(f"{source}:1: column(s) {', '.join(shorten(h, 40) for h in twice)} appear more than once")
     cols = []
     for c in range(1, n_channels + 1):
         for a in range(1, n_aa + 1):
@@ -349,7 +360,11 @@ def _parse_csv(text: str, n_channels: int, n_aa: int, source: str) -> Recording:
         raise RecordingError(f"{source}: columns {extra_gratings} do not belong to a {n_channels} x {n_aa} needle")
     t_col, d_col = index.get("TIME_S"), index.get("DEPTH_MM")
     rows, times, depths = [], [], []
-    for lineno, rec in enumerate(reader, 2):
+    while True:
+        lineno = reader.line_num + 1  # where the row starts (a quoted field may span lines)
+        rec = next(reader, None)
+        if rec is None:
+            break
         if not rec or all(not f.strip() for f in rec):
             continue
         if len(rec) != len(header):
