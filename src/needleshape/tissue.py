@@ -51,6 +51,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -59,7 +60,7 @@ from pathlib import Path
 import numpy as np
 
 from . import rod
-from ._io import atomic_write_text, display_path, read_json
+from ._io import atomic_write_text, display_path, read_json, read_text, shorten
 from .errors import DepthError, InputFileError, NeedleShapeError
 
 __all__ = [
@@ -76,6 +77,8 @@ DEFAULT_REFERENCE_DEPTH_MM = 90.0
 #: Step (mm) of the ideal single-layer shape that locates the boundaries s*.
 BOUNDARY_DS_MM = 0.25
 
+#: Most layers a tissue file may have (the paper's phantoms have 1 or 2).
+MAX_LAYERS = 100
 _TISSUE_KEYS = {"name", "description", "layers", "kappa_c_reference_depth_mm", "kappa_c_scaling",
                 "kappa_c_scaling_power"}
 _LAYER_KEYS = {"name", "thickness_mm", "kappa_c", "kappa_c_std"}
@@ -104,11 +107,11 @@ class Layer:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.kappa_c, (int, float)) and math.isfinite(self.kappa_c) and self.kappa_c >= 0):
-            raise InputFileError(f"layer {self.name!r}: kappa_c must be a finite number >= 0 (1/mm), got {self.kappa_c!r}")
+            raise InputFileError(f"layer {shorten(repr(self.name), 40)}: kappa_c must be a finite number >= 0 (1/mm), got {shorten(self.kappa_c, 40)}")
         if not (isinstance(self.thickness_mm, (int, float)) and self.thickness_mm > 0):
-            raise InputFileError(f"layer {self.name!r}: thickness_mm must be > 0, got {self.thickness_mm!r}")
+            raise InputFileError(f"layer {shorten(repr(self.name), 40)}: thickness_mm must be > 0, got {shorten(self.thickness_mm, 40)}")
         if self.kappa_c_std is not None and not (math.isfinite(self.kappa_c_std) and self.kappa_c_std >= 0):
-            raise InputFileError(f"layer {self.name!r}: kappa_c_std must be a finite number >= 0, got {self.kappa_c_std!r}")
+            raise InputFileError(f"layer {shorten(repr(self.name), 40)}: kappa_c_std must be a finite number >= 0, got {shorten(self.kappa_c_std, 40)}")
 
 
 @dataclass(frozen=True)
@@ -138,25 +141,25 @@ class Tissue:
     description: str = ""
 
     def __post_init__(self) -> None:
-        label = f"tissue {self.name!r}" if self.name else "tissue"
+        label = f"tissue {shorten(repr(self.name), 40)}" if self.name else "tissue"
         layers = tuple(self.layers)
         object.__setattr__(self, "layers", layers)
         if not layers or not all(isinstance(x, Layer) for x in layers):
             raise InputFileError(f"{label}: needs at least one Layer")
         for layer in layers[:-1]:
             if not math.isfinite(layer.thickness_mm):
-                raise InputFileError(f"{label}: layer {layer.name!r} needs a finite thickness_mm (only the last layer extends to the tip)")
+                raise InputFileError(f"{label}: layer {shorten(repr(layer.name), 40)} needs a finite thickness_mm (only the last layer extends to the tip)")
         if math.isfinite(layers[-1].thickness_mm):
-            raise InputFileError(f"{label}: the last layer {layers[-1].name!r} extends to the tip; give it no thickness_mm")
+            raise InputFileError(f"{label}: the last layer {shorten(repr(layers[-1].name), 40)} extends to the tip; give it no thickness_mm")
         if not (isinstance(self.reference_depth_mm, (int, float)) and math.isfinite(self.reference_depth_mm)
                 and self.reference_depth_mm > 0):
-            raise InputFileError(f"{label}: kappa_c_reference_depth_mm must be > 0, got {self.reference_depth_mm!r}")
+            raise InputFileError(f"{label}: kappa_c_reference_depth_mm must be > 0, got {shorten(self.reference_depth_mm, 40)}")
         if self.scaling not in SCALING_LAWS:
-            raise InputFileError(f"{label}: unknown kappa_c_scaling {self.scaling!r} (one of {', '.join(SCALING_LAWS)})")
+            raise InputFileError(f"{label}: unknown kappa_c_scaling {shorten(repr(self.scaling), 40)} (one of {', '.join(SCALING_LAWS)})")
         if self.scaling == "power":
             p = self.scaling_power
             if not (isinstance(p, (int, float)) and math.isfinite(p) and p >= 0):
-                raise InputFileError(f"{label}: the 'power' law needs kappa_c_scaling_power >= 0, got {p!r}")
+                raise InputFileError(f"{label}: the 'power' law needs kappa_c_scaling_power >= 0, got {shorten(p, 40)}")
         elif self.scaling_power is not None:
             raise InputFileError(f"{label}: kappa_c_scaling_power is only used with kappa_c_scaling 'power'")
 
@@ -282,17 +285,22 @@ class Tissue:
                 raise InputFileError("a tissue file is a JSON object with a 'layers' list")
             unknown = set(d) - _TISSUE_KEYS
             if unknown:
-                raise InputFileError(f"unknown keys {sorted(unknown)} (known: {sorted(_TISSUE_KEYS)})")
+                raise InputFileError(f"unknown keys {shorten(sorted(unknown), 80)} (known: {sorted(_TISSUE_KEYS)})")
             items = d.get("layers")
             if not isinstance(items, list) or not items:
                 raise InputFileError("a tissue file needs a non-empty 'layers' list")
+            if len(items) > MAX_LAYERS:
+                raise InputFileError(f"{len(items)} layers, more than the {MAX_LAYERS} accepted")
+            for key in ("name", "description", "kappa_c_scaling"):
+                if not isinstance(d.get(key, ""), str):
+                    raise InputFileError(f"{key!r} must be a string, got {shorten(d[key], 60)}")
             layers = []
             for i, item in enumerate(items, start=1):
                 if not isinstance(item, Mapping):
                     raise InputFileError(f"layer {i} is not an object")
                 unknown = set(item) - _LAYER_KEYS
                 if unknown:
-                    raise InputFileError(f"layer {i} has unknown keys {sorted(unknown)} (known: {sorted(_LAYER_KEYS)})")
+                    raise InputFileError(f"layer {i} has unknown keys {shorten(sorted(unknown), 80)} (known: {sorted(_LAYER_KEYS)})")
                 if "kappa_c" not in item:
                     raise InputFileError(f"layer {i} has no 'kappa_c' (1/mm)")
                 thick = item.get("thickness_mm")
@@ -323,13 +331,16 @@ class Tissue:
         return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     def _label(self) -> str:
-        return f"tissue {self.name!r}" if self.name else "tissue"
+        return f"tissue {shorten(repr(self.name), 40)}" if self.name else "tissue"
 
 
 def _number(v, what: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InputFileError(f"{what} must be a number, got {v!r}")
-    return float(v)
+        raise InputFileError(f"{what} must be a number, got {shorten(v, 60)}")
+    try:
+        return float(v)
+    except OverflowError:  # an int beyond float range (a dict built in Python; files never get here)
+        raise InputFileError(f"{what} must be a finite number, got {shorten(v, 60)}") from None
 
 
 def _check_depth(depth_mm: float) -> None:
@@ -354,7 +365,7 @@ PRESETS: tuple[str, ...] = _preset_names()
 def preset(name: str) -> Tissue:
     """A built-in tissue by name (:data:`PRESETS`)."""
     if name not in PRESETS:
-        raise InputFileError(f"unknown tissue preset {name!r} (built in: {', '.join(PRESETS)}; or a JSON file)")
+        raise InputFileError(f"unknown tissue preset {shorten(repr(name), 60)} (built in: {', '.join(PRESETS)}; or a JSON file)")
     return Tissue.from_file(_preset_dir() / f"{name}.json")
 
 
@@ -424,41 +435,56 @@ def parse_rotations(text: str, source: str = "--rotations") -> Rotations:
     optional header ``depth_mm,angle_deg`` (the file form).
     """
     events = []
-    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln]
-    if lines and lines[0].replace(" ", "").lower() == "depth_mm,angle_deg":
+    lines = [(n, ln.split("#", 1)[0].strip()) for n, ln in enumerate(text.splitlines(), 1)]
+    lines = [(n, ln) for n, ln in lines if ln]
+    if lines and lines[0][1].replace(" ", "").lower() == "depth_mm,angle_deg":
         lines = lines[1:]
-    for ln in lines:
+    many = len(lines) > 1  # the file form: messages name the line
+    for n, ln in lines:
+        where = f"{source}:{n}" if many else source
         items = [ln] if (":" not in ln and "," in ln) else [x for x in ln.split(",") if x.strip()]
         for item in items:
             parts = item.replace(",", ":").split(":")
-            if len(parts) != 2:
-                raise InputFileError(f"{source}: {item.strip()!r} is not DEPTH:ANGLE (mm:deg), e.g. 60:180")
             try:
-                events.append((float(parts[0]), float(parts[1])))
+                if len(parts) != 2:
+                    raise ValueError
+                depth, angle = float(parts[0]), float(parts[1])
             except ValueError:
-                raise InputFileError(f"{source}: {item.strip()!r} is not DEPTH:ANGLE (mm:deg), e.g. 60:180") from None
+                raise InputFileError(f"{where}: {shorten(item.strip(), 40)} is not DEPTH:ANGLE (mm:deg), e.g. 60:180") from None
+            if not (math.isfinite(depth) and math.isfinite(angle) and depth >= 0):
+                raise InputFileError(f"{where}: {shorten(item.strip(), 40)}: the depth must be finite and >= 0 mm, the angle finite")
+            events.append((depth, angle))
+            if len(events) > MAX_ROTATION_EVENTS:
+                raise InputFileError(f"{source}: more than {MAX_ROTATION_EVENTS} rotation events")
     if not events:
         raise InputFileError(f"{source}: no rotation events (expected DEPTH:ANGLE, e.g. 60:180)")
-    try:
-        return Rotations.from_degrees(events)
-    except InputFileError as exc:
-        raise InputFileError(f"{source}: {str(exc).removeprefix('rotations: ')}") from None
+    return Rotations.from_degrees(events)
+
+
+#: A ``--rotations`` value made only of these characters is an event list, never a file name: so a
+#: long list is not tried as a path (ENAMETOOLONG); a file with such a name is given as ``./60:180``.
+_EVENT_TEXT = re.compile(r"[\d\s.,:+\-eE]*")
+#: Largest rotations file read (bytes), and most events accepted.
+MAX_ROTATIONS_BYTES = 1 << 20
+MAX_ROTATION_EVENTS = 10_000
 
 
 def load_rotations(spec: str | os.PathLike) -> Rotations:
-    """Rotation events from a file (lines ``DEPTH:ANGLE`` or CSV ``depth_mm,angle_deg``) or a ``"60:180"`` string."""
-    path = Path(spec)
-    if path.is_file():
-        try:
-            text = path.read_text(encoding="utf-8")
-        except UnicodeDecodeError:
-            raise InputFileError(f"{path}: not a text rotations file") from None
-        return parse_rotations(text, source=str(path))
-    try:
-        return parse_rotations(str(spec))
-    except InputFileError:
-        raise InputFileError(f"{str(spec)!r}: neither a rotations file nor DEPTH:ANGLE pairs (mm:deg) like 60:180") from None
+    """Rotation events from a ``"60:180,75:-90"`` string or a file (lines ``DEPTH:ANGLE`` or CSV ``depth_mm,angle_deg``).
+
+    A string of digits, signs, points, ``e``, colons, commas and spaces (or one with a line break)
+    is the event list itself; anything else, and every ``os.PathLike``, is a file.
+
+    Raises
+    ------
+    InputFileError
+        Bad events, or a missing, unreadable (EIO, special file) or too large file.
+    """
+    if isinstance(spec, str) and ("\n" in spec or _EVENT_TEXT.fullmatch(spec)):
+        return parse_rotations(spec)
+    text = read_text(spec, "rotations file", max_bytes=MAX_ROTATIONS_BYTES,
+                     hint="or give the events themselves, DEPTH:ANGLE in mm:deg like 60:180")
+    return parse_rotations(text, source=display_path(spec))
 
 
 # ------------------------------------------------------------------------------------------ basis
