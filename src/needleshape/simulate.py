@@ -53,7 +53,7 @@ from scipy.integrate import solve_bvp
 from scipy.optimize import brentq
 
 from . import fbg
-from ._io import display_path, read_json
+from ._io import display_path, read_json, shorten
 from .rod import rot_x
 from .errors import InputFileError, NeedleShapeError
 
@@ -100,11 +100,11 @@ class TissueLayer:
         for key in ("distributed_load_n_per_mm", "foundation_n_per_mm2", "bevel_force_n", "theta0_std_deg"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
-                raise InputFileError(f"tissue layer {self.name!r}: {key} must be finite and >= 0, got {v!r}")
+                raise InputFileError(f"tissue layer {shorten(repr(self.name), 40)}: {key} must be finite and >= 0, got {v!r}")
         if not (self.thickness_mm > 0):
-            raise InputFileError(f"tissue layer {self.name!r}: thickness_mm must be > 0, got {self.thickness_mm!r}")
+            raise InputFileError(f"tissue layer {shorten(repr(self.name), 40)}: thickness_mm must be > 0, got {self.thickness_mm!r}")
         if not math.isfinite(self.theta0_deg):
-            raise InputFileError(f"tissue layer {self.name!r}: theta0_deg must be finite")
+            raise InputFileError(f"tissue layer {shorten(repr(self.name), 40)}: theta0_deg must be finite")
 
 
 @dataclass(frozen=True)
@@ -131,13 +131,13 @@ class Tissue:
 
     def __post_init__(self) -> None:
         if not self.layers:
-            raise InputFileError(f"tissue {self.name!r}: no layers")
+            raise InputFileError(f"tissue {shorten(repr(self.name), 40)}: no layers")
         object.__setattr__(self, "layers", tuple(self.layers))
         for layer in self.layers[:-1]:
             if not math.isfinite(layer.thickness_mm):
-                raise InputFileError(f"tissue {self.name!r}: only the last layer may be infinitely thick")
+                raise InputFileError(f"tissue {shorten(repr(self.name), 40)}: only the last layer may be infinitely thick")
         if not (self.load_variability >= 0 and self.bevel_angle_std_deg >= 0 and self.transition_mm > 0):
-            raise InputFileError(f"tissue {self.name!r}: variabilities must be >= 0 and transition_mm > 0")
+            raise InputFileError(f"tissue {shorten(repr(self.name), 40)}: variabilities must be >= 0 and transition_mm > 0")
 
     @property
     def boundaries_mm(self) -> np.ndarray:
@@ -164,34 +164,53 @@ class Tissue:
         """Build from the dict of :meth:`to_dict` (a missing/null thickness means infinite)."""
         if not isinstance(d, Mapping) or not isinstance(d.get("layers"), list) or not d["layers"]:
             raise InputFileError(f"{source}: a tissue file needs a non-empty 'layers' list")
+        if len(d["layers"]) > MAX_LAYERS:
+            raise InputFileError(f"{source}: {len(d['layers'])} layers, more than the {MAX_LAYERS} accepted")
         known = set(TissueLayer.__dataclass_fields__)
+        required = ("distributed_load_n_per_mm", "foundation_n_per_mm2", "bevel_force_n")
         layers = []
         try:
-            for i, item in enumerate(d["layers"]):
+            for i, item in enumerate(d["layers"], 1):
                 if not isinstance(item, Mapping):
-                    raise InputFileError(f"{source}: layer {i + 1} is not an object")
+                    raise InputFileError(f"layer {i} is not an object")
                 unknown = set(item) - known
                 if unknown:
-                    raise InputFileError(f"{source}: layer {i + 1} has unknown keys {sorted(unknown)}")
-                kw = dict(item)
-                kw.setdefault("name", f"layer{i + 1}")
-                thick = kw.get("thickness_mm")
-                kw["thickness_mm"] = math.inf if thick is None else float(thick)
-                for key in ("distributed_load_n_per_mm", "foundation_n_per_mm2", "bevel_force_n"):
-                    if key not in kw:
-                        raise InputFileError(f"{source}: layer {i + 1} has no {key!r}")
-                    kw[key] = float(kw[key])
-                for key in ("theta0_deg", "theta0_std_deg"):
-                    if key in kw:
-                        kw[key] = float(kw[key])
-                layers.append(TissueLayer(**kw))
-            opts = {k: float(d[k]) for k in ("load_variability", "bevel_angle_std_deg", "transition_mm") if k in d}
-            return cls(name=str(d.get("name", Path(source).stem)), layers=tuple(layers), **opts)
+                    raise InputFileError(f"layer {i} has unknown keys {shorten(sorted(unknown), 80)}")
+                missing = [k for k in required if k not in item]
+                if missing:
+                    raise InputFileError(f"layer {i} has no {missing[0]!r}")
+                name = item.get("name", f"layer{i}")
+                if not isinstance(name, str):
+                    raise InputFileError(f"layer {i}: 'name' must be a string, got {shorten(name, 40)}")
+                kw = {k: _finite(v, f"layer {i} {k}") for k, v in item.items() if k not in ("name", "thickness_mm")}
+                thick = item.get("thickness_mm")
+                kw["thickness_mm"] = math.inf if thick is None else _finite(thick, f"layer {i} thickness_mm")
+                layers.append(TissueLayer(name=name, **kw))
+            opts = {k: _finite(d[k], k) for k in ("load_variability", "bevel_angle_std_deg", "transition_mm") if k in d}
+            name = d.get("name", Path(source).stem)
+            if not isinstance(name, str):
+                raise InputFileError(f"'name' must be a string, got {shorten(name, 40)}")
+            return cls(name=name, layers=tuple(layers), **opts)
         except InputFileError as exc:
             msg = str(exc)
             raise InputFileError(msg if msg.startswith(source) else f"{source}: {msg}") from None
-        except (TypeError, ValueError) as exc:
-            raise InputFileError(f"{source}: bad value in tissue file ({exc})") from None
+
+
+#: Most layers a physical tissue file may have.
+MAX_LAYERS = 100
+
+
+def _finite(value: object, what: str) -> float:
+    """A finite JSON number as float (not a string or a boolean); the message names ``what``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputFileError(f"{what} must be a number, got {shorten(value, 40)}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise InputFileError(f"{what} must be a finite number, got {shorten(value, 40)}")
+    return x
 
 
 # Loads chosen so that at L = 90 mm the paper's needle (EI = 6441 N mm^2) reaches base curvatures of
