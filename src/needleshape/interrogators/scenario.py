@@ -25,13 +25,49 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .. import fbg, rod
-from .._io import display_path, read_json
+from .._io import display_path, read_json, shorten
 from ..errors import InputFileError
 
 _KEYS = {
     "keyframes", "kappa_c_per_mm", "theta0_deg", "temperature_drift_nm_per_s", "noise_nm",
     "lost_peak_probability", "disconnects", "seed",
 }
+
+
+#: Deepest key frame accepted (mm); :class:`ScenarioSource` also holds it within the needle.
+MAX_DEPTH_MM = 1000.0
+#: Most key frames or disconnects a scenario may list.
+MAX_EVENTS = 10_000
+
+
+def _bad(message: str) -> InputFileError:
+    return InputFileError(f"scenario: {message}")
+
+
+def _number(value, what: str) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise _bad(f"{what} must be a number, got {shorten(value, 40)}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise _bad(f"{what} must be a finite number, got {shorten(value, 40)}")
+    return x
+
+
+def _pairs(value, what: str, form: str) -> tuple[tuple[float, float], ...]:
+    """A list of two-number lists, e.g. key frames [[time_s, depth_mm], ...], as float pairs."""
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__len__"):
+        raise _bad(f"{what} must be a list of {form} pairs, got {shorten(value, 40)}")
+    if len(value) > MAX_EVENTS:
+        raise _bad(f"{what}: {len(value)} entries, more than the {MAX_EVENTS} accepted")
+    out = []
+    for i, item in enumerate(value):
+        if isinstance(item, (str, bytes, dict)) or not hasattr(item, "__len__") or len(item) != 2:
+            raise _bad(f"{what} > [{i}] must be a {form} pair, got {shorten(item, 40)}")
+        out.append((_number(item[0], f"{what} > [{i}] > [0]"), _number(item[1], f"{what} > [{i}] > [1]")))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -68,20 +104,32 @@ class Scenario:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        kf = tuple((float(t), float(d)) for t, d in self.keyframes)
+        kf = _pairs(self.keyframes, "keyframes", "[time_s, depth_mm]")
         if not kf:
-            raise ValueError("a scenario needs at least one key frame")
+            raise _bad("a scenario needs at least one key frame")
         times = [t for t, _ in kf]
         if any(b < a for a, b in zip(times, times[1:])):
-            raise ValueError("key frame times must not decrease")
-        if any(not d > 0 or not math.isfinite(d) for _, d in kf):
-            raise ValueError("key frame depths must be positive")
-        if not 0.0 <= self.lost_peak_probability < 1.0:
-            raise ValueError("lost_peak_probability must be in [0, 1)")
-        if self.noise_nm < 0:
-            raise ValueError("noise_nm must be >= 0")
+            raise _bad("keyframes: key frame times must not decrease")
+        for i, (_, d) in enumerate(kf):
+            if not 0 < d <= MAX_DEPTH_MM:
+                raise _bad(f"keyframes > [{i}]: depth must be in (0, {MAX_DEPTH_MM:g}] mm, got {d:g}")
+        for name, low, high in (("kappa_c_per_mm", -1.0, 1.0), ("theta0_deg", -360.0, 360.0),
+                                ("temperature_drift_nm_per_s", -100.0, 100.0), ("noise_nm", 0.0, 100.0),
+                                ("lost_peak_probability", 0.0, 1.0)):
+            v = _number(getattr(self, name), name)
+            if not low <= v <= high or (name == "lost_peak_probability" and v == 1.0):
+                interval = "[0, 1)" if name == "lost_peak_probability" else f"[{low:g}, {high:g}]"
+                raise _bad(f"{name} must be in {interval}, got {v:g}")
+            object.__setattr__(self, name, v)
+        dis = _pairs(self.disconnects, "disconnects", "[time_s, down_s]")
+        for i, (_, down) in enumerate(dis):
+            if down < 0:
+                raise _bad(f"disconnects > [{i}]: down_s must be >= 0, got {down:g}")
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**64:
+            raise _bad(f"seed must be an integer from 0 to 2^64 - 1, got {shorten(seed, 40)}")
         object.__setattr__(self, "keyframes", kf)
-        object.__setattr__(self, "disconnects", tuple((float(t), float(d)) for t, d in self.disconnects))
+        object.__setattr__(self, "disconnects", dis)
 
     @classmethod
     def steady(cls, depth_mm: float, **kwargs) -> Scenario:
@@ -101,11 +149,11 @@ class Scenario:
         path = display_path(path)
         unknown = set(d) - _KEYS
         if unknown:
-            raise InputFileError(f"{path}: unknown scenario keys {sorted(unknown)}")
+            raise InputFileError(f"{path}: unknown scenario keys {shorten(sorted(unknown), 80)} (known: {', '.join(sorted(_KEYS))})")
         try:
-            return cls(**{k: (tuple(map(tuple, v)) if k in ("keyframes", "disconnects") else v) for k, v in d.items()})
-        except (TypeError, ValueError) as exc:
-            raise InputFileError(f"{path}: invalid scenario ({exc})") from None
+            return cls(**d)
+        except InputFileError as exc:
+            raise InputFileError(f"{path}: {str(exc).removeprefix('scenario: ')}") from None
 
     def depth_mm(self, t_s: float) -> float:
         """Scripted depth at ``t_s`` seconds from the start, mm."""
@@ -148,6 +196,9 @@ class ScenarioSource:
         self._table: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._override: float | None = None
         depths = [d for _, d in self.scenario.keyframes]
+        if max(depths) > needle.length_mm:  # deeper than the needle; also bounds the table below
+            raise InputFileError(f"scenario: key frame depth {max(depths):g} mm is deeper than the needle "
+                                 f"{shorten(needle.serial, 40)} is long ({needle.length_mm:g} mm)")
         for k in range(self._key(min(depths)), self._key(max(depths)) + 2):
             self._entry(k)
 
