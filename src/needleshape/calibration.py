@@ -28,6 +28,7 @@ import io
 import json
 import math
 import os
+import stat
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -37,7 +38,7 @@ from typing import Literal
 import numpy as np
 
 from . import fbg
-from ._io import atomic_write_bytes, atomic_write_text
+from ._io import atomic_write_bytes, atomic_write_text, display_path, read_json, read_text, shorten
 from .errors import CalibrationError, InputFileError, NeedleShapeError, RecordingError
 from .needle import FORMAT_NAME, Needle
 
@@ -182,10 +183,27 @@ def _number(value: str, what: str, where: str, *, required: bool = True) -> floa
     try:
         x = float(value)
     except ValueError:
-        raise InputFileError(f"{where}: {what} {value!r} is not a number") from None
+        raise InputFileError(f"{where}: {what} {shorten(repr(value), 40)} is not a number") from None
     if not math.isfinite(x):
-        raise InputFileError(f"{where}: {what} is {value}")
+        raise InputFileError(f"{where}: {what} is {shorten(value, 40)}, not a finite number")
     return x
+
+
+def _check_recording(file: Path, rel: str, where: str) -> None:
+    """A manifest's recording must be an existing regular file (it is read later)."""
+    try:
+        st = os.stat(file)
+    except FileNotFoundError:
+        raise InputFileError(f"{where}: recording {shorten(rel, 80)} not found") from None
+    except (OSError, ValueError) as exc:  # a name too long, a NUL, ...
+        raise InputFileError(f"{where}: recording {shorten(rel, 80)} cannot be opened "
+                             f"({getattr(exc, 'strerror', None) or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputFileError(f"{where}: recording {shorten(rel, 80)} is not a regular file")
+
+
+#: Largest manifest read (bytes); the lab's has 60 rows in 3 KB.
+MAX_MANIFEST_BYTES = 16 * 2**20
 
 
 def read_manifest(path: str | os.PathLike) -> Manifest:
@@ -202,17 +220,23 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         Unreadable file, missing columns, unknown role or plane, bad numbers, missing recordings
         (the message names the manifest line).
     """
+    text = read_text(path, "manifest", max_bytes=MAX_MANIFEST_BYTES)
     path = Path(path)
+    reader = csv.DictReader(io.StringIO(text, newline=""))
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputFileError(f"{path}: manifest not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(f"{path}: cannot read manifest ({exc})") from None
-    reader = csv.DictReader(io.StringIO(text))
+        return _read_manifest(reader, path)
+    except csv.Error as exc:  # a field over the csv module's 131,072 characters
+        # (the line being read: DictReader.line_num moves only after a whole row)
+        raise InputFileError(f"{display_path(path.name)} line {reader.reader.line_num}: not a CSV row ({exc})") from None
+
+
+def _read_manifest(reader: csv.DictReader, path: Path) -> Manifest:
     header = [h.strip() for h in (reader.fieldnames or [])]
     if not header:
-        raise InputFileError(f"{path}: manifest is empty")
+        raise InputFileError(f"{display_path(path)}: manifest is empty")
+    if len(set(header)) != len(header):
+        twice = sorted({h for h in header if header.count(h) > 1})
+        raise InputFileError(f"{display_path(path.name)} line 1: column(s) {shorten(twice, 80)} appear more than once")
     reader.fieldnames = header
     if "angle_deg" in header:
         kind: Literal["jig", "beam"] = "jig"
@@ -228,9 +252,13 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
     if missing:
         raise InputFileError(f"{path}: {kind} manifest without column(s) {', '.join(missing)}")
     rows = []
-    for rec in reader:
-        line = reader.line_num
-        where = f"{path.name} line {line}"
+    name = display_path(path.name)
+    while True:
+        line = reader.line_num + 1  # where the row starts (a quoted field may span lines)
+        rec = next(reader, None)
+        if rec is None:
+            break
+        where = f"{name} line {line}"
         if rec.get(None):
             raise InputFileError(f"{where}: more values than the header has columns")
         if all(not (v or "").strip() for v in rec.values()):
@@ -239,12 +267,13 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         if not rel:
             raise InputFileError(f"{where}: no recording path")
         file = (path.parent / rel)
-        if not file.is_file():
-            raise InputFileError(f"{where}: recording {rel} not found")
+        _check_recording(file, rel, where)
         role = (rec.get("role") or "").strip().lower()
         if role not in _ROLES:
-            raise InputFileError(f"{where}: role {rec.get('role')!r} is not one of {', '.join(_ROLES)}")
+            raise InputFileError(f"{where}: role {shorten(repr(rec.get('role')), 40)} is not one of {', '.join(_ROLES)}")
         samples = _number(rec.get("samples", ""), "samples", where, required=False)
+        if samples is not None and not (samples >= 0 and samples.is_integer()):
+            raise InputFileError(f"{where}: samples must be a whole number >= 0, got {samples:g}")
         weight = _number(rec.get("weight", ""), "weight", where, required=False)
         if weight is not None and weight < 0:
             raise InputFileError(f"{where}: weight must be >= 0, got {weight:g}")
@@ -262,7 +291,7 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         else:
             plane = (rec.get("plane") or "").strip().lower()
             if plane not in _PLANES:
-                raise InputFileError(f"{where}: plane {rec.get('plane')!r} is not xz or yz")
+                raise InputFileError(f"{where}: plane {shorten(repr(rec.get('plane')), 40)} is not xz or yz")
             d = _number(rec.get("deflection_mm", ""), "deflection_mm", where, required=role != "reference")
             d = 0.0 if d is None else d
             if role == "reference" and d != 0:
@@ -891,10 +920,10 @@ def infer_angle_convention(manifest: Manifest | str | os.PathLike, needle: Needl
 def needle_file_format(path: str | os.PathLike) -> str:
     """``"needleshape"`` or ``"jhu"``: the format of an existing needle file."""
     try:
-        d = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        d = read_json(path, "needle file")
+    except NeedleShapeError:
         return "needleshape"
-    return "needleshape" if isinstance(d, dict) and d.get("format") == FORMAT_NAME else "jhu"
+    return "needleshape" if d.get("format") == FORMAT_NAME else "jhu"
 
 
 def write_calibrated_needle(needle: Needle, output: str | os.PathLike, *, format: str | None = None,
