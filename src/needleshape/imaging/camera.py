@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .._io import display_path, read_json
+from .._io import display_path, read_json, shorten
 from ..errors import InputFileError
 from .board import board_object_points, find_board
 
@@ -75,7 +75,7 @@ class CameraCalibration:
         """Inverse of :meth:`to_dict`; raises InputFileError naming ``source`` on bad content."""
         try:
             if d.get("format") != CAMERA_FORMAT:
-                raise ValueError(f"not a {CAMERA_FORMAT} file (format = {d.get('format')!r})")
+                raise ValueError(f"not a {CAMERA_FORMAT} file (format = {shorten(repr(d.get('format')), 60)})")
             k = np.asarray(d["camera_matrix"], dtype=float)
             dist = np.asarray(d["dist_coeffs"], dtype=float).ravel()
             size = tuple(int(v) for v in d["image_size"])
@@ -99,7 +99,7 @@ class CameraCalibration:
                 square_mm=float(d["square_mm"]) if d.get("square_mm") is not None else None,
             )
         except (KeyError, TypeError, ValueError) as exc:
-            raise InputFileError(f"{source}: bad camera calibration: {exc}") from None
+            raise InputFileError(f"{source}: bad camera calibration: {shorten(str(exc), 200)}") from None
 
     def save(self, path: str | Path) -> Path:
         """Write the calibration as JSON (atomically)."""
@@ -110,7 +110,7 @@ class CameraCalibration:
     @classmethod
     def load(cls, path: str | Path) -> "CameraCalibration":
         """Read a file written by :meth:`save`."""
-        d = read_json(path, "camera calibration file", allow_nonfinite=True)  # an rms may be NaN
+        d = read_json(path, "camera calibration file")
         return cls.from_dict(d, source=display_path(path))
 
     def check_image(self, image: np.ndarray, source: str = "image") -> None:

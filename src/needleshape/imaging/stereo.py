@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .._io import display_path, read_json
+from .._io import display_path, read_json, shorten
 from ..errors import InputFileError
 from .board import board_object_points, find_board
 from .camera import CameraCalibration, calibrate_camera, undistort_image, undistort_points
@@ -78,7 +78,7 @@ class StereoCalibration:
         """Inverse of :meth:`to_dict`; raises InputFileError naming ``source`` on bad content."""
         try:
             if d.get("format") != STEREO_FORMAT:
-                raise ValueError(f"not a {STEREO_FORMAT} file (format = {d.get('format')!r})")
+                raise ValueError(f"not a {STEREO_FORMAT} file (format = {shorten(repr(d.get('format')), 60)})")
             rot = np.asarray(d["rotation"], dtype=float)
             t = np.asarray(d["translation_mm"], dtype=float).ravel()
             if rot.shape != (3, 3) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6):
@@ -87,16 +87,11 @@ class StereoCalibration:
                 raise ValueError("translation_mm must hold 3 finite numbers")
             left = CameraCalibration.from_dict(d["left"], f"{source} (left)")
             right = CameraCalibration.from_dict(d["right"], f"{source} (right)")
+            rms = float(d.get("rms_reprojection_px", float("nan")))
+            pairs = tuple(str(p) for p in d.get("pairs") or ())
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise InputFileError(f"{source}: bad stereo calibration: {exc}") from None
-        return cls(
-            left,
-            right,
-            rot,
-            t,
-            float(d.get("rms_reprojection_px", float("nan"))),
-            tuple(str(p) for p in d.get("pairs") or ()),
-        )
+            raise InputFileError(f"{source}: bad stereo calibration: {shorten(str(exc), 200)}") from None
+        return cls(left, right, rot, t, rms, pairs)
 
     def save(self, path: str | Path) -> Path:
         """Write the calibration as JSON (atomically)."""
@@ -107,7 +102,7 @@ class StereoCalibration:
     @classmethod
     def load(cls, path: str | Path) -> "StereoCalibration":
         """Read a file written by :meth:`save`."""
-        d = read_json(path, "stereo calibration file", allow_nonfinite=True)  # an rms may be NaN
+        d = read_json(path, "stereo calibration file")
         return cls.from_dict(d, source=display_path(path))
 
 
