@@ -34,7 +34,7 @@ def test_originals_load(tmp_path):
         run(item, tmp_path)
 
 
-@fuzz_settings(100)
+@fuzz_settings(200)
 @given(case=input_case(ORIGINALS))
 def test_fuzz_calibration_files(tmp_path_factory, case):
     assert_held(lambda: run(case, tmp_path_factory.mktemp("cam")))

@@ -65,7 +65,7 @@ def test_originals_load(tmp_path):
         run(item, tmp_path)
 
 
-@fuzz_settings(150)
+@fuzz_settings(200)
 @given(case=input_case(ORIGINALS, structured=False))
 def test_fuzz_manifests(tmp_path_factory, case):
     assert_held(lambda: run(case, tmp_path_factory.mktemp("manifest")))

@@ -50,7 +50,7 @@ def test_originals_load(tmp_path):
         run((name, content), tmp_path)
 
 
-@fuzz_settings(150)
+@fuzz_settings(300)
 @given(case=CASES)
 def test_fuzz_needle_files(tmp_path_factory, case):
     assert_held(lambda: run(case, tmp_path_factory.mktemp("needle")))

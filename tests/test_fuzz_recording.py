@@ -63,7 +63,7 @@ def test_originals_load(tmp_path):
         run((name, content, c, a), tmp_path)
 
 
-@fuzz_settings(150)
+@fuzz_settings(300)
 @given(case=CASES)
 def test_fuzz_recordings(tmp_path_factory, case):
     assert_held(lambda: run(case, tmp_path_factory.mktemp("rec")))

@@ -89,19 +89,19 @@ def test_rotations_text_or_file(tmp_path):
             tm.load_rotations("/proc/self/mem")
 
 
-@fuzz_settings(100)
+@fuzz_settings(200)
 @given(case=input_case(MODEL))
 def test_fuzz_model_tissue_files(tmp_path_factory, case):
     assert_held(lambda: run_model(case, tmp_path_factory.mktemp("tissue")))
 
 
-@fuzz_settings(100)
+@fuzz_settings(200)
 @given(case=input_case(PHYSICAL))
 def test_fuzz_physical_tissue_files(tmp_path_factory, case):
     assert_held(lambda: run_physical(case, tmp_path_factory.mktemp("tissue")))
 
 
-@fuzz_settings(150)
+@fuzz_settings(200)
 @given(case=ROTATION_CASES)
 def test_fuzz_rotations(tmp_path_factory, case):
     assert_held(lambda: run_rotations(case, tmp_path_factory.mktemp("rot")))
