@@ -103,7 +103,7 @@ def test_three_view_figure_axes_and_truth():
     fig = three_view_figure([shape], truth)
     axes = fig.get_axes()
     assert [a.get_xlabel() for a in axes] == ["z [mm]", "z [mm]", "x [mm]"]
-    assert [a.get_ylabel() for a in axes] == ["y [mm]", "x [mm]", "y [mm]"]
+    assert [a.get_ylabel() for a in axes] == ["y [mm] (stretched)", "x [mm] (stretched)", "y [mm]"]
     for ax in axes:
         assert any(line.get_label() == "truth (3D)" for line in ax.get_lines())
     side = axes[0].get_lines()[0]

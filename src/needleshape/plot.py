@@ -1,8 +1,9 @@
 """Three-view figure of a needle shape (``needleshape sense --plot FILE.png``); needs matplotlib.
 
-Views in the insertion frame (docs/conventions.md), all in mm with equal axis scales: the yz plane
-(side view, the paper's Fig. 9), the xz plane (top view) and the xy plane (looking along the
-insertion axis from the base). Ground truth, when given, is drawn as points: in-plane image truth
+Views in the insertion frame (docs/conventions.md), all in mm: the yz plane (side view, the paper's
+Fig. 9) and the xz plane (top view), whose lateral axes are stretched so that a bend of a few mm
+over 100 mm shows (as in the paper's figures; the axis labels say so), and the xy plane (looking
+along the insertion axis from the base) with equal scales. Ground truth, when given, is drawn as points: in-plane image truth
 (z, y) in the yz view only, 3D truth in all three.
 """
 
@@ -65,9 +66,10 @@ def three_view_figure(results: Sequence, truth=None, *, title: str | None = None
                 ax.plot(pts[:, _AXIS[h]], pts[:, _AXIS[v]], ".", ms=4, color="tab:green", label="truth (3D)")
         ax.plot([0], [0], "k+", ms=8)  # the insertion point
         ax.set_xlabel(f"{h} [mm]")
-        ax.set_ylabel(f"{v} [mm]")
+        ax.set_ylabel(f"{v} [mm]" + (" (stretched)" if h == "z" else ""))
         ax.set_title(name, fontsize=9)
-        ax.set_aspect("equal", adjustable="datalim")
+        if h != "z":
+            ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="best")
     if title:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -156,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from ..plot import save_three_view
 
-        name = f"{args.fbg} ({args.method}" + (f", {len(results)} samples)" if args.each else ")")
+        name = f"{Path(args.fbg).name} ({args.method}" + (f", {len(results)} samples)" if args.each else ")")
         save_three_view(args.plot, results, truth, title=name)
     if not_converged:
         _report_not_converged(args, results, not_converged)
