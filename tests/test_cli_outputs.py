@@ -90,6 +90,10 @@ def test_special_files_are_refused_and_left_alone(files, kind):
 def test_missing_unwritable_and_procfs_folders(tmp_path):
     with pytest.raises(OutputError, match="output folder .* does not exist"):
         _io.check_outputs([], [tmp_path / "missing" / "x.csv"])
+    (tmp_path / "file.txt").write_text("x")
+    with pytest.raises(OutputError, match="is not a folder"):
+        _io.check_outputs([], [tmp_path / "file.txt" / "x.csv"])
+    (tmp_path / "file.txt").unlink()
     with pytest.raises(OutputError, match="not writable|does not exist|not a folder"):
         _io.check_outputs([], ["/proc/shape.csv"])
     with pytest.raises(OutputError, match="not writable|does not exist"):

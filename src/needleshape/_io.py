@@ -205,7 +205,8 @@ def check_outputs(inputs: Sequence[PathLike | None], outputs: Sequence[PathLike 
         if parent.resolve(strict=False) in created and not parent.exists():
             continue  # created by the command (checked above)
         if not parent.is_dir():
-            raise OutputError(f"{out}: output folder {parent} does not exist")
+            raise OutputError(f"{out}: output folder {parent} does not exist" if not parent.exists()
+                              else f"{out}: {parent} is not a folder")
         probe(parent)
 
 
