@@ -75,7 +75,7 @@ def _refuse_special(path: Path) -> os.stat_result | None:
     """lstat of ``path`` (None if it does not exist); refuses special files and symlinks."""
     try:
         st = os.lstat(path)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # the folder check names the problem
         return None
     except OSError as exc:
         raise OutputError(f"{path}: cannot check the output ({exc.strerror})") from None
