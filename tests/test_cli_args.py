@@ -82,8 +82,7 @@ def _leaves(parser, prefix=""):
         yield from _leaves(child, f"{prefix} {name}")
 
 
-# live and replay options belong to the live helpers' modules; they are checked there
-OWN = [(name, p) for name, p in _leaves(build_parser()) if name not in ("live", "replay")]
+OWN = list(_leaves(build_parser()))
 
 
 @pytest.mark.parametrize("name, parser", OWN, ids=[n for n, _ in OWN])

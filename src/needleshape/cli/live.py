@@ -73,25 +73,29 @@ def register(subparsers) -> None:
         description="Compute the needle shape for every interrogator sample, publish it on ws://HOST:PORT/shapes "
                     "(browser view at http://HOST:PORT/), record every raw sample and shape to HDF5.")
     live.add_argument("--interrogator", required=True, metavar="URL", help="hyperion://HOST[:PORT] or sm130://HOST[:PORT]")
-    live.add_argument("--needle", type=Path, required=True, help="calibrated needle file")
+    live.add_argument("--needle", type=Path, required=True, metavar="NEEDLE.json",
+                      help="calibrated needle file (the lab's JSON or needleshape's own)")
     depth = live.add_mutually_exclusive_group(required=True)
-    depth.add_argument("--depth", type=float, metavar="MM", help="fixed insertion depth")
+    depth.add_argument("--depth", type=float, metavar="MM", help="fixed insertion depth (mm)")
     depth.add_argument("--depth-source", metavar="URL", help="insertion stage: tcp://HOST:PORT or udp://HOST:PORT (JSON lines)")
     depth.add_argument("--depth-schedule", type=Path, metavar="FILE", help="CSV time_s,depth_mm[,theta0_deg]")
     live.add_argument("--reference", type=Path, default=None, metavar="FILE",
                       help="unstrained wavelengths (interrogator log or CSV, averaged); default the needle's, "
                            "else the first --reference-samples samples (needle straight)")
-    live.add_argument("--reference-samples", type=int, default=200, help="samples of a reference capture (default 200)")
-    live.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle (default 0)")
+    live.add_argument("--reference-samples", type=int, default=200, metavar="N",
+                      help="samples of a reference capture (default 200)")
+    live.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle theta0 (deg, default 0)")
     from ..methods import DEFAULT_METHOD, METHODS
 
     live.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
                       help=f"shape method (default {DEFAULT_METHOD}; see needleshape.methods)")
     live.add_argument("--tissue", default=None, metavar="TISSUE",
-                      help="layered tissue: a tissue JSON file or a preset; kappa_c fixed at its values")
-    live.add_argument("--fit-kappa-c", action="store_true", help="with --tissue: fit the reached layers' kappa_c too")
+                      help="model tissue (as for sense --tissue): a tissue JSON file or a preset such as soft-hard-jig; "
+                           "kappa_c fixed at its values (default: one layer, kappa_c fitted)")
+    live.add_argument("--fit-kappa-c", action="store_true",
+                      help="with --tissue: fit the reached layers' kappa_c too (default: fixed)")
     live.add_argument("--rotations", default=None, metavar="DEPTH:DEG[,...]|FILE",
-                      help="rotations of the needle about its axis at given depths")
+                      help="rotations of the needle about its axis at given depths (mm:deg; default: none)")
     live.add_argument("--depth-resolution", type=float, default=0.0, metavar="MM",
                       help="round the depth to this step before fitting (default 0: exact)")
     live.add_argument("--max-jump", type=float, default=None, metavar="NM",
@@ -108,10 +112,13 @@ def register(subparsers) -> None:
                       help="WebSocket subscribers at a time (default 16)")
     live.add_argument("--status-every", type=float, default=5.0, metavar="S",
                       help="print a one-line status on stderr every S seconds (default 5; 0: never)")
-    live.add_argument("--zmq", default=None, metavar="URL", help="also publish on a ZeroMQ PUB socket, e.g. tcp://127.0.0.1:5556")
-    live.add_argument("--record", type=Path, default=None, metavar="FILE", help="HDF5 recording of every sample and shape")
-    live.add_argument("--stale-after", type=float, default=0.5, metavar="S", help="silence that marks output stale (default 0.5)")
-    live.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    live.add_argument("--zmq", default=None, metavar="URL",
+                      help="also publish on a ZeroMQ PUB socket, e.g. tcp://127.0.0.1:5556 (default: none)")
+    live.add_argument("--record", type=Path, default=None, metavar="REC.h5",
+                      help="HDF5 recording of every sample and shape (default: none)")
+    live.add_argument("--stale-after", type=float, default=0.5, metavar="S", help="silence that marks output stale (s, default 0.5)")
+    live.add_argument("--duration", type=float, default=None, metavar="S",
+                      help="stop after S seconds (s, default: run until Ctrl-C)")
     live.set_defaults(handler=_live)
 
 

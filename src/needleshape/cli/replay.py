@@ -37,7 +37,7 @@ def register(subparsers) -> None:
                      help="CSV to write (default: none, only the comparison is printed)")
     rep.add_argument("--shapes", action="store_true",
                      help="write the full shapes (a point every ds along the needle) instead of the tip track; "
-                          "about 10 kB per shape")
+                          "about 10 kB per shape (default: the tip track)")
     rep.add_argument("--every", type=_args.integer(1, 10**9), default=1, metavar="N",
                      help="write every N-th shape (default 1: all)")
     from ..methods import METHODS
