@@ -29,6 +29,7 @@ def run(argv, capsys):
     (["simulate", "--samples", "1e20", "-o", "x"], "--samples"),
     (["simulate", "--trials", "99999999", "-o", "x"], "--trials"),
     (["simulate", "--depth", "inf", "-o", "x"], "--depth"),
+    (["simulate", "--trials", "10000", "--samples", "1000000", "-o", "x"], "--samples"),
     (["sense", "f.txt", "--needle", "n.json", "--ds", "1e-12"], "--ds"),
     (["sense", "f.txt", "--needle", "n.json", "--depth", "-1"], "--depth"),
     (["sense", "f.txt", "--needle", "n.json", "--theta0", "1e400"], "--theta0"),

@@ -176,12 +176,19 @@ def _evaluate(args) -> int:
 
 
 # ------------------------------------------------------------------------------------------- simulate
+#: Bound on trials x samples of one simulate run (about 1 GB of wavelengths for a 3 x 4 needle).
+MAX_SIMULATED_SAMPLES = 10_000_000
+
 def _simulate(args) -> int:
     from dataclasses import replace
 
     from .. import simulate as sm
     from ..needle import Needle, example_needle
 
+    if args.trials * args.samples > MAX_SIMULATED_SAMPLES:
+        raise NeedleShapeError(f"--trials {args.trials} x --samples {args.samples} = {args.trials * args.samples} "
+                               f"interrogator samples; at most {MAX_SIMULATED_SAMPLES} in one run (they are held in "
+                               "memory before the first file is written)")
     tissue_file = args.tissue if Path(args.tissue).is_file() else None
     inputs = [args.needle, tissue_file]
     check_outputs(inputs, [], records=[args.output])
