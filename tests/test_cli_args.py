@@ -150,12 +150,23 @@ def test_docs_are_readable_from_the_command(capsys):
 
 
 def test_the_wheel_ships_the_docs(tmp_path):
-    # setup.py's build_py copies docs/*.md into the package, so a pip-installed user has them
+    # setup.py's build_py copies docs/*.md into the package, so a pip-installed user has them; built in a
+    # copy (the real setup.py and docs, a stub package) so the test leaves the checkout as it was
+    import shutil
+
     root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "setup.py", "-q", "build_py", "--build-lib", str(tmp_path)], cwd=root,
+    proj = tmp_path / "proj"
+    (proj / "src" / "needleshape").mkdir(parents=True)
+    (proj / "src" / "needleshape" / "__init__.py").write_text("")
+    shutil.copy(root / "setup.py", proj)
+    shutil.copytree(root / "docs", proj / "docs")
+    (proj / "pyproject.toml").write_text('[project]\nname = "needleshape"\nversion = "0"\n\n'
+                                         '[tool.setuptools.packages.find]\nwhere = ["src"]\n')
+    out = tmp_path / "lib"
+    r = subprocess.run([sys.executable, "setup.py", "-q", "build_py", "--build-lib", str(out)], cwd=proj,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    shipped = tmp_path / "needleshape" / "docs"
+    shipped = out / "needleshape" / "docs"
     assert (shipped / "conventions.md").read_text() == (root / "docs" / "conventions.md").read_text()
     assert {p.name for p in shipped.glob("*.md")} == {p.name for p in (root / "docs").glob("*.md")}
 
