@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -205,3 +206,18 @@ def test_atomic_folder_without_an_atomic_exchange(tmp_path, monkeypatch):
             (d / "a.txt").write_text(text)
     assert (out / "a.txt").read_text() == "2"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["record"]
+
+
+def test_atomic_folder_given_as_dot_or_with_a_trailing_slash(tmp_path, monkeypatch):
+    out = tmp_path / "rec"
+    out.mkdir()
+    monkeypatch.chdir(out)
+    with _io.atomic_folder(".") as d:  # the (empty) current folder
+        (d / "a.txt").write_text("1")
+    assert (out / "a.txt").read_text() == "1"
+    assert Path("a.txt").read_text() == "1"  # relative paths still work: we stand in the new folder
+    monkeypatch.chdir(tmp_path)
+    with _io.atomic_folder("rec/") as d:
+        (d / "b.txt").write_text("2")
+    assert sorted(p.name for p in out.iterdir()) == [_io.MARKER, "b.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec"]

@@ -407,10 +407,11 @@ def atomic_folder(path: PathLike, *, what: str = "needleshape") -> Iterator[Path
     OutputError
         If ``path`` exists and is not an empty folder or one needleshape wrote.
     """
-    path = Path(path)
-    parent = _folder_of(path)
+    shown = path
+    path = Path(os.path.abspath(path))  # "." or "out/" name the folder itself, with a real parent and name
+    parent = path.parent
     if not parent.is_dir():
-        raise OutputError(f"{path}: output folder {parent} does not exist (only the last folder is created)")
+        raise OutputError(f"{shown}: output folder {parent} does not exist (only the last folder is created)")
     if os.path.islink(path) or (path.exists() and not path.is_dir()):
         raise OutputError(f"{path}: exists and is not a folder")
     clean_stale(parent, path.name)
@@ -424,6 +425,7 @@ def atomic_folder(path: PathLike, *, what: str = "needleshape") -> Iterator[Path
         yield staging
         (staging / MARKER).write_text(f"written by {what}; a rerun replaces this folder whole\n")
         _fsync_tree(staging)
+        here = path.is_dir() and os.path.samefile(path, os.getcwd())  # we stand in the folder replaced
         if not path.exists():
             os.rename(staging, path)  # also onto an empty folder made meanwhile
         elif _exchange(staging, path):
@@ -433,6 +435,8 @@ def atomic_folder(path: PathLike, *, what: str = "needleshape") -> Iterator[Path
             os.rename(path, old)
             os.rename(staging, path)
             shutil.rmtree(old, ignore_errors=True)
+        if here:
+            os.chdir(path)  # into the new folder, not the removed one
         _fsync_folder(parent)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)  # the unfinished record (or, after the swap, the old one)
