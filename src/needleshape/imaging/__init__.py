@@ -22,7 +22,9 @@ lying in the phantom (55 px per 10 mm). This module does the same with OpenCV an
 The package has one module per step: :mod:`.image` (files, grey arrays), :mod:`.board`
 (checkerboard corners), :mod:`.camera` (1), :mod:`.segment` and :mod:`.centerline` (2),
 :mod:`.plane` (3), :mod:`.truth` (4), :mod:`.stereo` (5) and :mod:`.debug` (intermediate images).
-Everything public is importable from ``needleshape.imaging``.
+Everything public is importable from ``needleshape.imaging``. :mod:`.render` renders synthetic
+images of known needles (the tests' and the bundled examples'); :mod:`.examples` makes the example
+images shipped in ``needleshape/data/imaging``.
 
 Pixel coordinates are ``(u, v)`` = (column, row) with OpenCV's convention that integer values are
 pixel centres; ``v`` grows downwards. Images are 2D grey arrays (any real dtype) or BGR arrays.
