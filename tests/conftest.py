@@ -36,3 +36,18 @@ def needle_0004(shared_data: Path):
     from needleshape.needle import Needle
 
     return Needle.from_file(shared_data / "needles" / "needle_params_3CH-4AA-0004.json")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_compile_notice():
+    """Keep the CLI's first-run compile notice out of other tests' stderr.
+
+    ``needleshape.cli.main`` announces numba's compilation once per process (``needleshape.warmup``),
+    which would land in whichever test first compiles a kernel; tests/test_warmup.py installs its own.
+    """
+    import types
+
+    from needleshape import warmup
+
+    warmup._announcer = types.SimpleNamespace(prog="")  # as if already announced: main() registers nothing
+    yield

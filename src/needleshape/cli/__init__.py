@@ -139,6 +139,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         own.print_help()
         return EXIT_OK
     command = own.prog.removeprefix("needleshape ")
+    from ..warmup import announce_compilation
+
+    announce_compilation(f"needleshape {command}")  # one line if the kernels must be compiled first
     try:
         code = args.handler(args)
     except NeedleShapeError as exc:

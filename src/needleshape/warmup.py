@@ -1,0 +1,123 @@
+"""The compiled kernels' first run: a notice while numba compiles them, and an explicit warm-up.
+
+The numerical kernels (``rod``, ``estimate``, ``fbg``) are compiled by numba on their first call
+and the machine code is cached (``cache=True``: in ``__pycache__`` beside the sources, or under
+``NUMBA_CACHE_DIR``). The first run after an install (or after the sources change) therefore
+spends tens of seconds compiling before it computes anything. :func:`announce_compilation` prints
+one line when that starts, so the wait is not silent; :func:`warm_up` (``needleshape warm-up``)
+compiles everything the commands use ahead of time. Later runs load the cached code in well under
+a second.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+#: Seconds the first ``needleshape sense`` spends compiling on a quiet 2-core machine, rounded up
+#: (``python benchmarks/bench_first_run.py`` measures it). Only used in the notice.
+COLD_COMPILE_S = 25
+
+_announcer = None  # the process's one listener (numba events are process-wide)
+
+
+def announce_compilation(prog: str = "needleshape") -> None:
+    """Print one line on stderr when numba starts compiling a needleshape kernel.
+
+    numba fires its ``numba:compile`` event only after a cache miss, so nothing is printed when
+    the kernels are cached, and the line comes the moment compilation starts (before any output
+    of the command). At most one line per process; a later call only changes ``prog``.
+
+    Parameters
+    ----------
+    prog : str
+        Name the line starts with, e.g. ``"needleshape sense"``.
+    """
+    global _announcer
+    if _announcer is not None:
+        _announcer.prog = prog
+        return
+    from numba.core import event
+
+    class _Announcer(event.Listener):
+        def __init__(self, prog: str) -> None:
+            self.prog = prog
+            self.done = False
+
+        def on_start(self, ev: event.Event) -> None:
+            if self.done:
+                return
+            func = getattr(ev.data.get("dispatcher"), "py_func", None)
+            if func is None or not getattr(func, "__module__", "").startswith("needleshape."):
+                return
+            self.done = True
+            hint = "" if self.prog.endswith("warm-up") else "; `needleshape warm-up` does it ahead of time"
+            print(
+                f"{self.prog}: compiling the numerical kernels (first run only, about {COLD_COMPILE_S} s{hint})",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        def on_end(self, ev: event.Event) -> None:
+            pass
+
+    _announcer = _Announcer(prog)
+    event.register("numba:compile", _announcer)
+
+
+def warm_up(stream: TextIO | None = None) -> dict[str, float]:
+    """Compile (or load from numba's cache) the kernels the commands use, on the bundled example.
+
+    The kernels are reached through the public entry points the commands call (the curvature
+    decoder, :func:`~needleshape.estimate.estimate_shape` with its uncertainty, the streaming
+    :class:`~needleshape.estimate.ShapeEstimator`, :func:`~needleshape.rod.integrate`), so they
+    are compiled for exactly the argument types the commands pass.
+
+    Parameters
+    ----------
+    stream : text stream, optional
+        Where to print one line per step (default: nothing).
+
+    Returns
+    -------
+    dict
+        Seconds per step (``decode``, ``fit``, ``uncertainty``, ``stream``, ``rod``).
+    """
+    from importlib import resources
+
+    import numpy as np
+
+    from . import estimate, fbg, rod
+    from .needle import example_needle
+
+    data = resources.files("needleshape") / "data"
+    needle = example_needle()
+    times: dict[str, float] = {}
+
+    def step(name: str, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times[name] = time.perf_counter() - t0
+        if stream is not None:
+            print(f"{name}: {times[name]:.2f} s", file=stream, flush=True)
+        return out
+
+    def read(name: str) -> fbg.Recording:
+        with resources.as_file(data / name) as path:
+            return fbg.read_recording(path, needle.n_channels, needle.n_aa)
+
+    reference, insertion = read("example_reference.txt").mean(), read("example_insertion.txt").mean()
+    decode = fbg.CurvatureDecoder(needle, reference)
+    kappa = step("decode", lambda: decode(insertion))
+    result = step("fit", lambda: estimate.estimate_shape(needle, kappa, 90.0))
+    step("uncertainty", lambda: result.uncertainty())
+
+    def stream_two() -> None:
+        est = estimate.ShapeEstimator(needle)
+        est.update(kappa, 90.0)
+        est.update(kappa, 90.0)  # the warm-started path, with the previous fit's Jacobian
+
+    step("stream", stream_two)
+    step("rod", lambda: rod.integrate(np.array([1e-3, 0.0, 0.0]), 1e-3, 90.0, needle.stiffness))
+    return times
