@@ -116,6 +116,11 @@ def register(subparsers) -> None:
                       help="also publish on a ZeroMQ PUB socket, e.g. tcp://127.0.0.1:5556 (default: none)")
     live.add_argument("--record", type=Path, default=None, metavar="REC.h5",
                       help="HDF5 recording of every sample and shape (default: none)")
+    live.add_argument("--record-bag", type=Path, default=None, metavar="OUT",
+                      help="also record a ROS 2 bag (MCAP) on the lab's topics, for ros2 bag play "
+                           "(`needleshape docs ros2`; default: none)")
+    live.add_argument("--record-bag-shape-rate", type=float, default=20.0, metavar="HZ",
+                      help="shapes per second written to --record-bag (Hz, default 20, as the lab's node)")
     live.add_argument("--stale-after", type=float, default=0.5, metavar="S", help="silence that marks output stale (s, default 0.5)")
     live.add_argument("--duration", type=float, default=None, metavar="S",
                       help="stop after S seconds (s, default: run until Ctrl-C)")
@@ -332,9 +337,19 @@ def _live(args) -> int:
         if recorder.moved_aside is not None:
             console.say(f"warning: {recorder.partial} is the unfinished recording of an earlier session; moved it "
                         f"to {recorder.moved_aside} (replay it with `needleshape replay {recorder.moved_aside}`)")
+    bag = None
+    if args.record_bag is not None:  # ROS 2 bag: a recorder from needleshape.ros, fed every published shape
+        from ..ros import require_rosbags
+        from ..ros.record import LiveBagRecorder
+
+        require_rosbags()
+        if not (math.isfinite(args.record_bag_shape_rate) and args.record_bag_shape_rate > 0):
+            raise NeedleShapeError(f"--record-bag-shape-rate {args.record_bag_shape_rate}: must be > 0 Hz")
+        bag = LiveBagRecorder(args.record_bag, shape_rate_hz=args.record_bag_shape_rate,
+                              inputs=[*inputs, args.record])
     session = LiveSession(lambda: open_client(args.interrogator), pipeline, depth_source, recorder=recorder,
                           server=server, zmq=zmq, stale_after_s=args.stale_after, describe=args.interrogator,
-                          on_event=console.on_event)
+                          on_event=console.on_event, on_shape=bag)
 
     async def report():
         while True:
@@ -359,6 +374,12 @@ def _live(args) -> int:
         asyncio.run(main())
     except KeyboardInterrupt:
         pass
+    finally:
+        if bag is not None:
+            bag.close()
+            lost = f"; {bag.dropped} shapes dropped (writer behind)" if bag.dropped else ""
+            failed = f"; stopped early: {bag.error}" if bag.error is not None else ""
+            console.say(f"{bag.samples} samples, {bag.shapes} shapes in the bag {bag.path}{lost}{failed}")
     console.say(f"{session.samples} samples, {session.shapes} shapes, {session.reconnects} reconnects, "
                 f"{session.bad_frames} bad frames, {pipeline.implausible_samples} implausible samples, "
                 f"{getattr(depth_source, 'bad_messages', 0)} depth messages rejected"
