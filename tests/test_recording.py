@@ -159,6 +159,9 @@ HOSTILE = {
     "2**40 samples declared": (lambda f: [f[f"raw/{k}"].resize(2**40, axis=0) for k in
                                           ("timestamp_s", "depth_mm", "counts")], "declares 1,099,511,627,776 rows"),
     "2**40 events declared": (lambda f: f["events"].resize((2**40,)), "events: declares"),
+    "giant compressed chunks": (lambda f: (f.__delitem__("raw/peaks_nm"), f.create_dataset(
+        "raw/peaks_nm", shape=(2**27,), chunks=(2**27,), dtype="f8", compression="gzip")),
+        "raw/peaks_nm: chunks of 1,073,741,824 bytes"),
     "soft-link loop": (lambda f: (f.__delitem__("raw/depth_mm"), f.__setitem__("raw/depth_mm", h5py.SoftLink("/raw/depth_mm"))),
                        "raw/depth_mm: is a soft link"),
     "soft-link group loop": (lambda f: (f.__delitem__("raw"), f.__setitem__("raw", h5py.SoftLink("/raw"))), "raw: is a soft link"),

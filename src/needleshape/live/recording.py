@@ -48,7 +48,7 @@ Recordings never lose data (a session cannot be recomputed):
 Reading an untrusted file: :class:`RecordingReader` checks every dataset it reads before reading
 it (hard links inside the file only: no soft or external links; no external storage, no virtual
 datasets; the expected kind of number and shape; declared sizes no larger than the file itself,
-or 100 times it when compressed), then reads in blocks of bounded size, checking the values
+or 100 times it when compressed; chunks of at most 64 MB), then reads in blocks of bounded size, checking the values
 (channel and peak counts, the chain of peak offsets, shape indices) as it goes. Anything wrong is an
 :class:`~needleshape.errors.InputFileError` naming the file and the dataset or attribute.
 """
@@ -85,6 +85,7 @@ _MAX_ATTR_CHARS = 1 << 20    # needle and config JSON: a few kB in practice
 _MAX_EVENT_CHARS = 1 << 16
 ROWS_PER_BLOCK = 4096        # samples read at once
 PEAKS_PER_BLOCK = 1 << 20    # peaks read at once (8 MB)
+MAX_CHUNK_BYTES = 64 << 20   # the writer's chunks are 64 kB; h5repack's default is 1 MB
 
 
 def _h5py():
@@ -556,6 +557,9 @@ class RecordingReader:
                 raise self._error(name, f"expected text, found {dtype}")
         elif kind is not None and (dtype.kind not in _KINDS[kind] or dtype.fields is not None or dtype.subdtype):
             raise self._error(name, f"expected {_TYPE_NAMES[kind]}, found {dtype}")
+        chunk_bytes = math.prod(ds.chunks) * dtype.itemsize if ds.chunks else 0
+        if chunk_bytes > MAX_CHUNK_BYTES:  # one chunk is read whole, whatever the block asked for
+            raise self._error(name, f"chunks of {chunk_bytes:,} bytes (at most {MAX_CHUNK_BYTES:,})")
         declared = math.prod(shape) * dtype.itemsize
         limit = self.file_size * (MAX_COMPRESSION if n_filters else 1)
         if declared > limit:
@@ -719,9 +723,10 @@ class RecordingReader:
             b = min(self.n_shapes, a + ROWS_PER_BLOCK)
             index = self._read(self._index, "shapes/index", a, b)
             tip = self._read(self._tip, "shapes/tip_mm", a, b).astype(float)
-            index = index.astype(np.int64) if index.dtype.kind == "i" or index.max(initial=0) < 2**63 else None
-            if index is None:
-                raise self._error("shapes/index", f"rows {a}-{b - 1}: sample numbers beyond 2**63")
+            if index.dtype.kind == "u" and index.max(initial=0) >= self._index_limit:  # also beyond int64
+                k = int(np.argmax(index >= self._index_limit))
+                raise self._error(f"shapes/index[{a + k}]", f"sample {index[k]} is not below {self._index_limit}")
+            index = index.astype(np.int64)
             seq = np.concatenate(([previous], index))
             bad = np.flatnonzero((np.diff(seq) <= 0) | (seq[1:] >= self._index_limit))
             if bad.size:
