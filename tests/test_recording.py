@@ -651,13 +651,11 @@ def test_replay_writes_the_tip_track_by_default(good, tmp_path, capsys):
     out = tmp_path / "track.csv"
     code, err = replay_cli(good, capsys, "-o", out)
     assert code == 0
-    assert f"writing the tip track (sample, time_s, depth_mm, theta0_deg, tip xyz, flags) of the shapes to {out}" in err
+    assert (f"writing the tip track (sample, time_s, depth_mm, theta0_deg, tip xyz, flags, tip_radius95_mm) of every "
+            f"shape to {out}") in err
     lines = out.read_text().splitlines()
-    header = lines[0].split(",")
-    assert header[:8] == ["sample", "time_s", "depth_mm", "theta0_deg", "tip_x_mm", "tip_y_mm", "tip_z_mm", "flags"]
-    from needleshape.estimate import ShapeResult
-    import dataclasses
-    assert ("tip_radius95_mm" in header) == ("tip_radius95_mm" in {f.name for f in dataclasses.fields(ShapeResult)})
+    assert lines[0].split(",") == ["sample", "time_s", "depth_mm", "theta0_deg", "tip_x_mm", "tip_y_mm", "tip_z_mm",
+                                   "flags", "tip_radius95_mm"]
     table = np.genfromtxt(out, delimiter=",", skip_header=1)
     with h5py.File(good) as f:
         index, tip, flags = f["shapes/index"][:], f["shapes/tip_mm"][:], f["shapes/flags"][:]
@@ -668,6 +666,9 @@ def test_replay_writes_the_tip_track_by_default(good, tmp_path, capsys):
     assert np.allclose(table[:, 1], t[index], atol=1e-6)
     assert np.allclose(table[:, 4:7], tip, atol=1e-6)
     assert np.array_equal(table[:, 7], flags) and (flags & 1).any()  # lost peaks are flagged
+    radii = []
+    replay(good, on_shape=lambda s: radii.append(s.result.tip_radius95_mm))
+    assert np.allclose(table[:, 8], radii, equal_nan=True, atol=1e-6)
     # every N-th shape
     code, _ = replay_cli(good, capsys, "-o", out, "--every", 10)
     assert code == 0
@@ -677,7 +678,7 @@ def test_replay_writes_the_tip_track_by_default(good, tmp_path, capsys):
 def test_replay_full_shapes_only_on_request(good, tmp_path, capsys):
     out = tmp_path / "shapes.csv"
     code, err = replay_cli(good, capsys, "-o", out, "--shapes", "--every", 20)
-    assert code == 0 and "full shapes" in err and "every 20th" in err
+    assert code == 0 and "full shapes" in err and "of one shape in 20 to" in err
     table = np.genfromtxt(out, delimiter=",", skip_header=1)
     assert out.read_text().splitlines()[0] == "sample,s_mm,x_mm,y_mm,z_mm"
     with h5py.File(good) as f:

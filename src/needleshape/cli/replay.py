@@ -30,8 +30,8 @@ def register(subparsers) -> None:
                     "grow with its length) and compare with the shapes published live. With -o, write the tip "
                     "track as CSV: sample (from 0), time_s (instrument), depth_mm, theta0_deg, tip_x_mm, tip_y_mm, "
                     "tip_z_mm, flags (bit mask: 1 lost_peaks, 2 depth_stale, 4 reconnected, 8 not_converged, "
-                    "16 estimation_failed, 32 implausible) and tip_radius95_mm (when the method gives one); with --shapes, the "
-                    "full shapes (sample, s_mm, x_mm, y_mm, z_mm) instead.")
+                    "16 estimation_failed, 32 implausible) and tip_radius95_mm (NaN when the method gives none); with "
+                    "--shapes, the full shapes (sample, s_mm, x_mm, y_mm, z_mm) instead.")
     rep.add_argument("recording", type=Path, help="HDF5 file written by `needleshape live --record` (or its .partial)")
     rep.add_argument("-o", "--output", type=Path, default=None, metavar="FILE.csv",
                      help="CSV to write (default: none, only the comparison is printed)")
@@ -49,16 +49,8 @@ def register(subparsers) -> None:
 
 
 # -- replay --------------------------------------------------------------------------------------------
-_TRACK_COLUMNS = "sample,time_s,depth_mm,theta0_deg,tip_x_mm,tip_y_mm,tip_z_mm,flags"
+_TRACK_COLUMNS = "sample,time_s,depth_mm,theta0_deg,tip_x_mm,tip_y_mm,tip_z_mm,flags,tip_radius95_mm"
 _SHAPE_COLUMNS = "sample,s_mm,x_mm,y_mm,z_mm"
-
-
-def _has_tip_radius() -> bool:
-    import dataclasses
-
-    from ..estimate import ShapeResult
-
-    return dataclasses.is_dataclass(ShapeResult) and any(f.name == "tip_radius95_mm" for f in dataclasses.fields(ShapeResult))
 
 
 class _Progress:
@@ -93,22 +85,19 @@ class _Progress:
 
 
 class _TrackWriter:
-    """The tip track: one CSV row per written shape."""
+    """The tip track: one CSV row per written shape (tip_radius95_mm NaN when the method gives none)."""
 
-    def __init__(self, out, radius: bool) -> None:
-        self.out, self.radius, self._rows = out, radius, []
-        out.write(_TRACK_COLUMNS + (",tip_radius95_mm" if radius else "") + "\n")
-
-    def add(self, shape) -> None:
+    def __init__(self, out) -> None:
         from ..live.pipeline import flags_to_mask
 
+        self.out, self._mask, self._rows = out, flags_to_mask, []
+        out.write(_TRACK_COLUMNS + "\n")
+
+    def add(self, shape) -> None:
         x, y, z = shape.tip_mm
-        row = (f"{shape.index},{shape.timestamp_s:.6f},{shape.depth_mm:.4f},{shape.theta0_deg:.4f},"
-               f"{x:.6f},{y:.6f},{z:.6f},{flags_to_mask(shape.flags)}")
-        if self.radius:
-            r = getattr(shape.result, "tip_radius95_mm", math.nan) if shape.result is not None else math.nan
-            row += f",{r:.6f}"
-        self._rows.append(row)
+        radius = shape.result.tip_radius95_mm if shape.result is not None else math.nan
+        self._rows.append(f"{shape.index},{shape.timestamp_s:.6f},{shape.depth_mm:.4f},{shape.theta0_deg:.4f},"
+                          f"{x:.6f},{y:.6f},{z:.6f},{self._mask(shape.flags)},{radius:.6f}")
         if len(self._rows) >= 4096:
             self.flush()
 
@@ -165,15 +154,15 @@ def _replay(args) -> int:
                   file=sys.stderr)
         writer = None
         if args.output is not None:
-            every = "" if args.every == 1 else f"every {args.every}th of "
+            which = "every shape" if args.every == 1 else f"one shape in {args.every}"
             if args.shapes:
-                what = f"the full shapes (sample, s_mm, x_mm, y_mm, z_mm; about 10 kB each) of {every}the shapes"
+                what = f"the full shapes (sample, s_mm, x_mm, y_mm, z_mm; about 10 kB each) of {which}"
             else:
-                what = f"the tip track (sample, time_s, depth_mm, theta0_deg, tip xyz, flags) of {every}the shapes"
+                what = f"the tip track (sample, time_s, depth_mm, theta0_deg, tip xyz, flags, tip_radius95_mm) of {which}"
             print(f"needleshape replay: {reader.n_samples:,} samples; writing {what} to {args.output}",
                   file=sys.stderr, flush=True)
             out = stack.enter_context(atomic_writer(args.output))  # renamed into place only if all went well
-            writer = _ShapesWriter(out) if args.shapes else _TrackWriter(out, _has_tip_radius())
+            writer = _ShapesWriter(out) if args.shapes else _TrackWriter(out)
         progress = _Progress(reader.n_samples, sys.stderr)
         stack.callback(progress.close)
         count = 0
