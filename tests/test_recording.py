@@ -13,13 +13,11 @@ import io
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import textwrap
 import time
 import weakref
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +25,8 @@ import pytest
 
 h5py = pytest.importorskip("h5py")
 
-from hypothesis import HealthCheck, given, settings
+from _fuzz import assert_held, dumps, fuzz_settings, guard, hostile_values, json_values
+from hypothesis import given
 from hypothesis import strategies as st
 
 from needleshape.cli import main as cli_main
@@ -40,7 +39,6 @@ from needleshape.live.replay import replay
 from needleshape.needle import example_needle, example_needle_path
 
 N_SAMPLES = 60
-FUZZ = int(os.environ.get("NEEDLESHAPE_FUZZ_EXAMPLES", "120"))
 
 
 @pytest.fixture(scope="module")
@@ -80,10 +78,8 @@ def record(path, needle, n=N_SAMPLES, *, close=True, capture_at=None, depth=90.0
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory, needle):
-    path = tmp_path_factory.mktemp("good") / "run.h5"
-    record(path, needle, capture_at=30)
-    return path
+def good():
+    return good_recording()
 
 
 @pytest.fixture()
@@ -93,20 +89,6 @@ def copy(good, tmp_path):
         shutil.copy(good, p)
         return p
     return make
-
-
-@contextmanager
-def deadline(seconds: float):
-    """Fail (TimeoutError) instead of hanging."""
-    def fire(signum, frame):
-        raise TimeoutError(f"no answer within {seconds} s")
-    old = signal.signal(signal.SIGALRM, fire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def replay_cli(path, capsys, *extra):
@@ -229,7 +211,7 @@ def test_hostile_recording_is_refused_in_one_line(case, copy, capsys):
     mutate, message = HOSTILE[case]
     _mutate(path, mutate)
     assert path.stat().st_size < 2_000_000  # the declared sizes are not the file's
-    with deadline(30):
+    with guard("replay"):
         with pytest.raises(NeedleShapeError) as err:  # InputFileError, or NeedleFileError for the needle
             replay(path)
         assert message in str(err.value) and str(path) in str(err.value)
@@ -285,7 +267,7 @@ def test_not_a_recording_file(kind, tmp_path, capsys):
         path.write_bytes(b"")
     elif kind == "text":
         path.write_text("not hdf5")
-    with deadline(10):
+    with guard("replay", 10):
         code, err = replay_cli(path, capsys)
     assert code == 2 and err.count("\n") == 1
     assert {"fifo": "not a regular file (a FIFO)", "folder": "not a regular file (a folder)",
@@ -312,31 +294,55 @@ def test_torn_partial_replays_its_complete_samples(copy, needle, tmp_path):
 
 
 # -- fuzz: structure and bytes ----------------------------------------------------------------------------
-FUZZ_COUNTS = {"structure": [0, 0], "bytes": [0, 0]}  # tried, held (only needleshape errors, no hang)
+# Cases and runners in the form of tests/_fuzz.py (a case holds when replay returns or raises a one-line
+# needleshape error within _fuzz.HANG_S), so that a tried/held report can count them too.
+_GOOD: list[Path] = []
+
+
+def good_recording() -> Path:
+    """The recording the fuzz cases mutate (made once per process, in a temporary folder)."""
+    if not _GOOD:
+        import atexit
+        import tempfile
+
+        folder = Path(tempfile.mkdtemp(prefix="fuzz-recording-"))
+        atexit.register(shutil.rmtree, folder, True)
+        path = folder / "run.h5"
+        record(path, example_needle(), capture_at=30)
+        _GOOD.append(path)
+    return _GOOD[0]
+
 
 _NAMES = ["raw/timestamp_s", "raw/n_channels", "raw/counts", "raw/peak_offset", "raw/peaks_nm", "raw/depth_mm",
           "raw/theta0_deg", "raw/depth_stale", "raw/reconnected", "shapes/index", "shapes/tip_mm", "events"]
 _DTYPES = ["f8", "f4", "i1", "i2", "i8", "u8", "?", "S4", "f2"]
-_json = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
-                     lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4), max_leaves=12)
 _values = st.one_of(st.integers(-2**63, 2**63 - 1), st.floats(allow_nan=True, allow_infinity=True),
                     st.sampled_from([0, -1, 2**15, 2**31, 1e300, float("nan")]))
+_json = json_values(12)
 
-_op = st.one_of(
+#: Structural mutations made with h5py: 1-4 of delete, retype, resize (up to 2**40 rows), poke a
+#: value, replace an attribute, a setting or a needle key, an event, a link (soft loop, elsewhere, external).
+STRUCTURE_CASES = st.lists(st.one_of(
     st.tuples(st.just("delete"), st.sampled_from(_NAMES)),
     st.tuples(st.just("retype"), st.sampled_from(_NAMES), st.sampled_from(_DTYPES)),
     st.tuples(st.just("resize"), st.sampled_from(_NAMES), st.sampled_from([0, 1, 5, N_SAMPLES - 1, N_SAMPLES + 7, 2**20, 2**40])),
     st.tuples(st.just("poke"), st.sampled_from(_NAMES), st.integers(0, N_SAMPLES + 10), _values),
     st.tuples(st.just("attr"), st.sampled_from(["needle", "config", "version", "format", "finished"]),
-              st.one_of(_json.map(json.dumps), st.integers(), st.binary(max_size=20), st.text(max_size=30))),
+              st.one_of(_json.map(json.dumps), hostile_values().map(dumps), st.integers(), st.binary(max_size=20),
+                        st.text(max_size=30))),
     st.tuples(st.just("config"), st.sampled_from(["ds_mm", "reference_samples", "window_nm", "kappa_c", "tissue",
                                                    "rotations", "initial_reference_nm", "theta0_deg", "fit_kappa_c",
-                                                   "depth_resolution_mm"]), _json),
-    st.tuples(st.just("needle"), st.text(max_size=12), _json),
-    st.tuples(st.just("event"), st.integers(0, 3), _json.map(json.dumps)),
+                                                   "depth_resolution_mm", "method", "max_jump_nm"]), hostile_values()),
+    st.tuples(st.just("needle"), st.text(max_size=12), hostile_values()),
+    st.tuples(st.just("event"), st.integers(0, 3), st.one_of(_json.map(json.dumps), hostile_values().map(dumps))),
     st.tuples(st.just("link"), st.sampled_from(_NAMES + ["raw", "shapes"]),
               st.sampled_from(["soft-loop", "soft-other", "external", "external-self"])),
-)
+), min_size=1, max_size=4)
+
+#: Byte mutations of the recording: 1-24 of flip a bit, set a byte, zero 64 bytes, cut the file
+#: (positions as fractions of its length).
+BYTES_CASES = st.lists(st.tuples(st.sampled_from(["flip", "set", "zero-run", "truncate"]), st.floats(0, 1),
+                                 st.integers(0, 255)), min_size=1, max_size=24)
 
 
 def _apply(f, op, path):
@@ -344,8 +350,7 @@ def _apply(f, op, path):
     if kind == "delete" and name in f:
         del f[name]
     elif kind == "retype" and name in f:
-        old = f[name]
-        shape = old.shape
+        shape = f[name].shape
         del f[name]
         f.create_dataset(name, shape=shape, dtype=op[2], maxshape=(None, *shape[1:]), chunks=True)
     elif kind == "resize" and name in f:
@@ -360,18 +365,14 @@ def _apply(f, op, path):
     elif kind == "attr":
         f.attrs[name] = op[2]
     elif kind == "config":
-        cfg = json.loads(f.attrs["config"])
-        cfg[name] = op[2]
-        f.attrs["config"] = json.dumps(cfg)
+        f.attrs["config"] = dumps({**json.loads(f.attrs["config"]), name: op[2]})
     elif kind == "needle":
         d = json.loads(f.attrs["needle"])
-        keys = list(d)
-        d[op[1] if op[1] else keys[len(op[1]) % len(keys)]] = op[2]
-        f.attrs["needle"] = json.dumps(d)
+        d[op[1] or sorted(d)[0]] = op[2]
+        f.attrs["needle"] = dumps(d)
     elif kind == "event":
-        ev = f["events"]
-        if ev.shape[0] > op[1]:
-            ev[op[1]] = op[2]
+        if f["events"].shape[0] > op[1]:
+            f["events"][op[1]] = op[2]
     elif kind == "link":
         if name in f:
             del f[name]
@@ -386,62 +387,47 @@ def _apply(f, op, path):
             f[name] = h5py.ExternalLink(str(path), "/" + name)
 
 
-def _holds(path) -> None:
-    with deadline(20):
-        try:
-            replay(path)
-        except NeedleShapeError:
-            pass
-
-
-@settings(max_examples=FUZZ, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                   HealthCheck.too_slow])
-@given(ops=st.lists(_op, min_size=1, max_size=4))
-def test_fuzz_structure_only_needleshape_errors(good, tmp_path, ops):
-    path = tmp_path / "fuzz.h5"
-    shutil.copy(good, path)
+def run_structure(ops, folder: Path) -> None:
+    path = Path(folder) / "fuzz.h5"
+    shutil.copy(good_recording(), path)
     try:
         with h5py.File(path, "r+") as f:
             for op in ops:
                 _apply(f, op, path)
     except (KeyError, ValueError, TypeError, OSError, RuntimeError):
-        pass  # h5py refused to make this one; what was made so far is still tried
-    FUZZ_COUNTS["structure"][0] += 1
-    _holds(path)
-    FUZZ_COUNTS["structure"][1] += 1
+        pass  # h5py refused to make this one; what was made so far is tried
+    replay(path)
 
 
-@settings(max_examples=FUZZ, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                   HealthCheck.too_slow])
-@given(data=st.data())
-def test_fuzz_bytes_only_needleshape_errors(good, tmp_path, data):
-    raw = bytearray(good.read_bytes())
-    n = data.draw(st.integers(1, 24), label="mutations")
-    for _ in range(n):
-        how = data.draw(st.sampled_from(["flip", "set", "truncate", "zero-run"]))
-        at = data.draw(st.integers(0, len(raw) - 1))
+def run_bytes(ops, folder: Path) -> None:
+    raw = bytearray(good_recording().read_bytes())
+    for how, where, byte in ops:
+        if not raw:
+            break
+        at = min(len(raw) - 1, int(where * len(raw)))
         if how == "flip":
-            raw[at] ^= 1 << data.draw(st.integers(0, 7))
+            raw[at] ^= 1 << (byte % 8)
         elif how == "set":
-            raw[at] = data.draw(st.sampled_from([0x00, 0xFF, 0x7F, 0x80]))
+            raw[at] = byte
         elif how == "truncate":
             del raw[max(at, 64):]
         else:
             raw[at: at + 64] = bytes(len(raw[at: at + 64]))
-        if not raw:
-            break
-    path = tmp_path / "bytes.h5"
+    path = Path(folder) / "bytes.h5"
     path.write_bytes(bytes(raw))
-    FUZZ_COUNTS["bytes"][0] += 1
-    _holds(path)
-    FUZZ_COUNTS["bytes"][1] += 1
+    replay(path)
 
 
-def test_fuzz_counts_reported():
-    """Prints tried/held per fuzz test (pytest -s); every tried file held."""
-    for name, (tried, held) in FUZZ_COUNTS.items():
-        print(f"replay fuzz {name}: {tried} tried, {held} held")
-        assert held == tried
+@fuzz_settings(120)
+@given(ops=STRUCTURE_CASES)
+def test_fuzz_structure_only_needleshape_errors(tmp_path, ops):
+    assert_held(lambda: run_structure(ops, tmp_path))
+
+
+@fuzz_settings(120)
+@given(ops=BYTES_CASES)
+def test_fuzz_bytes_only_needleshape_errors(tmp_path, ops):
+    assert_held(lambda: run_bytes(ops, tmp_path))
 
 
 # -- recordings never lose data ---------------------------------------------------------------------------
