@@ -45,6 +45,16 @@ def targets() -> dict:
         "scenario files": (input_case(scen.ORIGINALS), scen.run),
         "calibration manifests": (input_case(man.ORIGINALS, structured=False), man.run),
     }
+    import importlib.util
+
+    if importlib.util.find_spec("h5py") is not None:  # the live extra
+        try:
+            import test_recording as hdf5
+
+            out["replay of HDF5 recordings (structure)"] = (hdf5.STRUCTURE_CASES, hdf5.run_structure)
+            out["replay of HDF5 recordings (bytes)"] = (hdf5.BYTES_CASES, hdf5.run_bytes)
+        except ImportError:  # code from before the checked reader (needleshape.live.replay)
+            pass
     try:
         import test_fuzz_imaging_json as img
 
