@@ -40,7 +40,7 @@ WORKFLOWS: tuple[tuple[str, tuple[str, ...]], ...] = (
                                          "extract-needle-stereo")),
     ("live sensing", ("live", "simulate-interrogator", "replay", "bag")),
     ("simulation and evaluation", ("simulate", "evaluate", "demo")),
-    ("tools", ("bench", "docs")),
+    ("tools", ("warm-up", "bench", "docs")),
 )
 
 EXIT_CODES = (f"exit codes: {EXIT_OK} done; {EXIT_BAD_INPUT} bad input or usage (nothing written); "
