@@ -344,6 +344,40 @@ def curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_s
                 s1[j, c] = s2[j, c]
 
 
+def tip_jacobian(s_mm: np.ndarray, frames: np.ndarray, positions_mm: np.ndarray, delta_omega: np.ndarray) -> np.ndarray:
+    """First-order change of the tip for changes of the curvature profile, at a solved shape.
+
+    A change delta_omega(s) of the body curvature turns the frames by zeta(s) = int_0^s R delta_omega
+    (a left perturbation, R -> exp(hat(zeta)) R), so the tip moves by
+
+        delta r(L) = int_0^L (R(s) delta_omega(s)) x (r(L) - r(s)) ds,
+
+    evaluated here by the trapezoid rule on the shape's nodes (second order in the step).
+
+    Parameters
+    ----------
+    s_mm : ndarray, shape (N+1,)
+        Node arclengths (uniform).
+    frames : ndarray, shape (N+1, 3, 3)
+    positions_mm : ndarray, shape (N+1, 3)
+    delta_omega : ndarray, shape (K, N+1, 3)
+        K curvature changes at the nodes, body frame (1/mm per unit of each parameter).
+
+    Returns
+    -------
+    ndarray, shape (3, K)
+        d tip / d parameter (mm per unit).
+    """
+    s = np.asarray(s_mm, dtype=float)
+    h = (s[-1] - s[0]) / (s.size - 1)
+    lever = positions_mm[-1] - positions_mm  # (N+1, 3)
+    # cross[n, j] = (R_n e_j) x (r_L - r_n)
+    cross = np.cross(np.transpose(frames, (0, 2, 1)), lever[:, None, :])
+    q = np.full(s.size, h)
+    q[0] = q[-1] = 0.5 * h
+    return np.einsum("knj,njo->ok", delta_omega * q[None, :, None], cross)
+
+
 def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
     kc = np.atleast_1d(np.asarray(kappa_c, dtype=float)).reshape(-1)
     if kc.size != intrinsic.n_params:

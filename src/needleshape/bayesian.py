@@ -1,0 +1,470 @@
+"""The default shape method: a Bayesian model of the curvature profile, with an error bar.
+
+Why
+    The paper's Lie-group model assumes one curvature profile (eq. 2 plus a constant from eq. 6),
+    the interpolation method another (linear between the AAs, zero at the tip), the circular arc a
+    third. Each is right for one kind of insertion and wrong for others (docs/accuracy.md): a
+    clamped rod under a tissue load has zero curvature at its free tip, a shaft that follows the
+    path its bevel cut keeps the bevel's curvature there, a needle turned during the insertion
+    carries curvature of the other sign where it was cut before the turn. Here the profile is
+    unknown, with a prior that spans all of these, and the AA readings condition it.
+
+Model
+    In the body frame at depth L, with t = 1 - s/L, the bending curvature is
+
+        omega(s) = c_arc d(s) + c_arc' d_perp(s)                       (the path's arc)
+                 + (c_F e1 + c_F' e2) t                                  (a force at the tip)
+                 + sum_i (c_i e1 + c_i' e2) phi_i(s)                      (a load per segment)
+                 + sum_k (a_k e1 + a_k' e2) cos(k pi s / L)               (a smooth residual)
+
+    with no torsion. d(s) = [cos beta(s), sin beta(s), 0] is the bevel's direction when the tip
+    was at s (beta as :class:`needleshape.tissue.LayeredIntrinsic`: rotations of the needle turn
+    it), d_perp its normal; phi_i(s) = [(b_i - s)_+^2 - (a_i - s)_+^2] / L^2 is the moment of a
+    uniform load on the segment [a_i, b_i] of a clamped beam (segments split at tissue layer
+    boundaries and rotation depths; one segment gives eq. 2's t^2). Constant, tip force and load
+    are the three exact profiles of the small-deflection beam and of path following; the residual
+    (a Matern-like spectral series, amplitude ``residual_per_mm``, length ``residual_length_mm``)
+    stands for what they miss (foundation, large deflection, layers not told), so the posterior
+    counts model-form error. All coefficients have zero-mean Gaussian priors (:class:`Prior`);
+    the sd out of the bevel's plane is ``perpendicular`` times the in-plane one.
+
+    A reading is the curvature averaged over its grating (``grating_length_mm``; the needle is
+    straight in the guide, s < 0), plus interrogator noise (``noise_pm`` per peak, through the
+    needle's calibration matrices) and calibration error (:class:`CalibrationError`: a per-AA
+    scale and orientation error, an orientation error common to the needle's holder, an absolute
+    floor). The calibration part scales with the curvature, so its covariance is taken at the
+    reading. AA weights divide an AA's noise variance (weight 0 leaves it out).
+
+    Everything is linear-Gaussian, so the posterior of the coefficients is closed form: a
+    2m x 2m solve per sample (m AAs). The posterior mean profile is integrated by the rod's own
+    schemes (:func:`needleshape.rod.solve_kernel`: frames by the Magnus integrator, positions by
+    the corrected trapezoid); the posterior covariance goes to the tip through the shape's
+    Jacobian (:func:`needleshape.rod.tip_jacobian`) and gives ``tip_radius95_mm``
+    (:func:`needleshape.confidence.sphere_radius`).
+
+The hyperparameters (:data:`DEFAULT_PRIOR`) were set on truth model A (the Kirchhoff rod) of the
+accuracy harness with seeds apart from the reported ones; model B (path following) is held out
+(docs/accuracy.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import rod
+from .confidence import sphere_radius
+from .errors import EstimationError
+from .estimate import ShapeResult, select_aas
+
+__all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM",
+           "NOISE_PM", "bayesian_shape", "BayesianEstimator"]
+
+#: Length of a grating (mm) when the needle file does not say.
+GRATING_LENGTH_MM = 5.0
+#: Interrogator noise per peak (pm) when the caller does not say (an sm130 resolves 1 pm).
+NOISE_PM = 1.0
+_GAUSS = np.polynomial.legendre.leggauss(5)
+
+
+@dataclass(frozen=True)
+class Prior:
+    """Prior standard deviations of the curvature profile's coefficients (1/mm).
+
+    Attributes
+    ----------
+    arc_per_mm : float
+        The constant (path-following arc) term.
+    force_per_mm : float
+        The tip-force term, coefficient of (1 - s/L).
+    load_per_mm : float
+        Each segment's load term (coefficient of (1 - s/L)^2 for one segment).
+    perpendicular : float
+        Ratio of the sd of the out-of-plane (about body y at the tip) terms to the in-plane ones.
+    residual_per_mm : float
+        RMS amplitude of the smooth residual.
+    residual_length_mm : float
+        Its correlation length.
+    n_residual : int
+        Cosine terms of the residual per bending component.
+    """
+
+    name: str = "general"
+    arc_per_mm: float = 0.004
+    force_per_mm: float = 0.006
+    load_per_mm: float = 0.006
+    perpendicular: float = 1.0
+    residual_per_mm: float = 2e-4
+    residual_length_mm: float = 15.0
+    n_residual: int = 8
+
+    def __post_init__(self) -> None:
+        for k in ("arc_per_mm", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm",
+                  "residual_length_mm"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise EstimationError(f"prior: {k} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.n_residual, int) and 0 <= self.n_residual <= 64):
+            raise EstimationError(f"prior: n_residual must be an integer in [0, 64], got {self.n_residual!r}")
+
+
+@dataclass(frozen=True)
+class CalibrationError:
+    """How wrong the needle's calibration may be (1 sd), for the measurement model.
+
+    Attributes
+    ----------
+    scale : float
+        Relative scale error of each AA's curvature (the jig's groove seating, neutral axis).
+    angle_deg : float
+        Orientation error of each AA's calibration (deg).
+    common_angle_deg : float
+        Orientation error common to every AA (the holder's misalignment, deg).
+    floor_per_mm : float
+        Absolute error of each component (1/mm), e.g. the validation scatter of Table I
+        (0.014-0.043 1/m).
+
+    The defaults are the stated figures of a jig calibration like the paper's: 3 % scale, 1 deg per
+    AA, 1.5 deg common, 0.03 1/m floor. Give the figures of a validation run when there is one.
+    """
+
+    scale: float = 0.03
+    angle_deg: float = 1.0
+    common_angle_deg: float = 1.5
+    floor_per_mm: float = 3e-5
+
+    def __post_init__(self) -> None:
+        for k in ("scale", "angle_deg", "common_angle_deg", "floor_per_mm"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise EstimationError(f"calibration error: {k} must be a finite number >= 0, got {v!r}")
+
+
+#: The default prior: a mixture of two regimes, weighed per sample by their evidence (set on truth
+#: model A, docs/accuracy.md): a shaft loaded by the tissue (the load's (1 - s/L)^2 dominates, as in
+#: eq. 2) and a shaft on the arc its bevel cut (the constant dominates).
+DEFAULT_PRIOR: tuple[Prior, ...] = (
+    Prior("loaded", arc_per_mm=3e-4, force_per_mm=4e-4, load_per_mm=5e-3, perpendicular=0.34,
+          residual_per_mm=3e-4, residual_length_mm=15.0),
+    Prior("arc", arc_per_mm=4e-3, force_per_mm=3e-4, load_per_mm=3e-4, perpendicular=0.34,
+          residual_per_mm=3e-4, residual_length_mm=15.0),
+)
+DEFAULT_CALIBRATION_ERROR = CalibrationError()
+
+
+# ------------------------------------------------------------------------------------------ basis
+@dataclass(frozen=True, eq=False)
+class _Basis:
+    """The profile's basis functions (an :class:`needleshape.rod.Intrinsic`), and their prior covariance."""
+
+    depth_mm: float
+    edges: np.ndarray  # segment edges 0 = e_0 < ... < e_n = L
+    rotations: object  # tissue.Rotations or None
+    n_residual: int
+
+    @property
+    def n_segments(self) -> int:
+        return self.edges.size - 1
+
+    @property
+    def n_params(self) -> int:
+        return 2 * (2 + self.n_segments + self.n_residual)
+
+    def _beta(self, s: np.ndarray) -> np.ndarray:
+        r = self.rotations
+        if r is None or len(r) == 0:
+            return np.zeros_like(s)
+        return r.angle_at(s) - r.angle_at(self.depth_mm)
+
+    def basis(self, s_mm: np.ndarray) -> np.ndarray:
+        s = np.asarray(s_mm, dtype=float).reshape(-1)
+        L = self.depth_mm
+        out = np.zeros((self.n_params, s.size, 3))
+        # the arc: constant in the FBGs' frame at depth L. (Along the bevel's direction when each part
+        # was cut, d(s), it would jump at a rotation; an elastic shaft smooths that out, and on the
+        # Kirchhoff-rod truth the smooth arc is 5x more accurate on S-shapes, docs/accuracy.md.)
+        out[0, :, 0] = 1.0
+        out[1, :, 1] = 1.0
+        t = 1.0 - s / L
+        out[2, :, 0] = t
+        out[3, :, 1] = t
+        p = 4
+        for a, b in zip(self.edges[:-1], self.edges[1:]):
+            phi = (np.maximum(b - s, 0.0) ** 2 - np.maximum(a - s, 0.0) ** 2) / L**2
+            out[p, :, 0] = phi
+            out[p + 1, :, 1] = phi
+            p += 2
+        for k in range(1, self.n_residual + 1):
+            g = np.cos(k * math.pi * s / L)
+            out[p, :, 0] = g
+            out[p + 1, :, 1] = g
+            p += 2
+        return out
+
+    def prior_covariance(self, prior: Prior) -> np.ndarray:
+        n = self.n_params
+        cov = np.zeros((n, n))
+        q = prior.perpendicular**2
+        cov[0, 0], cov[1, 1] = prior.arc_per_mm**2, q * prior.arc_per_mm**2
+        cov[2, 2], cov[3, 3] = prior.force_per_mm**2, q * prior.force_per_mm**2
+        p = 4
+        for a, b in zip(self.edges[:-1], self.edges[1:]):
+            # a segment's load lies along the bevel's direction while the tip cut that segment
+            beta = float(self._beta(np.array([0.5 * (a + b)]))[0])
+            d = np.array([math.cos(beta), math.sin(beta)])
+            dp = np.array([-d[1], d[0]])
+            cov[p:p + 2, p:p + 2] = prior.load_per_mm**2 * (np.outer(d, d) + q * np.outer(dp, dp))
+            p += 2
+        if self.n_residual:
+            k = np.arange(1, self.n_residual + 1)
+            spec = (1.0 + (k * math.pi * prior.residual_length_mm / self.depth_mm) ** 2) ** -2
+            # the residual's variance, averaged over s, is residual_per_mm^2 (cos^2 averages to 1/2)
+            var = prior.residual_per_mm**2 * 2.0 * spec / spec.sum()
+            idx = np.arange(p, n)
+            cov[idx, idx] = np.repeat(var, 2)
+        return cov
+
+
+# ------------------------------------------------------------------------------------------ set-up
+@dataclass(frozen=True, eq=False)
+class _Setup:
+    """Everything of one depth and AA set that does not depend on the sample."""
+
+    depth_mm: float
+    aa: np.ndarray  # 0-based AA indices, arclength order
+    aa_s: np.ndarray
+    inv_w: np.ndarray  # 1 / weight per AA
+    basis: _Basis
+    grid: rod.Grid
+    prior_cov: tuple  # per mixture component: (P, P)
+    a: np.ndarray  # (2m, P): grating averages of the basis
+    pa_t: tuple  # per component: Sigma0 A^T (P, 2m)
+    apa: tuple  # per component: A Sigma0 A^T (2m, 2m)
+    noise_cov: np.ndarray  # (m, 2, 2): interrogator noise, 1/mm^2
+    stiffness: np.ndarray
+    r0: np.ndarray
+    theta0_rad: float
+
+
+def _segment_edges(depth_mm: float, tissue, rotations, theta0_deg: float) -> np.ndarray:
+    cuts = []
+    if tissue is not None and tissue.n_layers > 1:
+        cuts += list(tissue.boundary_arclengths(depth_mm, theta0_deg=theta0_deg, rotations=rotations))
+    if rotations is not None and len(rotations):
+        cuts += [float(d) for d in rotations.depths_mm]
+    cuts = sorted(c for c in set(cuts) if 1e-6 < c < depth_mm - 1e-6)
+    return np.array([0.0, *cuts, float(depth_mm)])
+
+
+def _noise_maps(needle) -> np.ndarray:
+    """Per AA the linear map from one grating's wavelength (nm) to curvature (1/mm), shape (n_aa, 2, n_channels)."""
+    from .fbg import compensation_matrix
+
+    p = compensation_matrix(needle.n_channels, needle.central_core_channel)
+    return 1e-3 * np.einsum("aij,jk->aik", needle.calibration, p)
+
+
+def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np.ndarray, *, ds_mm: float,
+                theta0_deg: float, tissue, rotations, prior: tuple, noise_pm: float,
+                grating_length_mm: float) -> _Setup:
+    if not (math.isfinite(ds_mm) and ds_mm > 0):
+        raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
+    basis = _Basis(float(depth_mm), _segment_edges(depth_mm, tissue, rotations, theta0_deg), rotations,
+                   max(p.n_residual for p in prior))
+    grid = rod.make_grid(depth_mm, ds_mm, basis)
+    cov0 = tuple(basis.prior_covariance(p) for p in prior)
+    # readings: the profile averaged over each grating (straight in the guide, s < 0; no fibre past the tip)
+    x, wts = _GAUSS
+    half = 0.5 * grating_length_mm
+    pts = np.minimum(aa_s[:, None] + half * x[None, :], depth_mm) if half > 0 else aa_s[:, None]
+    wq = wts / wts.sum() if half > 0 else np.ones(1)
+    vals = basis.basis(pts.reshape(-1)).reshape(basis.n_params, aa_s.size, -1, 3)
+    vals = np.where((pts >= 0)[None, :, :, None], vals, 0.0)
+    avg = np.einsum("pmqc,q->mcp", vals[..., :2], wq)  # (m, 2, P)
+    a = avg.reshape(2 * aa_s.size, basis.n_params)
+    maps = _noise_maps(needle)[aa]
+    noise = (noise_pm * 1e-3) ** 2 * np.einsum("aij,akj->aik", maps, maps)
+    pa_t = tuple(c @ a.T for c in cov0)
+    return _Setup(float(depth_mm), aa, aa_s, 1.0 / w, basis, grid, cov0, a, pa_t, tuple(a @ x for x in pa_t), noise,
+                  np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
+                  math.radians(theta0_deg))
+
+
+def _measurement_cov(setup: _Setup, y: np.ndarray, cal: CalibrationError) -> np.ndarray:
+    """Noise + calibration covariance of the 2m readings (AA-major), at the readings y (m, 2)."""
+    m = y.shape[0]
+    jy = np.column_stack([-y[:, 1], y[:, 0]])  # a small rotation of a reading: J y
+    sa, ra, ca = cal.scale**2, math.radians(cal.angle_deg) ** 2, math.radians(cal.common_angle_deg) ** 2
+    per = (setup.noise_cov + sa * y[:, :, None] * y[:, None, :] + ra * jy[:, :, None] * jy[:, None, :]
+           + cal.floor_per_mm**2 * np.eye(2)[None]) * setup.inv_w[:, None, None]
+    cov = ca * np.outer(jy.reshape(-1), jy.reshape(-1))
+    for j in range(m):
+        cov[2 * j:2 * j + 2, 2 * j:2 * j + 2] += per[j]
+    return cov
+
+
+def _posterior(setup: _Setup, y: np.ndarray, cal: CalibrationError):
+    """Per mixture component: posterior mean of the coefficients, Cholesky factor of the evidence's
+    covariance, and log evidence; and the components' posterior weights."""
+    noise = _measurement_cov(setup, y, cal)
+    yv = y.reshape(-1)
+    means, chols, logev = [], [], []
+    for pa_t, apa in zip(setup.pa_t, setup.apa):
+        chol = np.linalg.cholesky(apa + noise)
+        z = np.linalg.solve(chol, yv)
+        means.append(pa_t @ np.linalg.solve(chol.T, z))
+        chols.append(chol)
+        logev.append(-0.5 * float(z @ z) - float(np.log(np.diag(chol)).sum()))
+    logev = np.array(logev)
+    w = np.exp(logev - logev.max())
+    return means, chols, w / w.sum(), logev
+
+
+def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations) -> ShapeResult:
+    means, chols, weights, logev = _posterior(setup, y, cal)
+    mean = sum(wk * mk for wk, mk in zip(weights, means))
+    g = setup.grid
+    profile = np.einsum("p,pwnc->wnc", mean, g.phi)[None]
+    w_init = profile[0, 1, 0].copy()
+    w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), profile, g.h, g.n_steps, setup.stiffness, setup.r0)
+    # tip covariance of the mixture: sum_k w_k [J Sigma_k J^T + (J (c_k - c)) (J (c_k - c))^T], with
+    # Sigma_k = Sigma0_k - Sigma0_k A^T S_k^-1 A Sigma0_k
+    jac = rod.tip_jacobian(g.s_mm, frames, pos, g.phi[:, 1])
+    cov = np.zeros((3, 3))
+    for wk, mk, chol, c0, pa_t in zip(weights, means, chols, setup.prior_cov, setup.pa_t):
+        if wk < 1e-12:
+            continue
+        half = np.linalg.solve(chol, (jac @ pa_t).T)
+        d = jac @ (mk - mean)
+        cov += wk * (jac @ c0 @ jac.T - half.T @ half + np.outer(d, d))
+    radius = sphere_radius(cov)
+    r = setup.a @ mean - y.reshape(-1)
+    msg = "posterior mean" + (f"; {note}" if note else "")
+    res = ShapeResult("bayesian", setup.depth_mm, g.s_mm, pos, frames, w, w_init, np.empty(0), mean, r,
+                      0.5 * float(r @ r), 0, True, setup.aa, setup.aa_s, y, setup.theta0_rad, msg, w,
+                      None, radius)
+    if rotations is not None and len(rotations):
+        from .tissue import to_insertion_frame
+
+        res = to_insertion_frame(res, rotations)
+    return res
+
+
+def _check_options(noise_pm, grating_length_mm, prior, calibration_error):
+    if not (isinstance(noise_pm, (int, float)) and math.isfinite(noise_pm) and noise_pm >= 0):
+        raise EstimationError(f"noise_pm must be a finite number >= 0, got {noise_pm!r}")
+    if not (isinstance(grating_length_mm, (int, float)) and math.isfinite(grating_length_mm) and grating_length_mm >= 0):
+        raise EstimationError(f"grating_length_mm must be a finite number >= 0, got {grating_length_mm!r}")
+    prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
+    if not prior or not all(isinstance(p, Prior) for p in prior):
+        raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture)")
+    return prior
+    if not isinstance(calibration_error, CalibrationError):
+        raise EstimationError(f"calibration_error must be a bayesian.CalibrationError, got {type(calibration_error).__name__}")
+
+
+def _readings(needle, curvatures, depth_mm, weights):
+    idx, s, w = select_aas(needle, depth_mm, weights)
+    kappa = np.asarray(curvatures, dtype=float)
+    if kappa.shape != (needle.n_aa, 2):
+        raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
+    y = kappa[idx]
+    good = np.isfinite(y).all(axis=1)
+    if not good.any():
+        raise EstimationError(f"no usable active area at depth {depth_mm} mm: every inserted AA has a lost peak")
+    note = "" if good.all() else f"AA {', '.join(str(i + 1) for i in idx[~good])} left out (lost peak)"
+    if np.abs(y[good]).max(initial=0.0) > 1.0:
+        raise EstimationError(f"curvatures of {np.abs(y[good]).max():.3g} 1/mm (a radius under 1 mm): not a needle's")
+    return idx[good], s[good], w[good], np.ascontiguousarray(y[good]), note
+
+
+def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
+                   weights=None, tissue=None, rotations=None, noise_pm: float = NOISE_PM,
+                   grating_length_mm: float = GRATING_LENGTH_MM, prior=DEFAULT_PRIOR,
+                   calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR) -> ShapeResult:
+    """Shape and error bar from the posterior of the curvature profile (module docstring).
+
+    Parameters
+    ----------
+    needle : Needle
+    curvatures : array_like, shape (n_aa, 2)
+        Measured (omega_1, omega_2) per AA in 1/mm (NaN rows: lost peaks, left out).
+    depth_mm : float
+        Insertion depth L.
+    theta0_deg : float
+        Initial rotation, R(0) = Rot_x(theta0).
+    ds_mm : float
+        Integration step of the shape.
+    weights : array_like, shape (n_aa,), optional
+        Relative inverse noise variances of the AAs (default the needle's, else equal; 0 leaves out).
+    tissue : needleshape.tissue.Tissue, optional
+        Its layer boundaries split the load into one term per layer.
+    rotations : needleshape.tissue.Rotations, optional
+        Needle rotations: they turn the bevel's direction and split the load; the shape is
+        returned in the insertion frame (as :func:`needleshape.tissue.to_insertion_frame`).
+    noise_pm : float
+        Interrogator noise per peak (pm) of the reading (an average of n samples: noise / sqrt(n)).
+    grating_length_mm : float
+        Length over which each AA averages the curvature (0: a point).
+    prior : Prior
+    calibration_error : CalibrationError
+
+    Returns
+    -------
+    ShapeResult
+        ``method`` "bayesian"; ``eta`` the posterior mean coefficients; ``tip_radius95_mm`` the
+        95 % sphere of the tip.
+
+    Raises
+    ------
+    DepthError
+        Depth <= 0, beyond the needle, or no AA inserted.
+    EstimationError
+        Wrong shapes, no usable AA, bad options.
+    """
+    prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error)
+    idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
+    setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
+                        rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm)
+    return _shape(setup, needle, y, calibration_error, note, rotations)
+
+
+class BayesianEstimator:
+    """The stream of :func:`bayesian_shape`: each depth's (and AA set's) set-up is prepared once.
+
+    Parameters are the keyword options of :func:`bayesian_shape`, plus ``cache_size`` (set-ups kept).
+    """
+
+    def __init__(self, needle, *, theta0_deg: float = 0.0, ds_mm: float = 0.5, weights=None, tissue=None,
+                 rotations=None, noise_pm: float = NOISE_PM, grating_length_mm: float = GRATING_LENGTH_MM,
+                 prior=DEFAULT_PRIOR, calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR,
+                 cache_size: int = 64) -> None:
+        prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error)
+        self.needle = needle
+        self.rotations = rotations
+        self.calibration_error = calibration_error
+        self._weights = weights
+        self._kw = dict(ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue, rotations=rotations, prior=prior,
+                        noise_pm=noise_pm, grating_length_mm=grating_length_mm)
+        self._setups: OrderedDict[tuple, _Setup] = OrderedDict()
+        self._cache_size = int(cache_size)
+
+    def update(self, curvatures, depth_mm: float) -> ShapeResult:
+        """The shape of one sample."""
+        idx, s, w, y, note = _readings(self.needle, curvatures, depth_mm, self._weights)
+        key = (round(float(depth_mm), 6), idx.tobytes())
+        setup = self._setups.get(key)
+        if setup is None:
+            setup = _make_setup(self.needle, depth_mm, idx, s, w, **self._kw)
+            self._setups[key] = setup
+            if len(self._setups) > self._cache_size:
+                self._setups.popitem(last=False)
+        else:
+            self._setups.move_to_end(key)
+        return _shape(setup, self.needle, y, self.calibration_error, note, self.rotations)
+
+    def reset(self) -> None:
+        """Nothing carries over between samples (the posterior is closed form); kept for the stream protocol."""
