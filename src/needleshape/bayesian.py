@@ -54,9 +54,10 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from . import rod
-from .confidence import sphere_radius
+from .confidence import radius95_kernel_args, radius_kernel
 from .errors import EstimationError
 from .estimate import ShapeResult, select_aas
 
@@ -85,7 +86,10 @@ class Prior:
     perpendicular : float
         Ratio of the sd of the out-of-plane (about body y at the tip) terms to the in-plane ones.
     residual_per_mm : float
-        RMS amplitude of the smooth residual.
+        RMS amplitude of the smooth residual (an absolute floor, 1/mm).
+    residual_relative : float
+        ... plus this fraction of the largest curvature read (model-form error grows with the load);
+        the two add in quadrature.
     residual_length_mm : float
         Its correlation length.
     n_residual : int
@@ -98,11 +102,12 @@ class Prior:
     load_per_mm: float = 0.006
     perpendicular: float = 1.0
     residual_per_mm: float = 2e-4
+    residual_relative: float = 0.0
     residual_length_mm: float = 15.0
     n_residual: int = 8
 
     def __post_init__(self) -> None:
-        for k in ("arc_per_mm", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm",
+        for k in ("arc_per_mm", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
                   "residual_length_mm"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -153,6 +158,12 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
           residual_per_mm=3e-4, residual_length_mm=15.0),
 )
 DEFAULT_CALIBRATION_ERROR = CalibrationError()
+#: The residual's amplitude in the error bar, relative to the prior's. The prior's residual is set
+#: for the shape (a flexible profile where no AA is); as an error model it is pessimistic (95 % spheres
+#: holding 100 % of the tips, 5x the median error, on truth model A). 0.3 was set on truth model A's
+#: training cases (seed 100): 99 % coverage and 2.8x the median error there; docs/accuracy.md shows
+#: the held-out figures.
+ERROR_BAR_RESIDUAL_SCALE = 0.3
 
 
 # ------------------------------------------------------------------------------------------ basis
@@ -204,7 +215,8 @@ class _Basis:
             p += 2
         return out
 
-    def prior_covariance(self, prior: Prior) -> np.ndarray:
+    def prior_covariance(self, prior: Prior) -> tuple[np.ndarray, np.ndarray]:
+        """The physical terms' covariance, and the residual's for a unit RMS amplitude."""
         n = self.n_params
         cov = np.zeros((n, n))
         q = prior.perpendicular**2
@@ -218,20 +230,24 @@ class _Basis:
             dp = np.array([-d[1], d[0]])
             cov[p:p + 2, p:p + 2] = prior.load_per_mm**2 * (np.outer(d, d) + q * np.outer(dp, dp))
             p += 2
+        res = np.zeros((n, n))
         if self.n_residual:
             k = np.arange(1, self.n_residual + 1)
             spec = (1.0 + (k * math.pi * prior.residual_length_mm / self.depth_mm) ** 2) ** -2
-            # the residual's variance, averaged over s, is residual_per_mm^2 (cos^2 averages to 1/2)
-            var = prior.residual_per_mm**2 * 2.0 * spec / spec.sum()
+            # unit variance averaged over s (cos^2 averages to 1/2)
             idx = np.arange(p, n)
-            cov[idx, idx] = np.repeat(var, 2)
-        return cov
+            res[idx, idx] = np.repeat(2.0 * spec / spec.sum(), 2)
+        return cov, res
 
 
 # ------------------------------------------------------------------------------------------ set-up
 @dataclass(frozen=True, eq=False)
 class _Setup:
-    """Everything of one depth and AA set that does not depend on the sample."""
+    """Everything of one depth and AA set that does not depend on the sample.
+
+    Mixture components are stacked on the first axis (K); each prior covariance is a physical part
+    plus the residual's part for a unit amplitude, scaled per sample.
+    """
 
     depth_mm: float
     aa: np.ndarray  # 0-based AA indices, arclength order
@@ -239,10 +255,15 @@ class _Setup:
     inv_w: np.ndarray  # 1 / weight per AA
     basis: _Basis
     grid: rod.Grid
-    prior_cov: tuple  # per mixture component: (P, P)
     a: np.ndarray  # (2m, P): grating averages of the basis
-    pa_t: tuple  # per component: Sigma0 A^T (P, 2m)
-    apa: tuple  # per component: A Sigma0 A^T (2m, 2m)
+    c_phys: np.ndarray  # (K, P, P)
+    c_res: np.ndarray  # (K, P, P)
+    pa_phys: np.ndarray  # (K, P, 2m): Sigma0 A^T
+    pa_res: np.ndarray
+    apa_phys: np.ndarray  # (K, 2m, 2m): A Sigma0 A^T
+    apa_res: np.ndarray
+    res_floor2: np.ndarray  # (K,): residual_per_mm^2
+    res_rel2: np.ndarray  # (K,): residual_relative^2
     noise_cov: np.ndarray  # (m, 2, 2): interrogator noise, 1/mm^2
     stiffness: np.ndarray
     r0: np.ndarray
@@ -287,63 +308,149 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     a = avg.reshape(2 * aa_s.size, basis.n_params)
     maps = _noise_maps(needle)[aa]
     noise = (noise_pm * 1e-3) ** 2 * np.einsum("aij,akj->aik", maps, maps)
-    pa_t = tuple(c @ a.T for c in cov0)
-    return _Setup(float(depth_mm), aa, aa_s, 1.0 / w, basis, grid, cov0, a, pa_t, tuple(a @ x for x in pa_t), noise,
+    c_phys = np.array([c for c, _ in cov0])
+    c_res = np.array([r for _, r in cov0])
+    pa_phys, pa_res = c_phys @ a.T, c_res @ a.T
+    return _Setup(float(depth_mm), aa, aa_s, 1.0 / w, basis, grid, np.ascontiguousarray(a), c_phys, c_res,
+                  pa_phys, pa_res, a @ pa_phys, a @ pa_res, np.array([p.residual_per_mm**2 for p in prior]),
+                  np.array([p.residual_relative**2 for p in prior]), np.ascontiguousarray(noise),
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
                   math.radians(theta0_deg))
 
 
-def _measurement_cov(setup: _Setup, y: np.ndarray, cal: CalibrationError) -> np.ndarray:
-    """Noise + calibration covariance of the 2m readings (AA-major), at the readings y (m, 2)."""
+# ------------------------------------------------------------------------------------------ kernel
+@njit(cache=True)
+def _chol_solve_lower(chol, b):
+    # forward substitution L x = b, b (n,) or (n, k)
+    n = chol.shape[0]
+    x = b.copy()
+    for i in range(n):
+        for j in range(i):
+            x[i] -= chol[i, j] * x[j]
+        x[i] /= chol[i, i]
+    return x
+
+
+@njit(cache=True)
+def _chol_solve_upper(chol, b):
+    # back substitution L^T x = b
+    n = chol.shape[0]
+    x = b.copy()
+    for i in range(n - 1, -1, -1):
+        for j in range(i + 1, n):
+            x[i] -= chol[j, i] * x[j]
+        x[i] /= chol[i, i]
+    return x
+
+
+@njit(cache=True)
+def _measurement_cov(y, noise, inv_w, cal):
+    """Noise + calibration covariance of the 2m readings (AA-major), at the readings y (m, 2).
+
+    cal = [scale^2, angle^2, common angle^2 (rad^2), floor^2 (1/mm^2)]; a small rotation of a
+    reading y is J y = [-y2, y1].
+    """
     m = y.shape[0]
-    jy = np.column_stack([-y[:, 1], y[:, 0]])  # a small rotation of a reading: J y
-    sa, ra, ca = cal.scale**2, math.radians(cal.angle_deg) ** 2, math.radians(cal.common_angle_deg) ** 2
-    per = (setup.noise_cov + sa * y[:, :, None] * y[:, None, :] + ra * jy[:, :, None] * jy[:, None, :]
-           + cal.floor_per_mm**2 * np.eye(2)[None]) * setup.inv_w[:, None, None]
-    cov = ca * np.outer(jy.reshape(-1), jy.reshape(-1))
+    cov = np.zeros((2 * m, 2 * m))
     for j in range(m):
-        cov[2 * j:2 * j + 2, 2 * j:2 * j + 2] += per[j]
+        ja0, ja1 = -y[j, 1], y[j, 0]
+        for l in range(m):
+            jb0, jb1 = -y[l, 1], y[l, 0]
+            cov[2 * j, 2 * l] += cal[2] * ja0 * jb0
+            cov[2 * j, 2 * l + 1] += cal[2] * ja0 * jb1
+            cov[2 * j + 1, 2 * l] += cal[2] * ja1 * jb0
+            cov[2 * j + 1, 2 * l + 1] += cal[2] * ja1 * jb1
+        jy = (ja0, ja1)
+        for a in range(2):
+            for b in range(2):
+                v = noise[j, a, b] + cal[0] * y[j, a] * y[j, b] + cal[1] * jy[a] * jy[b]
+                if a == b:
+                    v += cal[3]
+                cov[2 * j + a, 2 * j + b] += v * inv_w[j]
     return cov
 
 
-def _posterior(setup: _Setup, y: np.ndarray, cal: CalibrationError):
-    """Per mixture component: posterior mean of the coefficients, Cholesky factor of the evidence's
-    covariance, and log evidence; and the components' posterior weights."""
-    noise = _measurement_cov(setup, y, cal)
-    yv = y.reshape(-1)
-    means, chols, logev = [], [], []
-    for pa_t, apa in zip(setup.pa_t, setup.apa):
-        chol = np.linalg.cholesky(apa + noise)
-        z = np.linalg.solve(chol, yv)
-        means.append(pa_t @ np.linalg.solve(chol.T, z))
-        chols.append(chol)
-        logev.append(-0.5 * float(z @ z) - float(np.log(np.diag(chol)).sum()))
-    logev = np.array(logev)
+@njit(cache=True)
+def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2, res_rel2, scale2):
+    """Per mixture component: posterior mean (K, P), Cholesky factors (K, 2m, 2m), weights (K,)."""
+    k_n, p_n, m2 = pa_phys.shape
+    ymax = 0.0
+    for v in y.ravel():
+        ymax = max(ymax, abs(v))
+    meas = _measurement_cov(y, noise, inv_w, cal)
+    yv = y.ravel().copy()
+    means = np.zeros((k_n, p_n))
+    chols = np.zeros((k_n, m2, m2))
+    logev = np.zeros(k_n)
+    var = np.zeros(k_n)
+    for k in range(k_n):
+        var[k] = scale2 * (res_floor2[k] + res_rel2[k] * ymax * ymax)
+        s = apa_phys[k] + var[k] * apa_res[k] + meas
+        chol = np.linalg.cholesky(s)
+        z = _chol_solve_lower(chol, yv)
+        alpha = _chol_solve_upper(chol, z)
+        means[k] = (pa_phys[k] + var[k] * pa_res[k]) @ alpha
+        chols[k] = chol
+        ld = 0.0
+        for i in range(m2):
+            ld += math.log(chol[i, i])
+        logev[k] = -0.5 * (z @ z) - ld
     w = np.exp(logev - logev.max())
-    return means, chols, w / w.sum(), logev
+    return means, chols, w / w.sum(), var
+
+
+@njit(cache=True)
+def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
+                  bar_scale2, phi, h, n_steps, b, r0):
+    """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture."""
+    means, chols, wts, var = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
+                                        res_rel2, 1.0)
+    k_n, p_n = means.shape
+    mean = np.zeros(p_n)
+    for k in range(k_n):
+        mean += wts[k] * means[k]
+    # the profile on the grid: one basis function for the rod (u = omega - omega_0 stays 0)
+    n1 = n_steps + 1
+    prof = np.zeros((1, 4, n1, 3))
+    for p in range(p_n):
+        c = mean[p]
+        if c == 0.0:
+            continue
+        for q in range(4):
+            for i in range(n1):
+                prof[0, q, i, 0] += c * phi[p, q, i, 0]
+                prof[0, q, i, 1] += c * phi[p, q, i, 1]
+    w_init = prof[0, 1, 0].copy()
+    w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), prof, h, n_steps, b, r0)
+    jac = rod.tip_jacobian_kernel(h, frames, pos, phi[:, 1])
+    # the error bar's residual amplitude, and tip covariance sum_k w_k [J Sigma_k J^T + d d^T]
+    if bar_scale2 != 1.0:
+        means, chols, wts, var = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
+                                            res_rel2, bar_scale2)
+    cov = np.zeros((3, 3))
+    for k in range(k_n):
+        if wts[k] < 1e-12:
+            continue
+        c0 = c_phys[k] + var[k] * c_res[k]
+        jpa = jac @ (pa_phys[k] + var[k] * pa_res[k])  # (3, 2m)
+        half = _chol_solve_lower(chols[k], np.ascontiguousarray(jpa.T))
+        d = jac @ (means[k] - mean)
+        cov += wts[k] * (jac @ c0 @ jac.T - half.T @ half + np.outer(d, d))
+    return mean, w, frames, pos, cov
 
 
 def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations) -> ShapeResult:
-    means, chols, weights, logev = _posterior(setup, y, cal)
-    mean = sum(wk * mk for wk, mk in zip(weights, means))
     g = setup.grid
-    profile = np.einsum("p,pwnc->wnc", mean, g.phi)[None]
-    w_init = profile[0, 1, 0].copy()
-    w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), profile, g.h, g.n_steps, setup.stiffness, setup.r0)
-    # tip covariance of the mixture: sum_k w_k [J Sigma_k J^T + (J (c_k - c)) (J (c_k - c))^T], with
-    # Sigma_k = Sigma0_k - Sigma0_k A^T S_k^-1 A Sigma0_k
-    jac = rod.tip_jacobian(g.s_mm, frames, pos, g.phi[:, 1])
-    cov = np.zeros((3, 3))
-    for wk, mk, chol, c0, pa_t in zip(weights, means, chols, setup.prior_cov, setup.pa_t):
-        if wk < 1e-12:
-            continue
-        half = np.linalg.solve(chol, (jac @ pa_t).T)
-        d = jac @ (mk - mean)
-        cov += wk * (jac @ c0 @ jac.T - half.T @ half + np.outer(d, d))
-    radius = sphere_radius(cov)
+    calv = np.array([cal.scale**2, math.radians(cal.angle_deg) ** 2, math.radians(cal.common_angle_deg) ** 2,
+                     cal.floor_per_mm**2])
+    mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
+                                              setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
+                                              setup.res_floor2, setup.res_rel2, ERROR_BAR_RESIDUAL_SCALE**2,
+                                              g.phi, g.h, g.n_steps, setup.stiffness, setup.r0)
+    radius = float(radius_kernel(cov, *radius95_kernel_args()))
     r = setup.a @ mean - y.reshape(-1)
     msg = "posterior mean" + (f"; {note}" if note else "")
-    res = ShapeResult("bayesian", setup.depth_mm, g.s_mm, pos, frames, w, w_init, np.empty(0), mean, r,
+    res = ShapeResult("bayesian", setup.depth_mm, g.s_mm, pos, frames, w, w[0].copy(), np.empty(0), mean, r,
                       0.5 * float(r @ r), 0, True, setup.aa, setup.aa_s, y, setup.theta0_rad, msg, w,
                       None, radius)
     if rotations is not None and len(rotations):
@@ -361,13 +468,13 @@ def _check_options(noise_pm, grating_length_mm, prior, calibration_error):
     prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
     if not prior or not all(isinstance(p, Prior) for p in prior):
         raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture)")
-    return prior
     if not isinstance(calibration_error, CalibrationError):
         raise EstimationError(f"calibration_error must be a bayesian.CalibrationError, got {type(calibration_error).__name__}")
+    return prior
 
 
-def _readings(needle, curvatures, depth_mm, weights):
-    idx, s, w = select_aas(needle, depth_mm, weights)
+def _readings(needle, curvatures, depth_mm, weights, selected=None):
+    idx, s, w = select_aas(needle, depth_mm, weights) if selected is None else selected
     kappa = np.asarray(curvatures, dtype=float)
     if kappa.shape != (needle.n_aa, 2):
         raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
@@ -450,12 +557,20 @@ class BayesianEstimator:
         self._kw = dict(ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue, rotations=rotations, prior=prior,
                         noise_pm=noise_pm, grating_length_mm=grating_length_mm)
         self._setups: OrderedDict[tuple, _Setup] = OrderedDict()
+        self._selected: dict = {}  # depth -> select_aas(...)
         self._cache_size = int(cache_size)
 
     def update(self, curvatures, depth_mm: float) -> ShapeResult:
         """The shape of one sample."""
-        idx, s, w, y, note = _readings(self.needle, curvatures, depth_mm, self._weights)
-        key = (round(float(depth_mm), 6), idx.tobytes())
+        depth_key = round(float(depth_mm), 6) if isinstance(depth_mm, (int, float, np.floating)) else None
+        selected = self._selected.get(depth_key)
+        if selected is None:
+            selected = select_aas(self.needle, depth_mm, self._weights)
+            if len(self._selected) > self._cache_size:
+                self._selected.clear()
+            self._selected[depth_key] = selected
+        idx, s, w, y, note = _readings(self.needle, curvatures, depth_mm, self._weights, selected)
+        key = (depth_key, idx.tobytes())
         setup = self._setups.get(key)
         if setup is None:
             setup = _make_setup(self.needle, depth_mm, idx, s, w, **self._kw)

@@ -19,9 +19,10 @@ import math
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from scipy.stats import chi2
 
-__all__ = ["sphere_radius", "chi2_quantile"]
+__all__ = ["sphere_radius", "chi2_quantile", "radius_kernel", "radius95_kernel_args"]
 
 _H = np.linspace(1.0, 3.0, 401)
 
@@ -29,6 +30,11 @@ _H = np.linspace(1.0, 3.0, 401)
 @lru_cache(maxsize=8)
 def _table(p: float) -> np.ndarray:
     return chi2.ppf(p, _H)
+
+
+def radius95_kernel_args() -> tuple[np.ndarray, np.ndarray]:
+    """(dof grid, chi-square 95 % quantiles) for :func:`radius_kernel`."""
+    return _H, _table(0.95)
 
 
 def chi2_quantile(p: float, dof: float) -> float:
@@ -51,18 +57,52 @@ def sphere_radius(covariance: np.ndarray, p: float = 0.95) -> float:
     float
         The radius (0 for a zero covariance; NaN for a non-finite one).
     """
-    s = np.asarray(covariance, dtype=float)
-    if not np.all(np.isfinite(s)):
-        return math.nan
-    lam = np.clip(np.linalg.eigvalsh(0.5 * (s + s.T)), 0.0, None)
-    c1 = float(lam.sum())
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"probability must lie in (0, 1), got {p}")
+    s = np.zeros((3, 3))
+    c = np.asarray(covariance, dtype=float)
+    if c.ndim != 2 or c.shape[0] != c.shape[1] or c.shape[0] > 3:
+        raise ValueError(f"covariance must be a square matrix of size <= 3, got shape {c.shape}")
+    s[: c.shape[0], : c.shape[0]] = c
+    return float(radius_kernel(s, _H, _table(float(p))))
+
+
+@njit(cache=True)
+def _eig3(a):
+    # eigenvalues of a symmetric 3x3 matrix (trigonometric closed form)
+    p1 = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    if p1 == 0.0:
+        return a[0, 0], a[1, 1], a[2, 2]
+    p2 = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2 + 2.0 * p1
+    pp = math.sqrt(p2 / 6.0)
+    b00, b11, b22 = (a[0, 0] - q) / pp, (a[1, 1] - q) / pp, (a[2, 2] - q) / pp
+    b01, b02, b12 = a[0, 1] / pp, a[0, 2] / pp, a[1, 2] / pp
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    r = min(max(r, -1.0), 1.0)
+    phi = math.acos(r) / 3.0
+    e1 = q + 2.0 * pp * math.cos(phi)
+    e3 = q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+    return e1, 3.0 * q - e1 - e3, e3
+
+
+@njit(cache=True)
+def radius_kernel(cov, h_grid, q_table):
+    """:func:`sphere_radius` of a (3, 3) covariance with the chi-square table of one p (compiled)."""
+    for i in range(3):
+        for j in range(3):
+            if not math.isfinite(cov[i, j]):
+                return math.nan
+    a = 0.5 * (cov + cov.T)
+    e = _eig3(a)
+    l1, l2, l3 = max(e[0], 0.0), max(e[1], 0.0), max(e[2], 0.0)
+    c1 = l1 + l2 + l3
     if c1 <= 0.0:
         return 0.0
-    lam = lam / c1  # scale-free moments
-    c2 = float(lam @ lam)
-    c3 = float(lam @ (lam * lam))
+    l1, l2, l3 = l1 / c1, l2 / c1, l3 / c1
+    c2 = l1 * l1 + l2 * l2 + l3 * l3
+    c3 = l1**3 + l2**3 + l3**3
     b = c3 / c2
     h = min(max(c2**3 / c3**2, 1.0), 3.0)
-    a = 1.0 - b * h
-    q = a + b * (chi2_quantile(p, h) if 0.0 < p < 1.0 and h <= 3.0 else float(chi2.ppf(p, h)))
+    q = b * np.interp(h, h_grid, q_table) + 1.0 - b * h
     return math.sqrt(max(q, 0.0) * c1)

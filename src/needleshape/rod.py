@@ -370,12 +370,34 @@ def tip_jacobian(s_mm: np.ndarray, frames: np.ndarray, positions_mm: np.ndarray,
     """
     s = np.asarray(s_mm, dtype=float)
     h = (s[-1] - s[0]) / (s.size - 1)
-    lever = positions_mm[-1] - positions_mm  # (N+1, 3)
-    # cross[n, j] = (R_n e_j) x (r_L - r_n)
-    cross = np.cross(np.transpose(frames, (0, 2, 1)), lever[:, None, :])
-    q = np.full(s.size, h)
-    q[0] = q[-1] = 0.5 * h
-    return np.einsum("knj,njo->ok", delta_omega * q[None, :, None], cross)
+    return tip_jacobian_kernel(h, np.ascontiguousarray(frames, dtype=float), np.ascontiguousarray(positions_mm, dtype=float),
+                               np.ascontiguousarray(delta_omega, dtype=float))
+
+
+@njit(cache=True)
+def tip_jacobian_kernel(h, frames, pos, dw):
+    """:func:`tip_jacobian` on a uniform grid of step ``h`` (compiled)."""
+    n1 = pos.shape[0]
+    k_n = dw.shape[0]
+    out = np.zeros((3, k_n))
+    tip0, tip1, tip2 = pos[n1 - 1, 0], pos[n1 - 1, 1], pos[n1 - 1, 2]
+    cross = np.empty((3, 3))
+    for n in range(n1):
+        q = 0.5 * h if n == 0 or n == n1 - 1 else h
+        l0, l1, l2 = tip0 - pos[n, 0], tip1 - pos[n, 1], tip2 - pos[n, 2]
+        for j in range(3):
+            # (R e_j) x lever
+            a0, a1, a2 = frames[n, 0, j], frames[n, 1, j], frames[n, 2, j]
+            cross[j, 0] = a1 * l2 - a2 * l1
+            cross[j, 1] = a2 * l0 - a0 * l2
+            cross[j, 2] = a0 * l1 - a1 * l0
+        for k in range(k_n):
+            d0, d1, d2 = dw[k, n, 0] * q, dw[k, n, 1] * q, dw[k, n, 2] * q
+            if d0 == 0.0 and d1 == 0.0 and d2 == 0.0:
+                continue
+            for o in range(3):
+                out[o, k] += d0 * cross[0, o] + d1 * cross[1, o] + d2 * cross[2, o]
+    return out
 
 
 def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
