@@ -175,7 +175,9 @@ def test_swapped_recordings_do_not_converge_exit_3_and_still_write(tmp_path, cap
     needle, rec, ref = default_example()
     out = tmp_path / "shape.csv"
     # the insertion given as the reference and the reference as the insertion
-    code, _, err = run(["sense", ref, "--needle", needle, "--reference", rec, "--depth", "90", "-o", out], capsys)
+    # (the lie-group fit: its kappa_c >= 0 cannot follow a needle bent the wrong way)
+    code, _, err = run(["sense", ref, "--needle", needle, "--reference", rec, "--depth", "90", "-o", out,
+                        "--method", "lie-group"], capsys)
     assert code == EXIT_NOT_CONVERGED == 3
     assert out.read_text().startswith("s_mm,x_mm,y_mm,z_mm\n")
     assert len(err.strip().splitlines()) == 1 and "did not converge" in err and "exit code 3" in err

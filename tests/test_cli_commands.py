@@ -115,7 +115,7 @@ def test_fit_theta0_writes_the_shapes_at_the_fitted_theta0(tmp_path, capsys):
     b, _, tb = _trial(tmp_path, needle, 2.0, "b")
     out = tmp_path / "fit"
     code, text, err = run(["fit-theta0", a, b, "--needle", npath, "--reference", ref, "--depth", "90",
-                           "--truth", ta, tb, "-o", out], capsys)
+                           "--truth", ta, tb, "-o", out, "--method", "lie-group"], capsys)
     assert code == 0, err
     fits = json.loads((out / "theta0.json").read_text())
     assert [t["shape"] for t in fits["trials"]] == ["shape_01.csv", "shape_02.csv"]

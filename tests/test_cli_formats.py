@@ -9,6 +9,7 @@ import pytest
 from needleshape import evaluate
 from needleshape.cli import main
 from needleshape.cli.sense import default_example
+from needleshape.methods import DEFAULT_METHOD
 
 
 def run(argv, capsys):
@@ -50,7 +51,7 @@ def test_npz_and_mat_hold_the_csv_table(tmp_path, capsys, csv_shape):
     assert m["xyz_mm"].shape == (s.size, 3) and m["s_mm"].shape == (s.size, 1)  # MATLAB columns
     np.testing.assert_allclose(m["xyz_mm"], p, atol=1e-6)
     np.testing.assert_allclose(m["curvature_per_mm"], z["curvature_per_mm"])
-    assert m["depth_mm"].item() == 90.0 and m["converged"].item() == 1 and str(m["method"][0]) == "lie-group"
+    assert m["depth_mm"].item() == 90.0 and m["converged"].item() == 1 and str(m["method"][0]) == DEFAULT_METHOD
 
 
 def test_hdf5_with_units_and_a_clear_message_without_h5py(tmp_path, capsys, monkeypatch, csv_shape):

@@ -24,7 +24,8 @@ def test_sense_on_the_bundled_example(tmp_path, capsys):
     needle, rec, ref = default_example()
     out = tmp_path / "shape.csv"
     pj = tmp_path / "p.json"
-    code, _, err = run(["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out), "--params-json", str(pj)], capsys)
+    code, _, err = run(["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90", "-o", str(out), "--params-json", str(pj),
+                        "--method", "lie-group"], capsys)
     assert code == 0, err
     table = np.loadtxt(out, delimiter=",", skiprows=1)
     assert out.read_text().splitlines()[0] == "s_mm,x_mm,y_mm,z_mm"
@@ -34,7 +35,7 @@ def test_sense_on_the_bundled_example(tmp_path, capsys):
     assert params["converged"] and params["aa_used"] == [1, 2, 3]
     # the example was generated with kc = 0.0017 1/mm and theta0 = 1.3 deg
     assert params["kappa_c_per_mm"][0] == pytest.approx(0.0017, rel=0.05)
-    unc = params["uncertainty"]  # 3 AAs: 6 components for 4 parameters, so sigma comes from the residuals
+    unc = params["noise_uncertainty"]  # 3 AAs: 6 components for 4 parameters, so sigma comes from the residuals
     assert unc["sigma_estimated_from_residuals"] and all(v >= 0 for v in unc["tip_std_mm"])
 
 

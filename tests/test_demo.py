@@ -51,7 +51,8 @@ def test_model_beats_interpolation_on_deep_insertions(deep_run):
 def test_demo_outputs(deep_run):
     res, progress, stdout = deep_run
     out = res.out_dir
-    assert len(res.results) == 3 * 3 * len(demo.CALIBRATIONS) * 3  # single layers: 3 methods
+    extra = 1 if demo._default_method() is not None else 0  # the library's default joins the tables
+    assert len(res.results) == 3 * 3 * len(demo.CALIBRATIONS) * (3 + extra)  # single layers: 3 methods (+ default)
     assert "9/9 trials" in progress
     assert str(out) in stdout and "figures skipped" in stdout
     for name in ("kappa_c_vs_L", "errors_fbg_only", "verdict"):
@@ -124,8 +125,9 @@ def test_layered_tissue_uses_the_single_layer_kappa_c(tmp_path):
     scen = (Scenario("soft", 90.0), Scenario("hard", 90.0), Scenario("soft-hard", 90.0))
     res = demo.run_demo(tmp_path, n_trials=2, figures=False, progress=None, scenarios=scen, stdout=None)
     layered = Scenario("soft-hard", 90.0)
+    default = {f"default ({demo._default_method()})"} if demo._default_method() else set()
     assert {r.method for r in res.select(layered)} == {"model", "model, one layer", "interpolation",
-                                                      "constant curvature"}
+                                                      "constant curvature"} | default
     for c in demo.CALIBRATIONS:
         soft = np.mean([r.shape.kappa_c[0] for r in res.select(scen[0], c, "model")])
         hard = np.mean([r.shape.kappa_c[0] for r in res.select(scen[1], c, "model")])

@@ -508,7 +508,8 @@ def test_tissue_and_rotations_match_the_tissue_module(needle, source, tmp_path):
     rotations = tm.parse_rotations("50:180")
     wl = source.clean_wavelengths(0.0)
     curv = fbg.curvatures(needle, wl, source.reference_nm)
-    pipe = ShapePipeline(needle, reference_nm=source.reference_nm, tissue=tissue, rotations=rotations)
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm, tissue=tissue, rotations=rotations,
+                         method="lie-group")
     shape = pipe.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
     ref = tm.estimate_in_tissue(needle, curv, DEPTH, tissue, rotations=rotations)
     assert np.allclose(shape.result.kappa_c, tissue.kappa_c)  # fixed at the layers' values

@@ -378,7 +378,7 @@ def test_cli_sense_with_tissue_and_rotations(tmp_path, needle, capsys):
     a, ref, _ = _trial_files(tmp_path, needle, 1.0)
     pj = tmp_path / "p.json"
     assert main(["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "soft-hard-jig",
-                 "--params-json", str(pj), "-o", str(tmp_path / "shape.csv")]) == 0
+                 "--params-json", str(pj), "-o", str(tmp_path / "shape.csv"), "--method", "lie-group"]) == 0
     assert json.loads(pj.read_text())["kappa_c_per_mm"] == [0.0017, 0.0027]
     rot = tmp_path / "rot.txt"
     rot.write_text("60:180\n")
@@ -388,7 +388,7 @@ def test_cli_sense_with_tissue_and_rotations(tmp_path, needle, capsys):
     assert s[-1] == pytest.approx(90.0) and np.all(np.isfinite(p))
     assert main(["sense", "--needle", str(npath), str(a), "--reference", str(ref), "--depth", "90", "--tissue", "soft-jig",
                  "--method", "interpolation", "-o", str(tmp_path / "shape3.csv")]) == 0
-    assert "lie-group method only" in capsys.readouterr().err
+    assert "bayesian and lie-group methods only" in capsys.readouterr().err
 
 
 def test_errors_are_needleshape_errors():
@@ -413,7 +413,7 @@ def test_sense_rotations_writes_the_insertion_frame(tmp_path):
     out = tmp_path / "s.csv"
     # the example was recorded without a rotation, so the fit need not converge (exit 3, shape still written)
     assert main(["sense", "--needle", needle_path, rec, "--reference", ref, "--depth", "90", "--rotations", "60:180",
-                 "-o", str(out)]) in (0, 3)
+                 "-o", str(out), "--method", "lie-group"]) in (0, 3)
     needle = Needle.from_file(needle_path)
     kappa = fbg.curvatures(needle, fbg.read_recording(rec, 3, 3).mean(), fbg.read_recording(ref, 3, 3).mean())
     expected = tissue.estimate_in_tissue(needle, kappa, 90.0, rotations=tissue.parse_rotations("60:180"))

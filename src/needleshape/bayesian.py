@@ -64,6 +64,8 @@ from .estimate import ShapeResult, select_aas
 __all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM",
            "NOISE_PM", "bayesian_shape", "BayesianEstimator"]
 
+#: ``ShapeResult.message`` of a shape with nothing to report (a closed form always "converges").
+MESSAGE = "closed form"
 #: Length of a grating (mm) when the needle file does not say.
 GRATING_LENGTH_MM = 5.0
 #: Interrogator noise per peak (pm) when the caller does not say (an sm130 resolves 1 pm).
@@ -449,7 +451,7 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                                               g.phi, g.h, g.n_steps, setup.stiffness, setup.r0)
     radius = float(radius_kernel(cov, *radius95_kernel_args()))
     r = setup.a @ mean - y.reshape(-1)
-    msg = "posterior mean" + (f"; {note}" if note else "")
+    msg = MESSAGE + (f"; {note}" if note else "")
     res = ShapeResult("bayesian", setup.depth_mm, g.s_mm, pos, frames, w, w[0].copy(), np.empty(0), mean, r,
                       0.5 * float(r @ r), 0, True, setup.aa, setup.aa_s, y, setup.theta0_rad, msg, w,
                       None, radius)

@@ -11,6 +11,13 @@ are refused (:class:`~needleshape.errors.EstimationError` naming them), never pa
 
 Methods
 -------
+``"bayesian"`` (the default)
+    A Bayesian model of the curvature profile (:mod:`needleshape.bayesian`): the profiles of a
+    loaded clamped shaft and of a path-following arc, plus a smooth residual, conditioned on the
+    grating-averaged readings with interrogator noise and calibration error; closed form. The only
+    method with an error bar that counts calibration and model-form error (``tip_radius95_mm``).
+    It is the default because it is the most accurate on average over the insertion families of
+    docs/accuracy.md, on both truth models, and its error bar holds there.
 ``"lie-group"``
     The paper's model (:func:`needleshape.estimate.estimate_shape`): eq. (6) with the intrinsic
     curvature of eq. (2), fitted by Levenberg-Marquardt; the stream warm-starts each fit
@@ -27,20 +34,21 @@ from typing import Protocol
 
 import numpy as np
 
-from . import baselines, estimate
+from . import baselines, bayesian, estimate
 from .errors import EstimationError
 
-__all__ = ["METHODS", "DEFAULT_METHOD", "ShapeStream", "estimator", "estimate_shape", "method_options"]
+__all__ = ["METHODS", "DEFAULT_METHOD", "TAKES_TISSUE", "ShapeStream", "estimator", "estimate_shape", "method_options"]
 
 #: Name -> ``f(needle, curvatures, depth_mm, **options) -> ShapeResult``.
 METHODS: dict[str, Callable] = {
+    "bayesian": bayesian.bayesian_shape,
     "lie-group": estimate.estimate_shape,
     "interpolation": baselines.interpolation_shape,
     "constant-curvature": baselines.constant_curvature_shape,
 }
 
 #: The method every command and :func:`estimate_shape` use unless told otherwise.
-DEFAULT_METHOD = "lie-group"
+DEFAULT_METHOD = "bayesian"
 
 
 class ShapeStream(Protocol):
@@ -90,6 +98,9 @@ def _check_options(method: str, options: dict, allowed) -> None:
                               f"(its options: {', '.join(sorted(allowed))})")
 
 
+#: Methods that take a tissue (layers) and needle rotations.
+TAKES_TISSUE = ("bayesian", "lie-group")
+
 #: Options of :class:`~needleshape.estimate.ShapeEstimator` (the lie-group stream).
 _LIE_GROUP_STREAM = ("ds_mm", "fit_ds_mm", "theta0_deg", "intrinsic_for_depth", "kappa_c", "weights", "cache_size")
 
@@ -105,7 +116,8 @@ def estimator(method: str, needle, **options) -> ShapeStream:
     **options
         The method's options: for ``"lie-group"`` those of
         :class:`~needleshape.estimate.ShapeEstimator` (``ds_mm``, ``fit_ds_mm``, ``theta0_deg``,
-        ``intrinsic_for_depth``, ``kappa_c``, ``weights``, ``cache_size``); for the others their
+        ``intrinsic_for_depth``, ``kappa_c``, ``weights``, ``cache_size``); for ``"bayesian"``
+        those of :class:`~needleshape.bayesian.BayesianEstimator`; for the baselines their
         function's keyword options (:func:`method_options`).
 
     Returns
@@ -122,6 +134,9 @@ def estimator(method: str, needle, **options) -> ShapeStream:
     if method == "lie-group":
         _check_options(method, options, _LIE_GROUP_STREAM)
         return estimate.ShapeEstimator(needle, **options)
+    if method == "bayesian":
+        _check_options(method, options, (*method_options(method), "cache_size"))
+        return bayesian.BayesianEstimator(needle, **options)
     _check_options(method, options, method_options(method))
     return _Stateless(fn, needle, options)
 

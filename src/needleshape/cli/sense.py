@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -70,9 +71,11 @@ def _model_kwargs(args, needle, depth_mm: float) -> dict:
     tissue, rotations = getattr(args, "tissue", None), getattr(args, "rotations", None)
     if tissue is None and rotations is None:
         return {}
+    if args.method == "bayesian":  # layers and rotations split its load; it returns the insertion frame
+        return {"tissue": tissue, "rotations": rotations}
     if args.method != "lie-group":
         if not getattr(args, "_tissue_note", False):
-            print(f"needleshape sense: note: --tissue/--rotations apply to the lie-group method only; "
+            print(f"needleshape sense: note: --tissue/--rotations apply to the bayesian and lie-group methods only; "
                   f"{args.method} ignores them", file=sys.stderr)
             args._tissue_note = True
         return {}
@@ -121,6 +124,11 @@ def run(args: argparse.Namespace) -> int:
         where = f"sample {i}: " if args.each else ""
         kappa = decode(sample)
         kw = dict(theta0_deg=args.theta0, ds_mm=args.ds, **_model_kwargs(args, needle, depth))
+        if args.method == "bayesian":
+            from ..bayesian import NOISE_PM
+
+            # the average of n samples has 1/sqrt(n) of one sample's interrogator noise
+            kw["noise_pm"] = NOISE_PM if args.each else NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1))
         if args.method == "lie-group" and previous is not None:
             n_params = kw["intrinsic"].n_params if kw.get("intrinsic") is not None else 1
             if previous.eta.size == 3 + n_params:
@@ -137,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
             res = to_insertion_frame(res, args.rotations)  # the fit ran in the needle's turned frame
         if not res.converged:
             not_converged.append(i)
-        elif res.message not in ("converged", "no fit"):  # lost peaks, too few AAs
+        elif res.message not in ("converged", "no fit", "closed form"):  # lost peaks, too few AAs
             print(f"needleshape sense: warning: {where}{res.message}", file=sys.stderr)
         previous = res
         results.append(res)
@@ -193,14 +201,17 @@ def _params(result, sigma) -> dict:
     try:
         unc = result.uncertainty(sigma)
     except NeedleShapeError as exc:
-        out["uncertainty"] = f"not estimated: {exc}"
+        out["noise_uncertainty"] = f"not estimated: {exc}"
         return out
-    out["uncertainty"] = {
+    # the fit's scatter under curvature noise only: not the shape's error (tip_radius95_mm is, where a
+    # method computes one)
+    out["noise_uncertainty"] = {
         "sigma_per_mm": unc.sigma_per_mm,
         "sigma_estimated_from_residuals": unc.sigma_estimated,
         "eta_std_per_mm": unc.eta_std.tolist(),
         "tip_std_mm": unc.tip_std_mm.tolist(),
-        "note": "linearised around the fit; model error is not included",
+        "note": "curvature noise only, linearised around the fit; calibration and model-form error are not included "
+                "(see tip_radius95_mm and --method bayesian)",
     }
     return out
 

@@ -29,7 +29,8 @@ PHANTOMS = ("soft", "hard", "soft-hard")
 TISSUE_HELP = ("model tissue (eq. 3): each layer's kappa_c (1/mm at 90 mm) and thickness (mm). A tissue JSON "
                f"file, or a preset: {', '.join(tm.PRESETS)} = the paper's Table II kappa_c measured in the soft, "
                "hard or soft-hard (layer boundary at 45 mm) phantom with the jig or the beam calibration. "
-               "kappa_c fixed, omega_init fitted (lie-group method only; default: one layer, kappa_c fitted)")
+               "lie-group: kappa_c fixed, omega_init fitted; bayesian: the layers split the load (other methods: "
+               "ignored; default: one layer)")
 
 
 def model_tissue_hint(text: str) -> str | None:
@@ -51,7 +52,7 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rotations", action=LoadAction, loader=tm.load_rotations, default=None,
                    metavar="DEPTH:DEG[,...]|FILE",
                    help="needle rotations during insertion: at insertion depth DEPTH (mm) turned by DEG (deg) about "
-                        "its axis, e.g. 60:180, or a file of such events (lie-group method only; default: none; "
+                        "its axis, e.g. 60:180, or a file of such events (bayesian and lie-group methods; default: none; "
                         "`needleshape docs tissue`)")
     p.add_argument("--fit-kappa-c", action="store_true",
                    help="with --tissue: fit every reached layer's kappa_c too, instead of fixing them (default: fixed)")
@@ -117,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
     inputs = [args.needle, args.reference, *args.fbg, *args.truth, args.tissue_file, args.rotations_file]
     check_outputs(inputs, [], records=[args.output])
     decode = fbg.CurvatureDecoder(needle, _reference(args, needle))
-    if args.method != "lie-group" and (args.tissue is not None or args.rotations is not None):
-        print(f"needleshape fit-theta0: note: --tissue/--rotations apply to the lie-group method only; "
+    if args.method not in ("lie-group", "bayesian") and (args.tissue is not None or args.rotations is not None):
+        print(f"needleshape fit-theta0: note: --tissue/--rotations apply to the bayesian and lie-group methods only; "
               f"{args.method} ignores them", file=sys.stderr)
     rows, shapes, not_converged = [], [], []
     from .. import evaluate  # scipy.interpolate: imported only when this command runs
@@ -130,6 +131,9 @@ def run(args: argparse.Namespace) -> int:
         kappa = decode(rec.mean())
 
         def shape_for(th: float, kappa=kappa, depth=depth):
+            if args.method == "bayesian":
+                return METHODS[args.method](needle, kappa, depth, theta0_deg=th, ds_mm=args.ds, tissue=args.tissue,
+                                            rotations=args.rotations)
             if args.method != "lie-group":
                 return METHODS[args.method](needle, kappa, depth, theta0_deg=th, ds_mm=args.ds)
             return tm.estimate_in_tissue(needle, kappa, depth, args.tissue, rotations=args.rotations, theta0_deg=th,

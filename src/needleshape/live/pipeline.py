@@ -208,8 +208,9 @@ class ShapePipeline:
         if method not in methods.METHODS:
             raise NeedleShapeError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
         self.method = method
-        if method != "lie-group" and (tissue is not None or (rotations is not None and len(rotations))):
-            raise NeedleShapeError(f"a tissue and rotations apply to the lie-group method only, not {method}")
+        if method not in methods.TAKES_TISSUE and (tissue is not None or (rotations is not None and len(rotations))):
+            raise NeedleShapeError(f"a tissue and rotations apply to the {' and '.join(methods.TAKES_TISSUE)} "
+                                   f"methods only, not {method}")
         self.needle = needle
         self.tissue = tissue
         self.rotations = rotations if rotations is not None and len(rotations) else None
@@ -249,6 +250,8 @@ class ShapePipeline:
         options = dict(ds_mm=self.ds_mm, theta0_deg=theta0_deg)
         if self.method == "lie-group":
             options.update(kappa_c=kappa_c, intrinsic_for_depth=intrinsic_for_depth)
+        elif self.method == "bayesian":
+            options.update(tissue=self.tissue, rotations=self.rotations)
         self.estimator = methods.estimator(self.method, self.needle, **options)
         if previous is not None and hasattr(self.estimator, "previous"):
             self.estimator.previous = previous
@@ -430,7 +433,7 @@ class ShapePipeline:
             self._new_estimator(theta0)
         try:
             result = self.estimator.update(curv, depth_mm)
-            if self.rotations is not None:
+            if self.rotations is not None and self.method == "lie-group":  # bayesian: already in the insertion frame
                 from ..tissue import to_insertion_frame
 
                 result = to_insertion_frame(result, self.rotations)

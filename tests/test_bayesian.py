@@ -1,0 +1,196 @@
+"""The default method (needleshape.bayesian), its error bar, and the 95 % sphere radius."""
+
+import math
+
+import numpy as np
+import pytest
+
+from needleshape import bayesian as bz
+from needleshape import rod
+from needleshape import simulate as sm
+from needleshape.confidence import sphere_radius
+from needleshape.errors import DepthError, EstimationError
+from needleshape.needle import example_needle
+
+EXACT_CAL = bz.CalibrationError(scale=0.0, angle_deg=0.0, common_angle_deg=0.0, floor_per_mm=1e-9)
+
+
+def grating_average(fn, s_aa, depth, length=5.0):
+    """Readings of a profile fn(s) -> (w1, w2): the average over each grating (5-point Gauss, as the model)."""
+    x, w = np.polynomial.legendre.leggauss(5)
+    pts = np.minimum(s_aa[:, None] + 0.5 * length * x[None, :], depth)
+    vals = fn(pts)  # (m, 5, 2)
+    vals = np.where((pts >= 0)[..., None], vals, 0.0)
+    return np.einsum("mqc,q->mc", vals, w / w.sum())
+
+
+def test_recovers_a_constant_curvature_arc_exactly():
+    n = example_needle()
+    L, kappa = 90.0, 0.002
+    y = np.tile([kappa, 0.0], (3, 1))
+    arc_only = bz.Prior("arc", arc_per_mm=0.004, force_per_mm=0.0, load_per_mm=0.0, residual_per_mm=0.0)
+    res = bz.bayesian_shape(n, y, L, prior=arc_only, calibration_error=EXACT_CAL, noise_pm=0.0)
+    # the circle of radius 1/kappa in the yz plane, bending towards -y (conventions)
+    exact = np.array([0.0, -(1 - math.cos(kappa * L)) / kappa, math.sin(kappa * L) / kappa])
+    assert np.linalg.norm(res.tip_mm - exact) < 1e-6
+    # the default mixture finds the arc from the readings alone (with the default error model)
+    mix = bz.bayesian_shape(n, y, L)
+    assert np.linalg.norm(mix.tip_mm - exact) < 0.02
+    assert 0.0 < mix.tip_radius95_mm < 1.0
+
+
+def test_recovers_the_papers_model_exactly():
+    # the paper's model with omega_init = omega_0(0): omega = kappa_c (1 - s/L)^2 exactly (the loaded family)
+    n = example_needle()
+    L, kc = 90.0, 0.0017
+    s = n.aa_s_mm(L)
+    y = grating_average(lambda p: np.stack([kc * (1 - p / L) ** 2, 0 * p], -1), s, L)
+    load_only = bz.Prior("load", arc_per_mm=0.0, force_per_mm=0.0, load_per_mm=0.005, residual_per_mm=0.0)
+    res = bz.bayesian_shape(n, y, L, prior=load_only, calibration_error=EXACT_CAL, noise_pm=0.0)
+    truth = rod.integrate([kc, 0, 0], kc, L, n.stiffness, ds_mm=0.5)
+    assert np.linalg.norm(res.tip_mm - truth.tip_mm) < 1e-6  # integration error of the same scheme
+    np.testing.assert_allclose(res.curvature[:, 0], kc * (1 - res.s_mm / L) ** 2, atol=1e-9)
+
+
+def test_tip_jacobian_matches_finite_differences():
+    n = example_needle()
+    L = 100.0
+    g = rod.make_grid(L, 0.5, rod.SingleLayer(L))
+    b = n.stiffness
+    w0 = np.array([0.004, -0.002, 0.0])
+
+    def tip(kc, dw):
+        prof = np.zeros((1, 4, g.n_steps + 1, 3))
+        prof[0] = kc * g.phi[0] + dw
+        return rod.solve_kernel(prof[0, 1, 0].copy(), np.ones(1), prof, g.h, g.n_steps, b, rod.rot_x(0.02))
+
+    base = np.zeros((4, g.n_steps + 1, 3))
+    base[..., :] = w0
+    _, _, frames, pos = tip(0.003, base)
+
+    class Changes:  # any smooth change of omega_1, and a constant omega_2
+        n_params = 2
+
+        def basis(self, s):
+            out = np.zeros((2, s.size, 3))
+            out[0, :, 0] = np.cos(s / 20.0)
+            out[1, :, 1] = 1.0
+            return out
+
+    dirs = rod.make_grid(L, 0.5, Changes()).phi
+    jac = rod.tip_jacobian(g.s_mm, frames, pos, dirs[:, 1])
+    eps = 1e-7
+    for k in range(2):
+        dp = (tip(0.003, base + eps * dirs[k])[3][-1] - tip(0.003, base - eps * dirs[k])[3][-1]) / (2 * eps)
+        np.testing.assert_allclose(jac[:, k], dp, rtol=2e-3, atol=1e-4)  # trapezoid: second order in ds
+
+
+@pytest.mark.parametrize("lam", [(1, 0, 0), (1, 1, 1), (1, 0.3, 0), (1, 0.5, 0.1), (4, 0.2, 0.05)])
+def test_sphere_radius_matches_monte_carlo(lam):
+    rng = np.random.default_rng(5)
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    cov = q @ np.diag(lam) @ q.T * 0.01
+    x = rng.standard_normal((400_000, 3)) @ np.linalg.cholesky(cov + 1e-15 * np.eye(3)).T
+    mc = np.quantile(np.linalg.norm(x, axis=1), 0.95)
+    assert sphere_radius(cov) == pytest.approx(mc, rel=0.012)
+    assert sphere_radius(cov, 0.5) < sphere_radius(cov) < sphere_radius(cov, 0.99)
+    # exact cases: one axis (1.96 sigma), three equal axes (the chi distribution with 3 dof)
+    assert sphere_radius(np.diag([4.0, 0, 0])) == pytest.approx(2 * 1.959964, rel=1e-4)
+    assert sphere_radius(np.eye(3)) == pytest.approx(2.795483, rel=1e-4)
+    assert sphere_radius(np.zeros((3, 3))) == 0.0 and math.isnan(sphere_radius(np.full((3, 3), np.nan)))
+
+
+def _truth_a(needle, rng, depth):
+    tissue = sm.TISSUES[rng.choice(["soft", "hard"])]
+    ins = sm.sample_insertion(tissue, rng)
+    sim = sm.solve_rod(needle.stiffness, depth, tissue, ins)
+    return sim, ins
+
+
+def _truth_b(needle, rng, depth):
+    """Path following: the bevel cuts an arc (radius ~500 mm, 20 % spread) and the shaft lies on it."""
+    kappa = 0.002 * math.exp(rng.normal(0.0, 0.2))
+    theta0 = math.radians(rng.normal(1.3, 0.35))
+    s = np.linspace(0.0, depth, int(depth / 0.25) + 1)
+    frames = np.array([rod.rot_x(theta0) @ rod.rot_x(kappa * si) for si in s])
+    pos = np.column_stack([np.zeros_like(s), -(1 - np.cos(kappa * s)) / kappa, np.sin(kappa * s) / kappa])
+    pos = pos @ rod.rot_x(theta0).T
+    curv = np.tile([kappa, 0.0, 0.0], (s.size, 1))
+    sim = sm.RodSimulation(depth, s, pos, frames, curv, np.zeros_like(pos), np.zeros_like(pos), theta0, "arc", 0)
+    return sim, sm.Insertion(theta0_rad=theta0)
+
+
+@pytest.mark.parametrize("truth", [_truth_a, _truth_b])
+def test_error_bar_covers_the_true_tip(truth):
+    # small simulated sets of both truth models, with a simulated jig calibration's error
+    physical = example_needle()
+    ref = sm.default_reference_wavelengths(physical)
+    rng = np.random.default_rng(20)
+    inside, radius, error = [], [], []
+    for i in range(12):
+        needle = sm.miscalibrate(physical, rng, "jig")
+        depth = float(rng.uniform(60.0, 110.0))
+        sim, ins = truth(physical, rng, depth)
+        k = sm.grating_curvatures(sim, physical, grating_length_mm=5.0)
+        w, _ = sm.fbg_samples(physical, k, rng, reference_nm=ref, n_samples=1)
+        from needleshape import fbg
+
+        res = bz.bayesian_shape(needle, fbg.curvatures(needle, w[0], ref), depth,
+                                theta0_deg=math.degrees(ins.theta0_rad))
+        e = np.linalg.norm(res.tip_mm - sim.tip_mm)
+        inside.append(e <= res.tip_radius95_mm)
+        radius.append(res.tip_radius95_mm)
+        error.append(e)
+    assert np.mean(inside) >= 10 / 12  # 95 % spheres: at most two misses in twelve
+    assert np.median(radius) <= 6.0 * np.median(error)  # not uselessly wide
+    assert np.median(error) < 0.5
+
+
+def test_stream_is_the_function():
+    n = example_needle()
+    rng = np.random.default_rng(1)
+    est = bz.BayesianEstimator(n, theta0_deg=1.0)
+    for depth in (90.0, 60.0, 90.0):
+        y = 0.002 * (1 + 0.1 * rng.standard_normal((3, 2)))
+        a = est.update(y, depth)
+        b = bz.bayesian_shape(n, y, depth, theta0_deg=1.0)
+        np.testing.assert_array_equal(a.positions_mm, b.positions_mm)
+        assert a.tip_radius95_mm == b.tip_radius95_mm
+    est.reset()
+    assert est.update(y, 90.0).method == "bayesian"
+
+
+def test_lost_peaks_weights_and_rotations():
+    n = example_needle()
+    y = np.array([[0.002, 0.0], [0.001, 0.0], [0.0005, 0.0]])
+    lost = y.copy()
+    lost[1] = np.nan
+    res = bz.bayesian_shape(n, lost, 90.0)
+    assert res.aa_used.tolist() == [1, 3] and "AA 2 left out" in res.message
+    # weight 0 leaves an AA out; a small weight makes it count less
+    assert bz.bayesian_shape(n, y, 90.0, weights=[1, 0, 1]).aa_used.tolist() == [1, 3]
+    # rotations: returned in the insertion frame, as the lie-group method's
+    from needleshape import tissue
+
+    rot = tissue.parse_rotations("45:180")
+    turned = bz.bayesian_shape(n, y, 90.0, rotations=rot)
+    assert np.all(np.isfinite(turned.positions_mm)) and math.isfinite(turned.tip_radius95_mm)
+    np.testing.assert_allclose(turned.frames[0], rod.rot_x(0.0) @ np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+
+
+def test_bad_input_is_refused():
+    n = example_needle()
+    with pytest.raises(DepthError):
+        bz.bayesian_shape(n, np.zeros((3, 2)), 5.0)
+    with pytest.raises(EstimationError, match="expected \\(3, 2\\)"):
+        bz.bayesian_shape(n, np.zeros((4, 2)), 90.0)
+    with pytest.raises(EstimationError, match="lost peak"):
+        bz.bayesian_shape(n, np.full((3, 2), np.nan), 90.0)
+    with pytest.raises(EstimationError, match="not a needle"):
+        bz.bayesian_shape(n, np.full((3, 2), 5.0), 90.0)
+    with pytest.raises(EstimationError, match="noise_pm"):
+        bz.bayesian_shape(n, np.zeros((3, 2)), 90.0, noise_pm=-1)
+    with pytest.raises(EstimationError, match="prior"):
+        bz.bayesian_shape(n, np.zeros((3, 2)), 90.0, prior="flat")
+    with pytest.raises(EstimationError, match="arc_per_mm"):
+        bz.Prior(arc_per_mm=float("nan"))
