@@ -166,7 +166,7 @@ HOSTILE = {
     "attribute needle NaN": (lambda f: f.attrs.__setitem__("needle", '{"x": NaN}'), "key 'x': NaN is not a finite number"),
     "attribute config 1e400": (lambda f: f.attrs.__setitem__("config", '{"ds_mm": 1e400}'), "key 'ds_mm': 1e400 is beyond"),
     "config method unknown": (lambda f: f.attrs.__setitem__("config", json.dumps(
-        {**json.loads(f.attrs["config"]), "method": "magic"})), "method 'magic': not one of lie-group"),
+        {**json.loads(f.attrs["config"]), "method": "magic"})), "method 'magic': not one of bayesian, lie-group"),
     "attribute needle wrong types": (lambda f: f.attrs.__setitem__("needle", json.dumps(
         {**json.loads(f.attrs["needle"]), "active_areas": 5})), "attribute 'needle'"),
     "attribute config missing": (lambda f: f.attrs.__delitem__("config"), "attribute 'config': missing"),
