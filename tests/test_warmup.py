@@ -74,7 +74,9 @@ def _sense_args(tmp_path) -> list[str]:
 def test_warm_up_compiles_what_sense_needs(tmp_path, capsys):
     assert main(["warm-up"]) == 0
     out = capsys.readouterr().out
-    for step in ("decode", "fit", "uncertainty", "stream", "rod"):
+    from needleshape.methods import METHODS
+
+    for step in ("decode", *METHODS, "uncertainty", "rod"):
         assert f"{step}: " in out
     assert "kernels ready in" in out
     compiled = []

@@ -15,9 +15,9 @@ import sys
 import time
 from typing import TextIO
 
-#: Seconds the first ``needleshape sense`` spends compiling on a quiet 2-core machine, rounded up
-#: (``python benchmarks/bench_first_run.py`` measures it). Only used in the notice.
-COLD_COMPILE_S = 25
+#: Seconds the first ``needleshape sense`` spends compiling on a quiet 2-core machine, rounded
+#: (about 17 s of CPU measured; ``python benchmarks/bench_first_run.py``). Only used in the notice.
+COLD_COMPILE_S = 20
 
 _announcer = None  # the process's one listener (numba events are process-wide)
 
@@ -69,10 +69,10 @@ def announce_compilation(prog: str = "needleshape") -> None:
 def warm_up(stream: TextIO | None = None) -> dict[str, float]:
     """Compile (or load from numba's cache) the kernels the commands use, on the bundled example.
 
-    The kernels are reached through the public entry points the commands call (the curvature
-    decoder, :func:`~needleshape.estimate.estimate_shape` with its uncertainty, the streaming
-    :class:`~needleshape.estimate.ShapeEstimator`, :func:`~needleshape.rod.integrate`), so they
-    are compiled for exactly the argument types the commands pass.
+    The kernels are reached through the entry points the commands call: the curvature decoder,
+    every method of :data:`needleshape.methods.METHODS` on one sample and as a stream of two
+    (the second warm-started), the lie-group fit's uncertainty and :func:`~needleshape.rod.integrate`,
+    so they are compiled for exactly the argument types the commands pass.
 
     Parameters
     ----------
@@ -82,13 +82,13 @@ def warm_up(stream: TextIO | None = None) -> dict[str, float]:
     Returns
     -------
     dict
-        Seconds per step (``decode``, ``fit``, ``uncertainty``, ``stream``, ``rod``).
+        Seconds per step: ``decode``, one per method, ``uncertainty``, ``rod``.
     """
     from importlib import resources
 
     import numpy as np
 
-    from . import estimate, fbg, rod
+    from . import fbg, methods, rod
     from .needle import example_needle
 
     data = resources.files("needleshape") / "data"
@@ -110,14 +110,15 @@ def warm_up(stream: TextIO | None = None) -> dict[str, float]:
     reference, insertion = read("example_reference.txt").mean(), read("example_insertion.txt").mean()
     decode = fbg.CurvatureDecoder(needle, reference)
     kappa = step("decode", lambda: decode(insertion))
-    result = step("fit", lambda: estimate.estimate_shape(needle, kappa, 90.0))
-    step("uncertainty", lambda: result.uncertainty())
 
-    def stream_two() -> None:
-        est = estimate.ShapeEstimator(needle)
+    def one_method(name: str):
+        result = methods.estimate_shape(needle, kappa, 90.0, method=name)
+        est = methods.estimator(name, needle)
         est.update(kappa, 90.0)
-        est.update(kappa, 90.0)  # the warm-started path, with the previous fit's Jacobian
+        est.update(kappa, 90.0)  # the warm-started path
+        return result
 
-    step("stream", stream_two)
+    results = {name: step(name, lambda name=name: one_method(name)) for name in methods.METHODS}
+    step("uncertainty", lambda: results["lie-group"].uncertainty())  # sense --params-json
     step("rod", lambda: rod.integrate(np.array([1e-3, 0.0, 0.0]), 1e-3, 90.0, needle.stiffness))
     return times
