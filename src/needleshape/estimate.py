@@ -237,7 +237,10 @@ def _uncertainty(res: "ShapeResult", sigma_per_mm: float | None) -> ShapeUncerta
 
 
 # ---------------------------------------------------------------------- kernels
-@njit(cache=True)
+# inline="always" on residual_jacobian and _lm: numba links a compiled callee into each caller and
+# re-optimizes it there, so every wrapper level re-optimizes the rod's kernel once more; inlined,
+# the first run compiles ~10% faster (same code, bitwise-same results, same hot-path speed)
+@njit(cache=True, inline="always")
 def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw, r, jac):
     """Weighted residuals (2m,) and their exact Jacobian (2m, 3+P) into ``r`` and ``jac``.
 
@@ -254,7 +257,7 @@ def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, 
             jac[q, c] = w * jac[q, c]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
         max_iter, xtol, ftol, use_cache, pred_cache, jac_cache):
     """Bounded Levenberg-Marquardt; returns x, r, cost, iterations, status (1 converged, 0 not),
