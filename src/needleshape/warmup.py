@@ -15,9 +15,10 @@ import sys
 import time
 from typing import TextIO
 
-#: Seconds the first ``needleshape sense`` spends compiling on a quiet 2-core machine, rounded
-#: (about 17 s of CPU measured; ``python benchmarks/bench_first_run.py``). Only used in the notice.
-COLD_COMPILE_S = 20
+#: Seconds the first ``needleshape sense`` spends compiling, rounded: 17-28 s of CPU measured on a
+#: loaded 2-core machine (lie-group 17-22 s, the bayesian default 28 s; ``python
+#: benchmarks/bench_first_run.py``). Only used in the notice.
+COLD_COMPILE_S = 25
 
 _announcer = None  # the process's one listener (numba events are process-wide)
 
