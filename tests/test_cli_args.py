@@ -182,6 +182,9 @@ def test_swapped_recordings_do_not_converge_exit_3_and_still_write(tmp_path, cap
     assert out.read_text().startswith("s_mm,x_mm,y_mm,z_mm\n")
     assert len(err.strip().splitlines()) == 1 and "did not converge" in err and "exit code 3" in err
     assert "reference" in err  # says what to check
+    # the default method is a closed form (nothing to converge): the swap gives the mirrored shape, and a warning
+    code, _, err = run(["sense", ref, "--needle", needle, "--reference", rec, "--depth", "90", "-o", out], capsys)
+    assert code == 0 and len(err.strip().splitlines()) == 1 and "against its bevel" in err and "swapped" in err
     code, _, err = run(["sense", rec, "--needle", needle, "--reference", ref, "--depth", "90", "-o", out], capsys)
     assert code == 0 and err == ""  # the bundled needle states its length and material: no note on every run
 

@@ -27,3 +27,5 @@ def test_the_readme_snippet_runs_as_written(tmp_path):
         # the example: a 90 mm insertion bent towards -y (kappa_c 0.0017 1/mm, theta0 1.3 deg)
         assert 85 < z < 90 and -6 < y < -2 and abs(x) < 1
         assert "converged: True" in out and "AAs used (from 1): [1, 2, 3]" in out
+        radius = re.search(r"95 % tip radius \[mm\]: (\S+)", out)
+        assert radius and 0 < float(radius.group(1)) < 5, out  # the default method's error bar, a finite mm

@@ -170,7 +170,34 @@ def run(args: argparse.Namespace) -> int:
     if not_converged:
         _report_not_converged(args, results, not_converged)
         return EXIT_NOT_CONVERGED
+    _warn_against_bevel(args, results)
     return 0
+
+
+#: |omega_1| (1/mm) below which a bend's direction is not judged (noise, a nearly straight needle).
+AGAINST_BEVEL_PER_MM = 2e-4
+
+
+def _warn_against_bevel(args, results) -> None:
+    """Warn when the AAs bend the needle against its bevel (omega_1 < 0), with no rotation given.
+
+    A bevel-tip needle bends towards its bevel (omega_1 > 0, docs/conventions.md). Curvatures of the
+    opposite sign (and none of the bevel's beyond noise) are what swapped insertion and reference recordings give; a method
+    without the bevel in its model (a closed form) then returns the mirrored shape without a
+    complaint, which is also what a needle turned by 180 degrees would look like: hence a warning,
+    not an error.
+    """
+    if getattr(args, "rotations", None) is not None or abs(args.theta0) >= 90:
+        return
+    against = [i for i, r in enumerate(results)
+               if r.measured.size and r.measured[:, 0].min() < -AGAINST_BEVEL_PER_MM
+               and r.measured[:, 0].max() < AGAINST_BEVEL_PER_MM]
+    if not against:
+        return
+    which = f"in {len(against)} of {len(results)} samples " if args.each else ""
+    print(f"needleshape sense: warning: the needle bends against its bevel {which}(omega_1 < 0, tip "
+          f"y = {results[against[0]].positions_mm[-1, 1]:+.2f} mm): were the insertion and the reference recordings "
+          "swapped? If the needle was turned by 180 degrees, give --rotations or --theta0", file=sys.stderr)
 
 
 def _report_not_converged(args, results, indices: list[int]) -> None:
