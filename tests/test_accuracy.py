@@ -191,6 +191,7 @@ def test_evaluate_coverage_failures_and_table():
     table = acc.accuracy_table(ev, default="inside")
     assert "| paper-90 | B | 2 |" in table and "| depth-sweep | A | 2 |" in table
     assert "inside / best other" in table and "inside coverage" in table and "100 %" in table
+    assert acc.accuracy_table(ev, default="lie-group").splitlines()[0].startswith("| family | truth | n | lie-group [mm]")
     assert "(2 failed)" in table
     with pytest.raises(NeedleShapeError):
         acc.accuracy_table(ev, default="nonexistent")

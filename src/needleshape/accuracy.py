@@ -668,7 +668,7 @@ def _fmt(v: float, digits: int = 3) -> str:
 def accuracy_table(evaluation: Evaluation, default: str | None = None) -> str:
     """Markdown: rows family x truth model, a mean-over-families row per truth model.
 
-    Columns: each method's mean tip error (mm, the lowest in bold), the ratio of ``default``'s mean
+    Columns: each method's mean tip error (mm, the lowest in bold; ``default`` first), the ratio of ``default``'s mean
     to the best other method's, and for each method with an error bar its coverage (true tip inside
     ``tip_radius95_mm``) and median radius / median error. Failures are counted in brackets.
     """
@@ -676,6 +676,8 @@ def accuracy_table(evaluation: Evaluation, default: str | None = None) -> str:
     names = ev.methods
     if default is not None and default not in names:
         raise NeedleShapeError(f"default method {default!r} was not evaluated (methods: {', '.join(names)})")
+    if default is not None:  # the default's column first, the others in the order evaluated
+        names = (default,) + tuple(m for m in names if m != default)
     barred = [m for m in names if math.isfinite(ev.summary(m).coverage)]
     head = ["family", "truth", "n"] + [f"{m} [mm]" for m in names]
     if default is not None:
