@@ -117,8 +117,13 @@ class ShapeResult:
         """1-based numbers of the AAs in the fit (as the needle file numbers them), arclength order."""
         return self.aa_index + 1
 
-    def uncertainty(self, sigma_per_mm: float | None = None) -> "ShapeUncertainty":
-        """Linearised (Gauss-Newton) uncertainty of eta and of the shape.
+    def noise_uncertainty(self, sigma_per_mm: float | None = None) -> "ShapeUncertainty":
+        """How much curvature noise alone moves eta and the shape (linearised, Gauss-Newton).
+
+        This is *not* the error of the shape: calibration error and model-form error (tissue that
+        does not follow eq. 2) are usually far larger (issue 10: ~1 um here against ~0.1 mm of
+        calibration error alone). The error bar that counts them is :attr:`tip_radius95_mm`, which
+        the default method (``needleshape.methods.DEFAULT_METHOD``) computes.
 
         Parameters
         ----------
@@ -143,6 +148,10 @@ class ShapeResult:
             raise EstimationError(f"the {self.method} method fits nothing: no uncertainty to propagate")
         return _uncertainty(self, sigma_per_mm)
 
+    def uncertainty(self, sigma_per_mm: float | None = None) -> "ShapeUncertainty":
+        """The former name of :meth:`noise_uncertainty` (curvature noise only; not the shape's error)."""
+        return self.noise_uncertainty(sigma_per_mm)
+
     def params(self) -> dict:
         """JSON-ready summary (the CLI's ``--params-json``)."""
         return {
@@ -163,7 +172,9 @@ class ShapeResult:
 
 @dataclass(frozen=True, eq=False)
 class ShapeUncertainty:
-    """Linearised uncertainty of one fit (see :meth:`ShapeResult.uncertainty`).
+    """The scatter of one fit under curvature noise only (see :meth:`ShapeResult.noise_uncertainty`).
+
+    Calibration and model-form error are not in it: see ``ShapeResult.tip_radius95_mm``.
 
     Attributes
     ----------

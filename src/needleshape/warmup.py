@@ -120,6 +120,6 @@ def warm_up(stream: TextIO | None = None) -> dict[str, float]:
         return result
 
     results = {name: step(name, lambda name=name: one_method(name)) for name in methods.METHODS}
-    step("uncertainty", lambda: results["lie-group"].uncertainty())  # sense --params-json
+    step("uncertainty", lambda: results["lie-group"].noise_uncertainty())  # sense --params-json
     step("rod", lambda: rod.integrate(np.array([1e-3, 0.0, 0.0]), 1e-3, 90.0, needle.stiffness))
     return times

@@ -49,13 +49,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "or HDF5 with the same table plus curvatures: `needleshape docs conventions`; default: CSV "
                         "on stdout)")
     p.add_argument("--params-json", metavar="FILE.json",
-                   help="also write kappa_c, w_init, cost, AAs used (numbered from 1), uncertainty as JSON (default: none)")
+                   help="also write tip_radius95_mm (the 95 %% error sphere of the tip, bayesian method), kappa_c, w_init, "
+                        "cost, AAs used (numbered from 1) as JSON (default: none)")
     p.add_argument("--plot", metavar="FIGURE.png",
                    help="also draw the shape in three views (yz, xz, xy; mm) as PNG (needs needleshape[plot]; default: none)")
     p.add_argument("--truth", metavar="POINTS.csv",
                    help="ground truth drawn in --plot: CSV z_mm,y_mm (image) or x_mm,y_mm,z_mm (default: none)")
     p.add_argument("--sigma", type=real(0.0, 1.0, lo_open=True), metavar="1/MM",
-                   help="curvature noise for the uncertainty in --params-json (1/mm; default: from the residuals)")
+                   help="lie-group: curvature noise for the noise-only figure noise_uncertainty in --params-json "
+                        "(1/mm; default: from the residuals)")
     from .tissue import add_model_options
 
     add_model_options(p)  # --tissue, --rotations, --fit-kappa-c
@@ -226,7 +228,7 @@ def _params(result, sigma) -> dict:
     if result.method != "lie-group":
         return out
     try:
-        unc = result.uncertainty(sigma)
+        unc = result.noise_uncertainty(sigma)
     except NeedleShapeError as exc:
         out["noise_uncertainty"] = f"not estimated: {exc}"
         return out
