@@ -160,13 +160,16 @@ def test_bag_info(bags, storage, capsys):
 
 # ------------------------------------------------------------------------------------------- round trip
 def sense_shapes(needle, bag, reference_nm, every):
-    """What `needleshape sense` computes on the same samples: decode + estimate_shape, warm-started."""
+    """What `needleshape sense` computes on the same samples: decode + the default method's stream."""
     data, _ = read_bag(bag)
     stage = data["/stage/state/needle_pose"]
     st_t = np.array([ns for ns, _ in stage])
     st_d = np.array([m.pose.position.y for _, m in stage])
+    from needleshape import methods
+
     decode = fbg.CurvatureDecoder(needle, reference_nm)
-    out, previous = {}, None
+    stream = methods.estimator(methods.DEFAULT_METHOD, needle, theta0_deg=0.0, ds_mm=0.5)  # warm-started
+    out = {}
     for i, (ns, msg) in enumerate(data["/needle/sensor/raw"]):
         if i % every:
             continue
@@ -174,10 +177,7 @@ def sense_shapes(needle, bag, reference_nm, every):
         if depth <= 0:
             continue
         grid = assign_peaks(PeakFrame.from_channels(rm.channels_of(msg, "x"), 0.0), reference_nm, 3.6)
-        kw = {"x0": previous.eta} if previous is not None else {}
-        res = estimate.estimate_shape(needle, decode(grid), depth, theta0_deg=0.0, ds_mm=0.5, **kw)
-        previous = res
-        out[ns] = res
+        out[ns] = stream.update(decode(grid), depth)
     return out
 
 
@@ -202,7 +202,7 @@ def test_round_trip_shapes_match_sense_and_messages_are_standard(bags, storage, 
     assert types["/needle/state/current_shape"] == "geometry_msgs/msg/PoseArray"
     for t in ("curvatures", "kappac", "winit"):
         assert types[f"/needle/state/{t}"] == "std_msgs/msg/Float64MultiArray"
-    assert "/needle/state/tip_radius95" not in types  # lie-group gives no error bar (yet): nothing published
+    assert types["/needle/state/tip_radius95"] == "std_msgs/msg/Float64"  # the default method's error bar
     std = typestore().types
     shapes = data["/needle/state/current_shape"]
     for ns, msg in shapes:
@@ -239,7 +239,8 @@ def test_ground_truth_paired_by_its_own_stamps_and_report(bags, needle_file, ref
     rep = tmp_path / "rep"
     out = tmp_path / "out"
     assert cli_main(["bag", "sense", str(bags["mcap"]), "--needle", str(needle_file), "-o", str(out),
-                     "--reference", str(reference_file), "--rate", "20", "--report", str(rep), "--quiet"]) == 0
+                     "--reference", str(reference_file), "--rate", "20", "--report", str(rep), "--quiet",
+                     "--method", "lie-group"]) == 0  # the simulator's own model: errors are numerical only
     assert sorted(p.name for p in rep.iterdir()) == ["errors.csv", "summary.csv", "summary.md"]
     rows = (rep / "errors.csv").read_text().splitlines()
     header = rows[0].split(",")

@@ -171,7 +171,10 @@ ERROR_BAR_RESIDUAL_SCALE = 0.3
 # ------------------------------------------------------------------------------------------ basis
 @dataclass(frozen=True, eq=False)
 class _Basis:
-    """The profile's basis functions (an :class:`needleshape.rod.Intrinsic`), and their prior covariance."""
+    """The profile's basis functions (an :class:`needleshape.rod.Intrinsic`), and their prior covariance.
+
+    Function p bends about body axis p % 2 only (x for even p, y for odd): pairs (e1, e2) of each term.
+    """
 
     depth_mm: float
     edges: np.ndarray  # segment edges 0 = e_0 < ... < e_n = L
@@ -267,6 +270,7 @@ class _Setup:
     res_floor2: np.ndarray  # (K,): residual_per_mm^2
     res_rel2: np.ndarray  # (K,): residual_relative^2
     noise_cov: np.ndarray  # (m, 2, 2): interrogator noise, 1/mm^2
+    axes: np.ndarray  # (P,) int: the body axis each basis function bends about (p % 2)
     stiffness: np.ndarray
     r0: np.ndarray
     theta0_rad: float
@@ -316,6 +320,7 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     return _Setup(float(depth_mm), aa, aa_s, 1.0 / w, basis, grid, np.ascontiguousarray(a), c_phys, c_res,
                   pa_phys, pa_res, a @ pa_phys, a @ pa_res, np.array([p.residual_per_mm**2 for p in prior]),
                   np.array([p.residual_relative**2 for p in prior]), np.ascontiguousarray(noise),
+                  np.arange(basis.n_params, dtype=np.int64) % 2,
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
                   math.radians(theta0_deg))
 
@@ -403,7 +408,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
-                  bar_scale2, phi, h, n_steps, b, r0):
+                  bar_scale2, phi, h, n_steps, b, r0, axes):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture."""
     means, chols, wts, var = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
                                         res_rel2, 1.0)
@@ -416,15 +421,15 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     prof = np.zeros((1, 4, n1, 3))
     for p in range(p_n):
         c = mean[p]
+        ax = p & 1  # basis function p bends about body axis p % 2 only (_Basis)
         if c == 0.0:
             continue
         for q in range(4):
             for i in range(n1):
-                prof[0, q, i, 0] += c * phi[p, q, i, 0]
-                prof[0, q, i, 1] += c * phi[p, q, i, 1]
+                prof[0, q, i, ax] += c * phi[p, q, i, ax]
     w_init = prof[0, 1, 0].copy()
     w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), prof, h, n_steps, b, r0)
-    jac = rod.tip_jacobian_kernel(h, frames, pos, phi[:, 1])
+    jac = rod.tip_jacobian_axes(h, frames, pos, phi[:, 1], axes)
     # the error bar's residual amplitude, and tip covariance sum_k w_k [J Sigma_k J^T + d d^T]
     if bar_scale2 != 1.0:
         means, chols, wts, var = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
@@ -448,7 +453,7 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
     mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
                                               setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
                                               setup.res_floor2, setup.res_rel2, ERROR_BAR_RESIDUAL_SCALE**2,
-                                              g.phi, g.h, g.n_steps, setup.stiffness, setup.r0)
+                                              g.phi, g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
     radius = float(radius_kernel(cov, *radius95_kernel_args()))
     r = setup.a @ mean - y.reshape(-1)
     msg = MESSAGE + (f"; {note}" if note else "")

@@ -400,6 +400,37 @@ def tip_jacobian_kernel(h, frames, pos, dw):
     return out
 
 
+@njit(cache=True)
+def tip_jacobian_axes(h, frames, pos, values, axes):
+    """:func:`tip_jacobian_kernel` for changes that each bend about one body axis.
+
+    ``values`` (K, N+1, 3): changes of omega at the nodes of which only component ``axes[k]`` of
+    change k is read (the others must be 0): a third of the work of the general kernel.
+    """
+    n1 = pos.shape[0]
+    k_n = values.shape[0]
+    out = np.zeros((3, k_n))
+    tip0, tip1, tip2 = pos[n1 - 1, 0], pos[n1 - 1, 1], pos[n1 - 1, 2]
+    cross = np.empty((3, 3))
+    for n in range(n1):
+        q = 0.5 * h if n == 0 or n == n1 - 1 else h
+        l0, l1, l2 = tip0 - pos[n, 0], tip1 - pos[n, 1], tip2 - pos[n, 2]
+        for j in range(3):
+            a0, a1, a2 = frames[n, 0, j], frames[n, 1, j], frames[n, 2, j]
+            cross[j, 0] = a1 * l2 - a2 * l1
+            cross[j, 1] = a2 * l0 - a0 * l2
+            cross[j, 2] = a0 * l1 - a1 * l0
+        for k in range(k_n):
+            d = values[k, n, axes[k]] * q
+            if d == 0.0:
+                continue
+            j = axes[k]
+            out[0, k] += d * cross[j, 0]
+            out[1, k] += d * cross[j, 1]
+            out[2, k] += d * cross[j, 2]
+    return out
+
+
 def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
     kc = np.atleast_1d(np.asarray(kappa_c, dtype=float)).reshape(-1)
     if kc.size != intrinsic.n_params:
