@@ -299,6 +299,15 @@ def test_remapped_topics_and_storage_conversion(needle, needle_file, reference_f
     assert (out / "out.mcap").is_file()
     data, _ = read_bag(out)
     assert len(data["/needle2/state/current_shape"]) == 20 and "/needle/state/current_shape" not in data
+    # a bag that already holds shapes on the output topics: those are not copied (and stderr says so)
+    capsys.readouterr()
+    again = tmp_path / "again"
+    assert cli_main(["bag", "sense", str(out), "--needle", str(needle_file), "-o", str(again), "--quiet",
+                     "--reference", str(reference_file), "-r", "/needle:=/needle2", "--every", "20"]) == 0
+    assert "20 input messages on /needle2/state/current_shape not copied" in capsys.readouterr().err
+    data2, _ = read_bag(again)
+    assert len(data2["/needle2/state/current_shape"]) == 10
+    assert len(data2["/needle2/sensor/raw"]) == len(data["/needle2/sensor/raw"])
 
 
 def test_tip_radius95_written_when_the_method_has_one(bags, needle, reference_file, tmp_path, monkeypatch):
@@ -498,3 +507,63 @@ def test_quaternions_follow_scipy_scalar_last():
     msg = rm.pose_array(np.zeros((1, 3)), r[None], 0, "needle")
     o = msg.poses[0].orientation
     assert np.allclose([o.x, o.y, o.z, o.w], Rotation.from_matrix(r).as_quat())
+
+
+def _free_ports(n: int) -> int:
+    """A port p with p .. p+n-1 free at the moment of asking (simulate-interrogator takes fixed ports)."""
+    import socket
+
+    for _ in range(50):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            p = s.getsockname()[1]
+        if p + n >= 65535:
+            continue
+        socks = []
+        try:
+            for k in range(n):
+                t = socket.socket()
+                socks.append(t)
+                t.bind(("127.0.0.1", p + k))
+            return p
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    pytest.skip("no free ports")
+
+
+def test_live_cli_record_bag_end_to_end(tmp_path):
+    """`needleshape live --record-bag` against the simulated Hyperion: the bag is complete and standard."""
+    import subprocess
+    import sys
+
+    from needleshape.needle import example_needle_path
+
+    port = _free_ports(3)
+    ref, out = tmp_path / "ref.txt", tmp_path / "session"
+    sim = subprocess.Popen([sys.executable, "-m", "needleshape", "simulate-interrogator", "--port", str(port),
+                            "--depth", "80", "--write-reference", str(ref), "--duration", "20"],
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        assert f"127.0.0.1:{port}" in sim.stdout.readline()
+        live = subprocess.run([sys.executable, "-m", "needleshape", "live", "--interrogator", f"hyperion://127.0.0.1:{port}",
+                               "--needle", str(example_needle_path()), "--reference", str(ref), "--depth", "80",
+                               "--serve", "none", "--record-bag", str(out), "--duration", "1.0"],
+                              check=False, capture_output=True, text=True, timeout=60)
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    assert live.returncode == 0, live.stderr
+    assert f"shapes in the bag {out}" in live.stderr, live.stderr
+    assert not any(p.name.startswith(".session") for p in tmp_path.iterdir())
+    data, types = read_bag(out)
+    assert types["/needle/state/current_shape"] == "geometry_msgs/msg/PoseArray"
+    assert types["/needle/sensor/raw"] == "std_msgs/msg/Float64MultiArray"
+    assert types["/stage/state/needle_pose"] == "geometry_msgs/msg/PoseStamped"
+    assert len(data["/needle/sensor/raw"]) > 100 and len(data["/needle/state/current_shape"]) >= 5
+    ns, shape = data["/needle/state/current_shape"][-1]
+    pos = rm.positions_of(shape)
+    assert shape.header.frame_id == "needle" and rm.stamp_ns(shape.header.stamp) == ns
+    assert abs(pos[-1, 2] - 80.0) < 5.0 and len(pos) == 161  # 80 mm at 0.5 mm
