@@ -16,8 +16,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -149,8 +147,3 @@ def frames_of(msg) -> np.ndarray:
     q = np.array([[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in msg.poses],
                  dtype=np.float64).reshape(-1, 4)
     return Rotation.from_quat(q).as_matrix()
-
-
-def finite_or_none(value) -> float | None:
-    v = float(value)
-    return v if math.isfinite(v) else None

@@ -19,6 +19,7 @@ to its own header stamp; that sample always gets a shape.
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -219,8 +220,6 @@ class _Shaper:
 
 def _reason(text: str) -> str:
     # one reason per kind of failure (numbers vary from sample to sample)
-    import re
-
     return re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "#", " ".join(text.split()))[:120]
 
 
@@ -447,12 +446,12 @@ def sense_bag(bag: str | Path, needle, output: str | Path, options: SenseOptions
                     raise InputFileError(f"{path}: {scan.wl_topic}: more messages than on the first read (bag changed?)")
                 if i >= n_ref and not selected[i]:
                     continue
-                msg = deserialize(reader, path, con, raw)
                 where = f"{path}: {scan.wl_topic}: sample {i}"
                 try:
+                    msg = deserialize(reader, path, con, raw)
                     chans = rm.channels_of(msg, where)
-                except InputFileError:
-                    fail(i, "layout does not add up")
+                except InputFileError:  # one damaged sample: no shape for it, counted
+                    fail(i, "the message does not decode or its layout does not add up")
                     continue
                 flat = np.asarray(msg.data, dtype=float)[int(msg.layout.data_offset):]
                 if i < n_ref:

@@ -74,5 +74,8 @@ class Topics:
 
 
 def _valid(name: str) -> bool:
-    return name.startswith("/") and all(part and (part.replace("_", "a").isalnum()) for part in name.strip("/").split("/")) \
-        if name != "/" else True
+    """An absolute ROS name: ``/`` or ``/a/b_c`` (letters, digits, underscores between slashes)."""
+    if name == "/":
+        return True
+    parts = name.strip("/").split("/")
+    return name.startswith("/") and all(p and p.replace("_", "a").isalnum() and p.isascii() for p in parts)
