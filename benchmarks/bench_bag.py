@@ -8,8 +8,10 @@ wavelength sample is taken from its progress callback: reading, copying the samp
 and camera messages between samples), decoding, the fit, building and writing the PoseArray and
 the state topics.
 
-Reported: per-sample time (median, p99, max), throughput (samples/s), shapes written, the
-output's size; with ``--every N`` or ``--rate HZ`` as ``bag sense`` takes them.
+Reported: per-sample time (median, p99, max), throughput (samples/s), the CPU time per sample
+(the throughput a free core would give: on a shared machine the wall clock includes waiting for
+one), shapes written, the output's size; with ``--every N`` or ``--rate HZ`` as ``bag sense``
+takes them.
 
 Usage::
 
@@ -82,9 +84,9 @@ def main(argv=None) -> int:
         options = SenseOptions(method="lie-group", every=args.every, rate_hz=args.rate, reference_samples=200)
         warm = write_simulated_bag(tmp / "warm", needle, scenario, duration_s=0.3, still_s=0.25, storage=args.storage)
         sense_bag(warm, needle, tmp / "warm_out", options)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rep = sense_bag(bag, needle, tmp / "out", options, progress=progress)
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
         per = np.diff(np.array(stamps)) * 1e3  # ms per wavelength sample (and the messages between)
         n = rep.samples
         print(f"bench_bag: {n} samples ({d:g} s at {args.rate_hz:g} Hz, {args.storage}), "
@@ -96,6 +98,9 @@ def main(argv=None) -> int:
               f"max {per.max():.1f} ms")
         print(f"  throughput: {n / total:.0f} samples/s ({total:.1f} s for {n} samples; "
               f"{n / total / args.rate_hz:.2f}x real time)")
+        # on a shared machine the wall clock includes waiting for a core; the CPU time does not
+        print(f"  CPU time: {cpu / n * 1e3:.3f} ms per sample ({n / cpu:.0f} samples/s of CPU; "
+              f"{cpu / total:.0%} of the wall time on a core)")
         print(f"  output bag: {_size(tmp / 'out') / 2**20:.1f} MiB (input {_size(bag) / 2**20:.1f} MiB)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
