@@ -44,8 +44,10 @@ def main(argv=None) -> int:
     ap.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="storage (default sqlite3)")
     ap.add_argument("--every", type=int, default=1, help="shape for every N-th sample (default 1)")
     ap.add_argument("--rate", type=float, default=None, help="at most HZ shapes per second of bag time (default: --every)")
+    ap.add_argument("--method", default=None, help="shape method (default: needleshape.methods.DEFAULT_METHOD)")
     args = ap.parse_args(argv)
 
+    from needleshape import methods
     from needleshape.interrogators.scenario import Scenario
     from needleshape.needle import Needle
     from needleshape.ros.reprocess import SenseOptions, sense_bag
@@ -81,7 +83,8 @@ def main(argv=None) -> int:
         from needleshape.ros.bag import bag_info
 
         ref = bag_info(bag)  # warm: imports, compiled code (first-run compile is not a bag cost)
-        options = SenseOptions(method="lie-group", every=args.every, rate_hz=args.rate, reference_samples=200)
+        method = args.method or methods.DEFAULT_METHOD
+        options = SenseOptions(method=method, every=args.every, rate_hz=args.rate, reference_samples=200)
         warm = write_simulated_bag(tmp / "warm", needle, scenario, duration_s=0.3, still_s=0.25, storage=args.storage)
         sense_bag(warm, needle, tmp / "warm_out", options)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -91,8 +94,9 @@ def main(argv=None) -> int:
         n = rep.samples
         print(f"bench_bag: {n} samples ({d:g} s at {args.rate_hz:g} Hz, {args.storage}), "
               f"{ref.message_count} messages in the input bag ({t_write:.1f} s to write it)")
-        print(f"  options: every={args.every} rate={args.rate}; reference: {rep.reference}")
-        print(f"  shapes written: {rep.shapes}; samples without a shape: {sum(rep.no_shape.values())}; "
+        print(f"  method {method}, every={args.every} rate={args.rate}; reference: {rep.reference}")
+        print(f"  shapes written: {rep.shapes} (with tip_radius95: {rep.tip_radius95}); samples without a shape: "
+              f"{sum(rep.no_shape.values())}; "
               f"ground truth compared: {len(rep.truth)}")
         print(f"  per-sample time: median {np.median(per):.3f} ms, p99 {np.percentile(per, 99):.3f} ms, "
               f"max {per.max():.1f} ms")
