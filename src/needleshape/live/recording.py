@@ -124,7 +124,7 @@ def _in_use(partial: Path) -> bool:
     """Whether a running session holds ``partial`` open for writing (HDF5's file lock)."""
     h5py = _h5py()
     try:
-        h5py.File(partial, "r").close()
+        h5py.File(partial, "r", locking="best-effort").close()
     except BlockingIOError:
         return True
     except Exception:  # not (yet) an HDF5 file, e.g. cut off right after its creation: not locked
@@ -442,7 +442,7 @@ class RecordingReader:
             raise InputFileError(f"{self.path}: not a regular file ({_special(st.st_mode) or 'special file'})")
         self.file_size = st.st_size
         try:
-            self._f = h5py.File(self.path, "r")
+            self._f = h5py.File(self.path, "r", locking="best-effort")  # a lock conflict still raises
         except BlockingIOError:
             raise InputFileError(f"{self.path}: locked by another program (a live session still recording it?)") from None
         except Exception as exc:  # h5py raises OSError, and others on some corruptions
