@@ -91,7 +91,11 @@ class _TipComparison:
             return
         recorded, now = self._tip[self._k], shape.tip_mm
         fin_r, fin_n = np.isfinite(recorded).all(), np.isfinite(now).all()
-        d = float(np.linalg.norm(now - recorded)) if fin_r and fin_n else (0.0 if fin_r == fin_n else math.inf)
+        if fin_r and fin_n:
+            with np.errstate(over="ignore"):  # a hostile 1e300 tip: an infinite difference, no warning
+                d = float(np.linalg.norm(now - recorded))
+        else:
+            d = 0.0 if fin_r == fin_n else math.inf
         self.compared += 1
         self.max_mm = max(self.max_mm, d)
 
