@@ -12,8 +12,8 @@ difference" printed is the estimation error, not a replay mismatch (tests/test_l
 tests/test_recording.py check that replay reproduces recorded fits exactly).
 
 Each replay runs as ``needleshape replay REC -o track.csv`` in a fresh process; its peak resident
-memory is that process's ``ru_maxrss``. A process that only imports what replay imports and replays
-a 1 s recording gives the floor.
+memory is that process's ``ru_maxrss``. A process that replays a 1 s recording gives the floor (after
+one unmeasured run, so that no measured run compiles the numerical kernels).
 
 Usage::
 
@@ -114,6 +114,8 @@ def main() -> None:
                 n = make_recording(rec, seconds, args.rate_hz)
                 print(f"made {rec.name}: {n:,} samples, {rec.stat().st_size / 1e6:.1f} MB in "
                       f"{time.perf_counter() - t:.0f} s", flush=True)
+            if label == "floor":  # once unmeasured: a first run may compile the kernels (numba's cache)
+                run_replay(rec, folder / f"{label}.csv")
             info = run_replay(rec, folder / f"{label}.csv")
             n = int(round(seconds * args.rate_hz))
             rows.append((label, seconds, n, rec.stat().st_size / 1e6, info))
