@@ -304,7 +304,8 @@ def test_parse_url():
     assert parse_url("hyperion://10.0.0.55") == ("hyperion", "10.0.0.55", 51971)
     assert parse_url("sm130://localhost:2000") == ("sm130", "localhost", 2000)
     assert isinstance(open_client("sm130://127.0.0.1:1"), SM130Client)
-    for bad in ("ftp://x", "hyperion://", "hyperion://h:notaport"):
+    for bad in ("ftp://x", "hyperion://", "hyperion://h:notaport", "hyperion://[::1", "hyperion://h:99999",
+                "hyperion://h:0", "sm130://h/path", "hyperion://user@h", "hyperion://h?x=1"):
         with pytest.raises(NeedleShapeError):
             parse_url(bad)
 
@@ -374,3 +375,110 @@ def test_simulator_commands_move_the_needle_and_hang_up():
     before, after, n = run(main())
     assert not np.allclose(before, after)  # deeper: more AAs bent, peaks moved
     assert 100 < n < 600
+
+
+# -- fuzz: frames off the wire --------------------------------------------------------------------------
+def _fuzz_examples(default: int) -> int:
+    import os
+
+    return int(os.environ.get("NEEDLESHAPE_FUZZ_EXAMPLES", default))
+
+
+@pytest.mark.parametrize("protocol", ["hyperion", "sm130"])
+def test_fuzzed_frames_decode_or_are_refused_and_never_give_an_unflagged_bad_shape(protocol):
+    """Mutated and random frames: the decoder returns a consistent frame or raises the protocol's own
+    error, and the pipeline turns whatever decodes into a finite shape or a flagged failure."""
+    import json
+    import math
+
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from needleshape.interrogators.scenario import Scenario, ScenarioSource
+    from needleshape.live import DepthReading, ShapePipeline
+    from needleshape.live.server import encode_shape
+    from needleshape.needle import example_needle
+
+    needle = example_needle()
+    src = ScenarioSource(needle, Scenario.steady(90.0))
+    pipe = ShapePipeline(needle, reference_nm=src.reference_nm)
+    good = PeakFrame.from_channels(list(src.clean_wavelengths(0.0)), 1000.5)
+    valid = hyperion.encode_peaks(good, 7) if protocol == "hyperion" else sm130.encode_data(good, 7)
+    decode = hyperion.decode_peaks if protocol == "hyperion" else sm130.decode_data
+    refused = (InterrogatorProtocolError,) if protocol == "hyperion" else (InterrogatorProtocolError, sm130.SM130Error)
+    tally = {"tried": 0, "decoded": 0, "refused": 0}
+
+    flips = st.lists(st.tuples(st.integers(0, len(valid) - 1), st.integers(0, 255)), min_size=1, max_size=8)
+    cases = st.one_of(
+        flips.map(lambda fl: bytes(_apply(valid, fl))),
+        st.integers(0, len(valid)).map(lambda n: valid[:n]),
+        st.binary(max_size=64).map(lambda tail: valid + tail),
+        st.binary(max_size=300),
+    )
+
+    def no_constant(name):
+        raise AssertionError(name)
+
+    @settings(max_examples=_fuzz_examples(400), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(cases)
+    def check(data):
+        tally["tried"] += 1
+        try:
+            frame = decode(data)
+        except refused:
+            tally["refused"] += 1
+            return
+        tally["decoded"] += 1
+        assert np.all(frame.counts >= 0) and int(frame.counts.sum()) == frame.wavelengths_nm.size
+        assert math.isfinite(frame.timestamp_s)
+        shape = pipe.process(frame, DepthReading(90.0))
+        if shape.result is not None:
+            assert np.isfinite(shape.tip_mm).all()
+        else:
+            assert "estimation_failed" in shape.flags
+        json.loads(encode_shape(shape), parse_constant=no_constant)
+        pipe.process(good, DepthReading(90.0))  # and it goes on with good frames
+
+    check()
+    print(f"{protocol} frames: {tally['tried']} tried, {tally['decoded']} decoded, {tally['refused']} refused, all held")
+    assert tally["tried"] == tally["decoded"] + tally["refused"] and tally["refused"] > 0
+
+
+def _apply(data: bytes, flips) -> bytearray:
+    out = bytearray(data)
+    for i, v in flips:
+        out[i] = v
+    return out
+
+
+def test_clients_share_the_tcp_link():
+    from needleshape.interrogators.link import TcpLink
+
+    assert issubclass(HyperionClient, TcpLink) and issubclass(SM130Client, TcpLink)
+    for cls in (HyperionClient, SM130Client):
+        for name in ("connect", "close", "abort", "__aenter__", "__aexit__", "_exchange"):
+            assert getattr(cls, name) is getattr(TcpLink, name) or name == "_writers", (cls, name)
+    with pytest.raises(NeedleShapeError, match="port"):
+        SM130Client("127.0.0.1", 0)
+    with pytest.raises(NeedleShapeError, match="timeout"):
+        HyperionClient("127.0.0.1", 51971, timeout_s=float("nan"))
+
+    async def main():  # close and abort of a client that never connected are no errors
+        for client in (HyperionClient("127.0.0.1", 9), SM130Client("127.0.0.1", 9)):
+            client.abort()
+            await client.close()
+        with pytest.raises(OSError):  # refused (nothing listens on the discard port)
+            await SM130Client("127.0.0.1", 9, timeout_s=1.0).connect()
+
+    run(main())
+
+
+def test_sub_second_time_stamps_out_of_range_are_refused():
+    content = bytearray(hyperion.encode_peaks(PeakFrame.from_channels(list(BASE), 1.5), 1))
+    struct.pack_into("<I", content, 20, 1_000_000_000)
+    with pytest.raises(InterrogatorProtocolError, match="ns"):
+        hyperion.decode_peaks(bytes(content))
+    payload = bytearray(sm130.encode_data(PeakFrame.from_channels(list(BASE), 1.5), 1))
+    struct.pack_into("<I", payload, 32, 1_000_000)
+    with pytest.raises(InterrogatorProtocolError):
+        sm130.decode_data(bytes(payload))

@@ -494,6 +494,9 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
         sim.wait(10)
     assert live.returncode == 0, live.stderr
     assert "0 bad frames" in live.stderr and f"recorded to {rec}" in live.stderr
+    # the terminal says what happened to the link (a status line comes every 5 s by default: not in 3 s)
+    assert f"connecting to hyperion://127.0.0.1:{port}" in live.stderr
+    assert f"connected to hyperion://127.0.0.1:{port}" in live.stderr
     depths = []
     result = replay(rec, on_shape=lambda s: depths.append(s.depth_mm))
     assert result.n_shapes == len(depths) > 500, live.stderr
@@ -1087,3 +1090,68 @@ def test_jump_check_flags_a_spike_and_follows_a_real_step(needle, source):
     flags = [pipe.process(f(step, 0.003 + i * 1e-3), DepthReading(DEPTH)).flags for i in range(4)]
     assert all("implausible" in fl for fl in flags[:2]) and flags[2:] == [(), ()]
     assert pipe.implausible_samples == 3
+
+
+def test_live_says_on_the_terminal_when_it_cannot_reach_the_interrogator_and_its_status():
+    import subprocess
+    import sys
+
+    from needleshape.needle import example_needle_path
+
+    port = _free_port()  # nothing listens there
+    live = subprocess.run([sys.executable, "-m", "needleshape", "live", "--interrogator", f"hyperion://127.0.0.1:{port}",
+                           "--needle", str(example_needle_path()), "--depth", "90", "--serve", "none",
+                           "--duration", "2.5", "--status-every", "0.8"],
+                          check=False, capture_output=True, text=True, timeout=60)
+    assert live.returncode == 0, live.stderr
+    lines = live.stderr.splitlines()
+    assert lines[0] == f"needleshape live: connecting to hyperion://127.0.0.1:{port}"
+    retries = [ln for ln in lines if "retrying in" in ln]
+    assert retries and "ConnectionRefusedError" in retries[0] and "retrying in 0.1 s" in retries[0]
+    # the backoff doubles: each new delay is said once
+    delays = [float(ln.rsplit("retrying in ", 1)[1].split()[0]) for ln in retries]
+    assert delays == sorted(delays) and len(set(delays)) == len(delays)
+    status = [ln for ln in lines if "samples/s" in ln]
+    assert status and "0 samples/s" in status[0] and "STALE" in status[0] and "rejected:" in status[0]
+    assert "Traceback" not in live.stderr
+
+
+def test_console_reports_state_changes_and_a_status_line(needle, source):
+    import io
+
+    from needleshape.cli.live import _Console
+
+    out = io.StringIO()
+    console = _Console("hyperion://x", out)
+    for kind, detail in [("connecting", {}), ("retrying", {"delay_s": 0.1, "reason": "refused"}),
+                         ("retrying", {"delay_s": 0.1, "reason": "refused"}),  # unchanged: not repeated
+                         ("connected", {}), ("stale", {"silent_s": 0.5}), ("disconnected", {"reason": "reset"}),
+                         ("capture_reference", {"n_samples": 200}), ("reference_ready", {})]:
+        console.on_event(kind, detail)
+    said = out.getvalue().splitlines()
+    assert said == ["needleshape live: connecting to hyperion://x",
+                    "needleshape live: no link to hyperion://x (refused); retrying in 0.1 s",
+                    "needleshape live: connected to hyperion://x",
+                    "needleshape live: no data from hyperion://x for 0.50 s: shapes are stale",
+                    "needleshape live: lost hyperion://x (reset)",
+                    "needleshape live: capturing a reference over the next 200 samples (needle straight, unloaded)",
+                    "needleshape live: reference ready"]
+
+    async def main():
+        pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+        pipe.warm_up(DEPTH)
+        async with HyperionSimulator(source, rate_hz=1000) as sim:
+            session = LiveSession(lambda: HyperionClient("127.0.0.1", sim.port), pipe, FixedDepth(DEPTH),
+                                  server=ShapeServer("127.0.0.1", 0))
+            task = asyncio.create_task(session.run(1.0))
+            await asyncio.sleep(0.5)
+            console.status_line(session)  # the first interval
+            await asyncio.sleep(0.4)
+            line = console.status_line(session)
+            await task
+        return line
+
+    line = asyncio.run(main())
+    rate = float(line.split(" samples/s")[0])
+    assert 300 < rate < 1500 and "p99" in line and "0 without a shape" in line and "live" in line
+    assert "0 clients, 0 dropped, 0 commands refused" in line

@@ -158,7 +158,7 @@ def encode_shape(shape: LiveShape, max_points: int = DEFAULT_POINTS, curvature: 
     lat = shape.latency_s * 1e3
     r = shape.result
     # the 95 % error bar of the tip, when the method computed one (JSON has no NaN: null)
-    radius = float(getattr(r, "tip_radius95_mm", math.nan)) if r is not None else math.nan
+    radius = float(r.tip_radius95_mm) if r is not None else math.nan
     parts = ['{"type":"shape","index":%d,"time_s":%s,"depth_mm":%s,"theta0_deg":%s,"flags":%s,"message":%s,'
              '"latency_ms":%s,"tip_radius95_mm":%s'
              % (shape.index, _num(shape.timestamp_s, 6), _num(shape.depth_mm, 4), _num(shape.theta0_deg, 4),
