@@ -268,7 +268,11 @@ class Recorder:
         }
         for name, (shape, dtype) in self._specs.items():
             self.file.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
-                                     chunks=(1024, *shape) if name != "raw/peaks_nm" else (8192,))
+                                     # 4096 rows a chunk (32 k peaks): what the library keeps in memory
+                                     # grows per chunk written (1024-row chunks: ~9 B per sample, +32 MB an
+                                     # hour at 1 kHz); each chunk stays well under the 1 MB chunk cache
+                                     chunks=(32768,) if name == "raw/peaks_nm" else
+                                     (16, *shape) if name.startswith("references") else (4096, *shape))
         self.file.create_dataset("events", shape=(0,), maxshape=(None,), dtype=h5py.string_dtype(), chunks=(64,))
         self._buf: dict[str, list] = {name: [] for name in self._specs}
         self._events: list[str] = []
