@@ -175,10 +175,15 @@ async def _stage_server(lines_then_silence):
 def _subscribe(url: str, seconds: float, out: list) -> None:
     from websockets.sync.client import connect
 
+    from websockets.exceptions import ConnectionClosed
+
     with connect(url, max_size=None) as ws:
         t_end = time.perf_counter() + seconds
         while time.perf_counter() < t_end:
-            out.append(json.loads(ws.recv(timeout=1.0)))
+            try:
+                out.append(json.loads(ws.recv(timeout=1.0)))
+            except ConnectionClosed:  # the session ended first (a slow machine)
+                break
 
 
 def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_path):
