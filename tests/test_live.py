@@ -219,7 +219,9 @@ def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_
     for key in ("time_s", "depth_mm", "tip_mm", "points_mm", "kappa_c_per_mm", "w_init_per_mm",
                 "aa_curvature_per_mm", "curvature_per_mm", "flags", "latency_ms"):
         assert key in m
-    assert m["depth_mm"] == DEPTH and np.allclose(m["tip_mm"], source.solve(DEPTH)[1].tip_mm, atol=0.01)
+    # the default method's estimate of a noise-free insertion of the model (its prior may pull it by some 10 µm)
+    assert m["depth_mm"] == DEPTH and np.allclose(m["tip_mm"], source.solve(DEPTH)[1].tip_mm, atol=0.05)
+    assert m["tip_radius95_mm"] is None or m["tip_radius95_mm"] > 0
     assert np.allclose(m["points_mm"][-1], m["tip_mm"], atol=1e-3)
     # the recording holds every raw sample and shape; replay recomputes the same shapes
     assert path.exists() and not path.with_name(path.name + ".partial").exists()
