@@ -37,8 +37,10 @@ import math
 import os
 import re
 import shutil
+import signal
 import stat
 import sys
+import threading
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -301,6 +303,32 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
     return Path(path)
 
 
+# ---------------------------------------------------------------------------------------- Ctrl-C
+# Python delivers Ctrl-C as KeyboardInterrupt at the next bytecode, and a KeyboardInterrupt raised
+# inside a ctypes callback (numba's LLVM object cache runs one while it compiles) is printed and
+# dropped: the command then runs on and commits its output as if never interrupted. The guard
+# remembers every Ctrl-C, and no atomic output is committed after one.
+_interrupted = threading.Event()
+
+
+def _on_sigint(signum, frame) -> None:
+    _interrupted.set()
+    raise KeyboardInterrupt
+
+
+def install_interrupt_guard() -> None:
+    """Remember every Ctrl-C (SIGINT) so that no atomic output commits after one (main thread only)."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is \
+            signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
+
+
+def raise_if_interrupted() -> None:
+    """Raise KeyboardInterrupt if a Ctrl-C arrived, even one that was swallowed on the way."""
+    if _interrupted.is_set():
+        raise KeyboardInterrupt
+
+
 @contextmanager
 def atomic_writer(path: PathLike, *, binary: bool = False, buffering: int = 1 << 20):
     """A file to write ``path`` through as it is produced (streamed), made atomic as
@@ -338,6 +366,7 @@ def atomic_writer(path: PathLike, *, binary: bool = False, buffering: int = 1 <<
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        raise_if_interrupted()
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -423,6 +452,7 @@ def atomic_folder(path: PathLike, *, what: str = "needleshape") -> Iterator[Path
         raise OutputError(f"{path}: cannot create a folder in {parent} ({exc.strerror})") from None
     try:
         yield staging
+        raise_if_interrupted()
         (staging / MARKER).write_text(f"written by {what}; a rerun replaces this folder whole\n")
         _fsync_tree(staging)
         here = path.is_dir() and os.path.samefile(path, os.getcwd())  # we stand in the folder replaced

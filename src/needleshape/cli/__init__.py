@@ -139,11 +139,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         own.print_help()
         return EXIT_OK
     command = own.prog.removeprefix("needleshape ")
+    from .._io import install_interrupt_guard, raise_if_interrupted
     from ..warmup import announce_compilation
 
+    install_interrupt_guard()  # a Ctrl-C swallowed on the way (e.g. while numba compiles) still stops the command
     announce_compilation(f"needleshape {command}")  # one line if the kernels must be compiled first
     try:
         code = args.handler(args)
+        raise_if_interrupted()
     except NeedleShapeError as exc:
         print(f"needleshape {command}: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
