@@ -34,7 +34,14 @@ def _env():
 
 def _start_demo(out: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "needleshape", "demo", "--trials", "2", "--no-figures", "--quiet",
-                             "-o", str(out)], env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             "-o", str(out)], env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
+
+
+def _default_sigint():
+    # a test run started in the background (`cmd &` without job control) hands its children SIGINT
+    # ignored, and Python then never raises KeyboardInterrupt: give the demo a terminal's Ctrl-C
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for_staging(parent: Path, name: str, proc: subprocess.Popen, timeout: float = 120.0) -> Path:
