@@ -7,17 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from needleshape.cli import EXIT_NOT_CONVERGED, WORKFLOWS, _args, build_parser, main
+from needleshape.cli import EXIT_NOT_CONVERGED, WORKFLOWS, _args, build_parser
 from needleshape.cli.sense import default_example
+from _cli import run
 
 
-def run(argv, capsys):
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.mark.parametrize("argv, option", [

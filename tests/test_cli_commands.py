@@ -8,18 +8,12 @@ import pytest
 from needleshape import evaluate, fbg
 from needleshape import simulate as sm
 from needleshape import tissue as tm
-from needleshape.cli import build_parser, main
+from needleshape.cli import build_parser
 from needleshape.cli.sense import default_example
 from needleshape.needle import Needle
+from _cli import run
 
 
-def run(argv, capsys):
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def _subparsers(parser):

@@ -10,15 +10,9 @@ from needleshape import evaluate
 from needleshape.cli import main
 from needleshape.cli.sense import default_example
 from needleshape.methods import DEFAULT_METHOD
+from _cli import run
 
 
-def run(argv, capsys):
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def _sense(*extra):

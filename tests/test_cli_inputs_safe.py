@@ -12,21 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from needleshape.cli import main
 from needleshape.cli.sense import default_example
+from _cli import run
 
 
 def digest(p: Path) -> str:
     return hashlib.sha256(Path(p).read_bytes()).hexdigest()
 
 
-def run(argv, capsys):
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.fixture
