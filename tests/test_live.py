@@ -687,7 +687,8 @@ def test_commands_need_the_token_and_valid_fields(needle, source):
                     replies[name] = (json.loads(await asyncio.wait_for(ws.recv(), 2.0)), session._pending_capture)
 
                 await ask("no token", {"command": "capture_reference"})
-                await ask("wrong token", {"command": "capture_reference", "token": token[:-1] + "x"})
+                wrong = token[:-1] + ("y" if token.endswith("x") else "x")  # never the token itself
+                await ask("wrong token", {"command": "capture_reference", "token": wrong})
                 await ask("token not a string", {"command": "capture_reference", "token": 1})
                 await ask("huge n", {"command": "capture_reference", "n_samples": 1e12, "token": token})
                 await ask("zero n", {"command": "capture_reference", "n_samples": 0, "token": token})
