@@ -66,7 +66,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import check_outputs, parse_json
+from .._io import _kind, check_outputs, parse_json
 from ..errors import InputFileError, NeedleShapeError, OutputError
 from ..interrogators.frame import PeakFrame
 from ..methods import METHODS
@@ -104,11 +104,8 @@ def partial_path(path: str | os.PathLike) -> Path:
 
 # -- the target of a recording ---------------------------------------------------------------------------
 def _special(mode: int) -> str | None:
-    for test, name in ((stat.S_ISLNK, "a symlink"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder")):
-        if test(mode):
-            return name
-    return None
+    # _io's names for special files, and a folder: a recording target must be a regular file
+    return "a folder" if stat.S_ISDIR(mode) else _kind(mode)
 
 
 def _lstat(path: Path) -> os.stat_result | None:
