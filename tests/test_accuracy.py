@@ -1,4 +1,4 @@
-"""The accuracy harness: families on both truth models, model B against closed forms, the table."""
+"""The accuracy harness: families on the three truth models, model B against closed forms, the table."""
 
 import math
 import types
@@ -18,10 +18,11 @@ STIFF = example_needle().stiffness
 
 @pytest.fixture(scope="module")
 def one_of_each():
-    return {(f, t): acc.draw_cases(f, t, n=1, seed=3, cache_dir=False)[0] for f in acc.FAMILIES for t in "AB"}
+    return {(f, t): acc.draw_cases(f, t, n=1, seed=3, cache_dir=False)[0] for f in acc.FAMILIES for t in acc.TRUTH_MODELS}
 
 
-def test_every_family_draws_on_both_truth_models(one_of_each):
+def test_every_family_draws_on_every_truth_model(one_of_each):
+    assert set(acc.TRUTH_MODELS) == {"A", "B", "C"}
     assert set(acc.families()) == set(acc.FAMILIES)
     for (f, t), c in one_of_each.items():
         fam = acc.FAMILIES[f]
@@ -39,14 +40,55 @@ def test_every_family_draws_on_both_truth_models(one_of_each):
         assert (c.tissue is not None) == fam.two_layers
     assert one_of_each[("four-aa", "A")].needle.n_aa == 4
     assert one_of_each[("paper-90", "B")].needle.n_aa == 3
-    for t in "AB":
+    for t in acc.TRUTH_MODELS:
         assert one_of_each[("large-deflection", t)].truth.tip_deflection_mm > 10.0
         assert one_of_each[("noise-5pm", t)].noise_pm == 5.0
         assert one_of_each[("paper-90", t)].noise_pm == 1.0
-        # both truth models bend the tip away from the curvature-free line
+        # every truth model bends the tip away from the curvature-free line
         s = one_of_each[("s-shape", t)]
         w1 = s.truth.curvature[:, 0]
         assert w1.min() < 0 < w1.max()  # an S: the curvature changes sign along the needle
+
+
+def test_each_truth_model_has_its_own_random_stream_and_a_and_b_kept_theirs():
+    # A's and B's cases are drawn from the streams they had before model C existed, [seed, family, 0 | 1,
+    # index]: the calibration drawn first from a case's stream is that stream's, and C's stream differs
+    fam_id = list(acc.FAMILIES).index("paper-90")
+    physical = acc._physical_needle("paper")
+    drawn = {t: acc.draw_case("paper-90", t, index=1, seed=4) for t in acc.TRUTH_MODELS}
+    for number, t in enumerate("ABC"):
+        expected = sm.miscalibrate(physical, np.random.default_rng([4, fam_id, number, 1]), acc.CALIBRATION)
+        assert np.array_equal(drawn[t].needle.calibration, expected.calibration)
+    assert not np.array_equal(drawn["C"].needle.calibration, drawn["A"].needle.calibration)
+    assert not np.array_equal(drawn["C"].needle.calibration, drawn["B"].needle.calibration)
+    # drawing C in between changes nothing of A (no shared state)
+    again = acc.draw_case("paper-90", "A", index=1, seed=4)
+    assert np.array_equal(again.curvatures, drawn["A"].curvatures)
+    assert np.array_equal(again.truth.positions_mm, drawn["A"].truth.positions_mm)
+
+
+def test_model_c_is_calibrated_to_a_and_differs_from_a_and_b_in_kind():
+    soft = sm.TISSUES["soft"].layers[0]
+    k = acc.SPRING_FOUNDATION_N_PER_MM2["soft"]
+    kappa = sm.path_curvature(soft, STIFF)
+    a = sm.solve_rod(STIFF, 90.0, sm.TISSUES["soft"])
+    b = sm.solve_path(90.0, [kappa])
+    c = sm.solve_springs(STIFF, 90.0, [k], [sm.spring_force(STIFF, k, sm.arc_deflection(kappa, 90.0))])
+    # the same tip deflection at 90 mm (the calibration) ...
+    assert c.tip_mm[1] == pytest.approx(a.tip_mm[1], rel=1e-6) and b.tip_mm[1] == pytest.approx(a.tip_mm[1], rel=1e-6)
+    # ... by another curvature profile: A's load is concentrated at the base, B's is constant, C's springs
+    # hold the base near its cut path and the tip force bends the rest
+    s = np.linspace(0.0, 90.0, 91)
+    wa, wb, wc = (m.curvature_at(s)[:, 0] for m in (a, b, c))
+    assert np.abs(wc - wa).max() > 0.3 * wa.max() and np.abs(wc - wb).max() > 0.3 * wb.max()
+    assert wc[-1] == pytest.approx(0.0, abs=1e-12) and wb[-1] > 0.5 * wb.max()  # free tip (as A), not B's cut curvature
+    assert wc[0] < 0.8 * wa[0]
+    # history: C at 60 mm then on to 90 mm is not A (no memory) scaled; the shaft cut by 30 mm stays put
+    c60 = sm.solve_springs(STIFF, 60.0, [k], [sm.spring_force(STIFF, k, sm.arc_deflection(kappa, 90.0))])
+    a60 = sm.solve_rod(STIFF, 60.0, sm.TISSUES["soft"])
+    moved_c = np.abs(np.interp(30.0, c.s_mm, c.positions_mm[:, 1]) - np.interp(30.0, c60.s_mm, c60.positions_mm[:, 1]))
+    moved_a = np.abs(np.interp(30.0, a.s_mm, a.positions_mm[:, 1]) - np.interp(30.0, a60.s_mm, a60.positions_mm[:, 1]))
+    assert moved_c < 0.5 * moved_a
 
 
 def test_cases_are_deterministic_and_extend(tmp_path):
@@ -216,6 +258,25 @@ def test_runner_writes_between_markers(tmp_path):
     assert acc.main(["--methods", "nope", "--quiet", "--n", "1"]) == 2
 
 
+def test_the_table_and_the_runner_take_three_truth_models(tmp_path):
+    cases = [c for t in acc.TRUTH_MODELS for f in ("paper-90", "depth-sweep")
+             for c in acc.draw_cases(f, t, n=1, seed=0, cache_dir=False)]
+    ev = acc.evaluate({"exact": _fake(1.0, 0.0), "off": _fake(1.0, 0.5)}, cases)
+    rows = [ln for ln in acc.accuracy_table(ev, default="exact").splitlines() if ln.startswith("| ")][2:]
+    assert [r.split(" | ")[1] for r in rows] == ["A"] * 3 + ["B"] * 3 + ["C"] * 3  # A, B, C, each with its mean
+    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 3
+    assert ev.summary("off", truth="C").mean_tip_error_mm == pytest.approx(0.5)
+    # the CLI draws model C alone
+    out = tmp_path / "c.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "paper-90", "s-shape", "--truth", "C", "--quiet",
+                     "--cache", str(tmp_path / "c"), "--methods", "interpolation", "constant-curvature"]) == 0
+    table = _table(out.read_text())
+    assert "| paper-90 | C | 1 |" in table[2] and "| s-shape | C | 1 |" in table[3]
+    assert not any(" | A | " in r or " | B | " in r for r in table)
+    assert "--seed 0 --truth C`" in out.read_text()
+    assert len(list((tmp_path / "c").glob("*-C-*.npz"))) == 2
+
+
 def _table(text):
     return [ln for ln in text.splitlines() if ln.startswith("|")]
 
@@ -224,7 +285,7 @@ def test_bad_requests_and_a_broken_cache_file(tmp_path):
     with pytest.raises(NeedleShapeError, match="unknown family"):
         acc.draw_cases("nope", "A", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="truth model"):
-        acc.draw_cases("paper-90", "C", n=1, cache_dir=False)
+        acc.draw_cases("paper-90", "D", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="at least one"):
         acc.draw_cases("paper-90", "A", n=0, cache_dir=False)
     first = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]

@@ -1,6 +1,6 @@
-"""Accuracy on held-out simulated insertions: families of insertions, two truth models, a table.
+"""Accuracy on held-out simulated insertions: families of insertions, three truth models, a table.
 
-Every accuracy claim of needleshape is checked here on two truth models that differ in kind
+Every accuracy claim of needleshape is checked here on three truth models that differ in kind
 (``docs/accuracy.md``):
 
 ``"A"``, the Kirchhoff rod (:func:`needleshape.simulate.solve_rod`)
@@ -9,6 +9,10 @@ Every accuracy claim of needleshape is checked here on two truth models that dif
 ``"B"``, path following (:func:`needleshape.simulate.solve_path`)
     kinematic: the bevel tip cuts a path whose curvature is set by the bevel and the local tissue,
     and the inserted shaft lies on the path cut so far (history dependent), relaxed a little.
+``"C"``, virtual springs (:func:`needleshape.simulate.solve_springs`)
+    a small-deflection beam in a bed of springs that pull each point towards where the tip was when
+    it cut it, inserted step by step under a bevel force at the tip (history dependent, elastic,
+    free tip); held out while the default method is tuned on A and B.
 
 A :class:`Case` carries what an estimator may use (the needle file with its calibration error,
 the decoded curvatures, the depth, theta0, rotations and tissue model where the family has them,
@@ -59,6 +63,7 @@ __all__ = [
 TRUTH_MODELS = {
     "A": "Kirchhoff rod in tissue (clamped, free tip, loads; no memory of the path)",
     "B": "path following (the shaft lies on the path the bevel cut; history dependent, small relaxation)",
+    "C": "virtual springs (a beam inserted step by step into springs anchored on the path its tip cut; bevel force)",
 }
 #: Environment variable naming the cache folder of drawn cases.
 CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
@@ -78,6 +83,15 @@ CHANNEL_FOUNDATION_N_PER_MM2 = 0.02
 #: Model B's elastic relaxation: rho and ell of simulate.solve_path.
 RELAXATION = 0.1
 RELAXATION_LENGTH_MM = 20.0
+#: Model C's spring stiffness (N/mm^2) per simulator layer: phantoms of ~10 and ~20 kPa (a Winkler
+#: modulus of the order of the Young's modulus); the shaft's elastic length (4 EI / k)^(1/4) is 40
+#: and 34 mm for the paper's needle, so the springs hold most of a 90 mm shaft near its cut path.
+SPRING_FOUNDATION_N_PER_MM2 = {"soft": 0.01, "hard": 0.02}
+#: Model C's springs in the path-following and S-shape families: a stiffer bed (elastic length 27 mm)
+#: so that the shaft follows the path it cut, behind the free tip's boundary layer.
+SPRING_CHANNEL_N_PER_MM2 = 0.05
+#: Model C's insertion step (mm); two beam nodes per step.
+SPRING_STEP_MM = 0.5
 #: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
 #: (the paper's Table II); the lie-group adapter fits kappa_c, so they only start it.
 _NOMINAL_KAPPA_C = {"soft": 0.0017, "hard": 0.0027}
@@ -98,12 +112,13 @@ class Family:
     depth_mm : (float, float)
         Uniform range of the insertion depth.
     load_scale : float
-        Multiplies the tissue loads (A) and the path curvature (B).
+        Multiplies the tissue loads (A), the path curvature (B) and the bevel force (C).
     noise_pm : float
         Interrogator noise per peak (pm).
     path_following : bool
         The shaft follows the channel its bevel cut: in A a bevel moment at the tip and a foundation
-        towards the cut arc; in B the bevel's own curvature (:data:`BEVEL_CURVATURE_PER_MM`).
+        towards the cut arc; in B the bevel's own curvature (:data:`BEVEL_CURVATURE_PER_MM`); in C stiff
+        springs (:data:`SPRING_CHANNEL_N_PER_MM2`) and the bevel force that cuts that curvature.
     rotation : bool
         A 180 deg needle rotation at 35-65 % of the depth (S-shape); the estimator is told it.
     two_layers : bool
@@ -128,7 +143,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("soft-hard", "the paper's soft-hard phantom (boundary at z = 45 mm), L = 90 mm, one-layer fit",
            tissues=("soft-hard",)),
     Family("depth-sweep", "soft or hard, L = 15-150 mm: 1-3 of the paper's AAs inside", depth_mm=(15.0, 150.0)),
-    Family("large-deflection", "3x load (A) / 3x curvature (B) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
+    Family("large-deflection", "3x load (A) / 3x curvature (B) / 3x bevel force (C) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
            tissues=("hard",), depth_mm=(100.0, 120.0), load_scale=3.0),
     Family("noise-5pm", "the paper's setting with 5 pm interrogator noise", noise_pm=5.0),
     Family("four-aa", "the 3CH-4AA-0004 layout (AAs 100, 65, 30, 10 mm from the tip), L = 60-150 mm: 2-4 AAs inside",
@@ -166,7 +181,7 @@ class CaseTruth:
         Grating-averaged true curvature at each AA (what an exact, noiseless sensor reads), 1/mm.
     bevel_angle_deg : float
     load_scale : ndarray
-        Per-layer load (A) or curvature (B) scale of the trial.
+        Per-layer load (A), curvature (B) or bevel force (C) scale of the trial.
     """
 
     tip_mm: np.ndarray
@@ -282,6 +297,7 @@ def _source_hash() -> str:
     h.update(repr(sorted(FAMILIES.items())).encode())
     h.update(repr((_DRAW_VERSION, GRATING_LENGTH_MM, CALIBRATION, BEVEL_CURVATURE_PER_MM, CHANNEL_FOUNDATION_N_PER_MM2,
                    RELAXATION, RELAXATION_LENGTH_MM, _NOMINAL_KAPPA_C, _TRUTH_SPACING_MM)).encode())
+    h.update(repr((sorted(SPRING_FOUNDATION_N_PER_MM2.items()), SPRING_CHANNEL_N_PER_MM2, SPRING_STEP_MM)).encode())
     return h.hexdigest()[:12]
 
 
@@ -290,7 +306,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     """Draw one case (no cache); see :func:`draw_cases`."""
     fam = _check(family, truth)
     fam_id = list(FAMILIES).index(family)
-    rng = np.random.default_rng([seed, fam_id, "AB".index(truth), index])
+    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2
+    rng = np.random.default_rng([seed, fam_id, list(TRUTH_MODELS).index(truth), index])
     physical = _physical_needle(fam.needle)
     ref = physical.reference_wavelengths_nm
     est_needle = sm.miscalibrate(physical, rng, CALIBRATION) if calibration_error else physical
@@ -317,6 +334,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
                                tip_moment_body_nmm=stiffness[0] * kappa * bevel_dir)
         else:
             sim = sm.solve_rod(stiffness, depth, sim_t, ins, rotations=rotations)
+    elif truth == "C":
+        sim = _solve_springs(fam, stiffness, depth, sim_t, ins, rotations)
     else:
         if fam.path_following:
             curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
@@ -337,6 +356,21 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
                        math.degrees(phi), np.asarray(ins.load_scale, float))
     return Case(family, truth, int(index), int(seed), est_needle, depth, measured, sample,
                 math.degrees(ins.theta0_rad), rotations, model_t, noise, truth_)
+
+
+def _solve_springs(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Tissue, ins: sm.Insertion,
+                   rotations: tm.Rotations | None) -> sm.SpringSimulation:
+    """Model C for one case: per-layer springs, and the bevel force that deflects a 90 mm insertion as much
+    as model A does in the layer (or, path-following, as the bevel's arc); rotations turn the force."""
+    if fam.path_following:
+        k = [SPRING_CHANNEL_N_PER_MM2] * len(sim_t.layers)
+        target = [sm.arc_deflection(BEVEL_CURVATURE_PER_MM, 90.0)] * len(sim_t.layers)
+    else:
+        k = [SPRING_FOUNDATION_N_PER_MM2[layer.name] for layer in sim_t.layers]
+        # path_curvature's arc deflects its tip at 90 mm exactly as far as model A's rod in the layer
+        target = [sm.arc_deflection(sm.path_curvature(layer, stiffness), 90.0) for layer in sim_t.layers]
+    force = [sm.spring_force(stiffness, ki, ti, step_mm=SPRING_STEP_MM) for ki, ti in zip(k, target)]
+    return sm.solve_springs(stiffness, depth, k, force, sim_t, ins, rotations=rotations, step_mm=SPRING_STEP_MM)
 
 
 # ------------------------------------------------------------------------------------------ cache
@@ -396,7 +430,7 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     ----------
     family : str
         A key of :data:`FAMILIES` (see :func:`families`).
-    truth : {"A", "B"}
+    truth : {"A", "B", "C"}
         The truth model (:data:`TRUTH_MODELS`).
     n : int
     seed : int
@@ -727,6 +761,8 @@ _START, _END = "<!-- accuracy-table:start -->", "<!-- accuracy-table:end -->"
 
 
 def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float) -> str:
+    truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
+    only = "" if truths == list(TRUTH_MODELS) else " --truth " + " ".join(truths)
     lines = [_START, "",
              f"Mean tip error [mm] (3D distance to the true tip), {n} cases per family and truth model, seed {seed}, "
              f"{CALIBRATION} calibration error, {NOISE_PM:g} pm noise unless the family says otherwise, "
@@ -734,7 +770,7 @@ def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: flo
              "in the row."
              + (f" \"{default} / best other\": the default's mean over the lowest mean of the other methods." if default else ""),
              "", accuracy_table(ev, default),
-             f"Generated by `python -m needleshape.accuracy --n {n} --seed {seed}` in {seconds:.0f} s "
+             f"Generated by `python -m needleshape.accuracy --n {n} --seed {seed}{only}` in {seconds:.0f} s "
              f"({draw_seconds:.0f} s drawing cases; cached cases are not redrawn). Seconds per method: "
              + ", ".join(f"{m} {s:.1f}" for m, s in zip(ev.methods, ev.seconds)) + "."]
     if ev.failures:
@@ -762,7 +798,7 @@ def _write_doc(path: Path, report: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m needleshape.accuracy -o docs/accuracy.md [--n N] [--seed S] [--methods ...]``."""
     p = argparse.ArgumentParser(prog="python -m needleshape.accuracy",
-                                description="Evaluate shape methods on the issue-10 families and both truth models.")
+                                description="Evaluate shape methods on the issue-10 families and the truth models.")
     p.add_argument("-o", "--output", type=Path, help="markdown file: the table replaces the part between the "
                    f"{_START} markers (a new file gets a heading); without it the table is printed")
     p.add_argument("--n", type=int, default=30, help="cases per family and truth model (default 30)")
