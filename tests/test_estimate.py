@@ -115,6 +115,41 @@ def test_warm_start_and_stream(needle_0004):
         prev = streamed
 
 
+def _same_result(a, b):
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "_fit":
+            continue
+        if isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb, err_msg=f.name)
+        else:
+            assert va == vb or (va != va and vb != vb), (f.name, va, vb)
+
+
+def test_stream_equals_plain_warm_starts_field_by_field(needle_0004):
+    # the stream's prepared warm path (estimate._WarmFit) against estimate_shape from the previous eta,
+    # through depth changes, a lost peak, one AA (the prior) and back
+    rng = np.random.default_rng(11)
+    est = estimate.ShapeEstimator(needle_0004)
+    prev = None
+    for depth in (90.0, 90.0, 90.0, 120.0, 120.0, 90.0, 90.0, 20.0, 20.0, 90.0, 90.0):
+        k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), depth)
+        for i in range(3):
+            ki = k + 2e-6 * rng.standard_normal(k.shape)
+            if depth == 120.0 and i == 1:
+                ki[1] = np.nan
+            streamed = est.update(ki, depth)
+            x0 = prev.eta if prev is not None and prev.eta.size == streamed.eta.size else None
+            _same_result(streamed, estimate.estimate_shape(needle_0004, ki, depth, x0=x0))
+            assert vars(streamed).keys() == vars(estimate.estimate_shape(needle_0004, ki, depth)).keys()
+            prev = streamed
+    assert "prior" in est.update(measured(needle_0004, np.array([0.002, 0.0, 0.0, 0.002]), 20.0), 20.0).message
+    with pytest.raises(EstimationError, match="shape"):
+        est.update(np.zeros((3, 2)), 20.0)  # the prepared path hands a wrong shape to the checks
+
+
 def test_fixed_kappa_fits_w_init_only(needle_0004):
     k = measured(needle_0004, np.array([0.002, 0.001, 0.0005, 0.002]), 90.0)
     res = estimate.estimate_shape(needle_0004, k, 90.0, kappa_c=0.0015)

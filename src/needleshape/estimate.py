@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numba import njit
@@ -272,19 +272,37 @@ def residual_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, 
 def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
         max_iter, xtol, ftol, use_cache, pred_cache, jac_cache):
     """Bounded Levenberg-Marquardt; returns x, r, cost, iterations, status (1 converged, 0 not),
-    and the weighted model prediction and Jacobian at x.
+    and the weighted model prediction and Jacobian at x (:func:`_lm_into` into new arrays)."""
+    n = x0.size
+    m2 = 2 * sens_step.size
+    x = np.empty(n)
+    r = np.empty(m2)
+    jac = np.empty((m2, n))
+    pred = np.empty(m2)
+    cost, it, status = _lm_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens,
+                                meas, sqrtw, max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, x, r, jac, pred)
+    return x, r, cost, it, status, pred, jac
+
+
+@njit(cache=True, inline="always")
+def _lm_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
+             max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, x, r, jac, pred):
+    """Bounded Levenberg-Marquardt into ``x`` (3+P,), ``r`` (2m,), ``jac`` (2m, 3+P) and ``pred`` (2m,):
+    the solution, its weighted residuals, their Jacobian and the weighted model prediction.
+    Returns cost, iterations, status (1 converged, 0 not).
 
     The model's prediction and Jacobian do not depend on the measurements, so a stream that
     starts from the previous sample's x passes them in (``use_cache``) and skips a whole
-    evaluation: exactly, not as an approximation.
+    evaluation: exactly, not as an approximation. ``pred_cache`` and ``jac_cache`` may be the
+    arrays ``pred`` and ``jac`` themselves (read before written).
     """
     n = x0.size
     m2 = 2 * sens_step.size
     nf = free.size
-    x = np.minimum(np.maximum(x0, lo), hi)
-    xp = x.copy()  # prior centre
-    r = np.empty(m2)
-    jac = np.empty((m2, n))
+    xc = np.minimum(np.maximum(x0, lo), hi)
+    for i in range(n):
+        x[i] = xc[i]
+    xp = xc  # prior centre (x moves, xc does not)
     if use_cache:
         for q in range(m2):
             r[q] = pred_cache[q] - sqrtw[q // 2] * meas[q // 2, q % 2]
@@ -296,12 +314,16 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
     lam = 1e-6  # near-linear problem: start close to Gauss-Newton, back off on failure
     rn = np.empty(m2)
     jn = np.empty((m2, n))
+    xn = np.empty(n)
+    a = np.empty((nf, nf))
+    am = np.empty((nf, nf))
+    g = np.empty(nf)
     it = 0
     status = 0
     while it < max_iter:
         it += 1
-        a = np.zeros((nf, nf))
-        g = np.zeros(nf)
+        for i in range(nf):
+            g[i] = 0.0
         for i in range(nf):
             ci = free[i]
             for q in range(m2):
@@ -316,7 +338,9 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
             g[i] += prior_w * prior_w * (x[ci] - xp[ci])
         accepted = False
         while lam < 1e12:
-            am = a.copy()
+            for i in range(nf):
+                for j in range(nf):
+                    am[i, j] = a[i, j]
             for i in range(nf):
                 am[i, i] += lam * a[i, i] + 1e-30
             step = np.linalg.solve(am, -g)
@@ -330,7 +354,8 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
                 status = 1
                 accepted = True
                 break
-            xn = x.copy()
+            for i in range(n):
+                xn[i] = x[i]
             for i in range(nf):
                 ci = free[i]
                 v = x[ci] + step[i]
@@ -352,9 +377,14 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
                     dx += (xn[i] - x[i]) ** 2
                     xs += x[i] ** 2
                 decrease = cost_tot - costn_tot
-                x[:] = xn
-                r[:] = rn
-                jac[:, :] = jn
+                # element loops, not slice assignments: those pull numba's shape-mismatch error
+                # machinery into the compiled code (seconds of compilation)
+                for i in range(n):
+                    x[i] = xn[i]
+                for q in range(m2):
+                    r[q] = rn[q]
+                    for c in range(n):
+                        jac[q, c] = jn[q, c]
                 cost = costn
                 lam = max(lam / 10.0, 1e-12)
                 accepted = True
@@ -367,35 +397,64 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
             break
         if status == 1:
             break
-    pred = np.empty(m2)
     for q in range(m2):
         pred[q] = r[q] + sqrtw[q // 2] * meas[q // 2, q % 2]
-    return x, r, cost, it, status, pred, jac
+    return cost, it, status
 
 
 @njit(cache=True)
 def _fit_and_shape(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, kappa, order,
                    sqrtw, max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, shape_phi, shape_h, shape_n, r0):
-    """The whole hot path in one compiled call: gather the AAs' curvatures, fit, solve the rod.
+    """The whole hot path in one compiled call: gather the AAs' curvatures, fit, solve the rod
+    (:func:`_fit_and_shape_into` into new arrays).
 
     Returns status -1 (and nothing else of use) when a gathered curvature is not finite: the caller
     then leaves that AA out and calls again.
     """
     m = order.size
+    n = x0.size
+    n1 = shape_n + 1
+    x = np.empty(n)
+    r = np.empty(2 * m)
+    pred = np.empty(2 * m)
+    jac = np.empty((2 * m, n))
+    w = np.empty((n1, 3))
+    w0n = np.empty((n1, 3))
+    frames = np.empty((n1, 3, 3))
+    pos = np.empty((n1, 3))
     meas = np.empty((m, 2))
+    cost, it, status = _fit_and_shape_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta,
+                                           phi_sens, kappa, order, sqrtw, max_iter, xtol, ftol, use_cache,
+                                           pred_cache, jac_cache, shape_phi, shape_h, shape_n, r0,
+                                           x, r, pred, jac, w, w0n, frames, pos, meas)
+    if status == -1:
+        e1 = np.empty(0)
+        e2 = np.empty((0, 0))
+        return (x0, e1, 0.0, 0, -1, e1, e2, e2, e2, np.empty((0, 3, 3)), e2, meas)
+    return x, r, cost, it, status, pred, jac, w, w0n, frames, pos, meas
+
+
+@njit(cache=True)
+def _fit_and_shape_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, kappa,
+                        order, sqrtw, max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, shape_phi, shape_h,
+                        shape_n, r0, x, r, pred, jac, w, w0n, frames, pos, meas):
+    """:func:`_fit_and_shape` into given arrays (shapes as its results); returns cost, iterations,
+    status (-1: a gathered curvature is not finite, nothing computed).
+
+    A stream passes the previous fit's ``pred``, ``jac`` as ``pred_cache``, ``jac_cache`` and may
+    pass the same arrays as ``pred``, ``jac``: no new arrays per sample for the warm start.
+    """
+    m = order.size
     for i in range(m):
         for c in range(2):
             v = kappa[order[i], c]
             if not math.isfinite(v):
-                e1 = np.empty(0)
-                e2 = np.empty((0, 0))
-                return (x0, e1, 0.0, 0, -1, e1, e2, e2, e2, np.empty((0, 3, 3)), e2, meas)
+                return 0.0, 0, -1
             meas[i, c] = v
-    x, r, cost, it, status, pred, jac = _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta,
-                                            phi_sens, meas, sqrtw, max_iter, xtol, ftol, use_cache, pred_cache,
-                                            jac_cache)
-    w, w0n, frames, pos = rod.solve_kernel(x[:3].copy(), x[3:].copy(), shape_phi, shape_h, shape_n, b, r0)
-    return x, r, cost, it, status, pred, jac, w, w0n, frames, pos, meas
+    cost, it, status = _lm_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens,
+                                meas, sqrtw, max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, x, r, jac, pred)
+    rod.solve_into(x[:3].copy(), x[3:].copy(), shape_phi, shape_h, shape_n, b, r0, w, w0n, frames, pos)
+    return cost, it, status
 
 
 # ---------------------------------------------------------------------- problem set-up
@@ -503,6 +562,30 @@ def _setup(needle, depth_mm: float, *, ds_mm: float, fit_ds_mm: float | None, in
 _NO_CACHE = (np.empty(0), np.empty((0, 0)))
 
 
+def _fit_outputs(n: int, m2: int, n1: int) -> tuple:
+    """New arrays for :func:`_fit_and_shape_into`: x, r, pred, jac, w, w0n, frames, pos, meas."""
+    w, w0n, pos = np.empty((3, n1, 3))  # one allocation, three contiguous rows
+    return (np.empty(n), np.empty(m2), np.empty(m2), np.empty((m2, n)), w, w0n, np.empty((n1, 3, 3)), pos,
+            np.empty((m2 // 2, 2)))
+
+
+_RESULT_FIELDS = tuple(f.name for f in fields(ShapeResult))
+
+
+def _new_result(template: dict, **values) -> ShapeResult:
+    """A ShapeResult of the fields in ``template`` (all of them, in order) updated by ``values``.
+
+    The frozen dataclass's ``__init__`` spends ~6 us of a ~50 us lie-group update in one
+    ``object.__setattr__`` per field; a stream builds a result per sample and most fields are the
+    same for every sample of a depth. ShapeResult has no ``__post_init__`` to skip.
+    """
+    d = template.copy()
+    d.update(values)
+    res = object.__new__(ShapeResult)
+    object.__setattr__(res, "__dict__", d)
+    return res
+
+
 def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xtol: float, ftol: float,
            cache: tuple | None = None) -> tuple[ShapeResult, tuple | None]:
     """One fit; ``cache`` = (x, pred, jac) of the previous fit on the same setup (streams)."""
@@ -527,9 +610,13 @@ def _solve(setup: _Setup, needle, curvatures, x0, solver: str, max_iter: int, xt
 
     def run(x, aa, step, theta, phi_sens, sqrtw, prior, use):
         pc, jc = (cache[1], cache[2]) if use else _NO_CACHE
-        return _fit_and_shape(x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness, step, theta,
-                              phi_sens, kappa, aa, sqrtw, max_iter, xtol, ftol, use, pc, jc, sg.phi, sg.h,
-                              sg.n_steps, setup.r0)
+        m2, n = 2 * aa.size, x.size
+        out = _fit_outputs(n, m2, sg.n_steps + 1)
+        xo, r, pred, jac, w, w0n, frames, pos, meas = out
+        cost, it, status = _fit_and_shape_into(x, free, lo, hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness,
+                                               step, theta, phi_sens, kappa, aa, sqrtw, max_iter, xtol, ftol, use, pc,
+                                               jc, sg.phi, sg.h, sg.n_steps, setup.r0, *out)
+        return xo, r, cost, it, status, pred, jac, w, w0n, frames, pos, meas
 
     prior = PRIOR_WEIGHT if 2 * aa.size < free.size else 0.0
     out = None
@@ -654,6 +741,55 @@ def _scipy_solve(x, free, lo, hi, prior, grid, b, step, theta, phi_sens, meas, s
     return full.copy(), r, 0.5 * float(r @ r), int(res.nfev), res.status > 0
 
 
+class _WarmFit:
+    """A stream's warm start on one setup, with the kernel's arguments gathered once.
+
+    Holds the previous fit's x and the model's prediction and Jacobian there (updated in place by
+    each fit: no new arrays for them per sample), and everything of the result that depends on
+    the setup only. :meth:`update` is :func:`_solve` for the case it covers, bitwise the same.
+    """
+
+    __slots__ = ("setup", "x", "pred", "jac", "head", "mid", "tail", "fit", "messages", "template", "shape", "n1")
+
+    def __init__(self, setup: _Setup, x: np.ndarray, pred: np.ndarray, jac: np.ndarray, n_aa: int) -> None:
+        # pred and jac are the stream's own (from _solve): updated in place from here on
+        self.setup, self.x, self.pred, self.jac = setup, x, pred, jac
+        grid, sg, aa = setup.grid, setup.shape_grid, setup.order
+        prior = PRIOR_WEIGHT if 2 * aa.size < setup.free.size else 0.0
+        self.head = (setup.free, setup.lo, setup.hi, prior, grid.phi, grid.h, grid.n_steps, setup.stiffness,
+                     setup.step, setup.theta, setup.phi_sens)
+        self.mid = (aa, setup.sqrtw, 100, XTOL, FTOL, True)
+        self.tail = (sg.phi, sg.h, sg.n_steps, setup.r0)
+        self.fit = (setup, setup.step, setup.theta, setup.phi_sens, setup.sqrtw, prior)
+        note = f"; only {aa.size} AA(s) for {setup.free.size} parameters: weak prior towards the start" if prior else ""
+        self.messages = ("did not converge" + note, "converged" + note)
+        self.template = dict.fromkeys(_RESULT_FIELDS)
+        self.template.update(method="lie-group", depth_mm=setup.depth_mm, s_mm=sg.s_mm, aa_index=aa,
+                             aa_s_mm=setup.aa_s, theta0_rad=setup.theta0_rad, _fit=self.fit,
+                             tip_radius95_mm=math.nan)
+        self.shape = (n_aa, 2)
+        self.n1 = sg.n_steps + 1
+
+    def update(self, curvatures) -> ShapeResult | None:
+        """The next sample's fit, or None when :func:`_solve` must take it (a lost peak, a bad shape)."""
+        kappa = np.ascontiguousarray(curvatures, dtype=float)
+        if kappa.shape != self.shape:
+            return None
+        x0, pred, jac = self.x, self.pred, self.jac
+        m2 = pred.size
+        x, r = np.empty(x0.size), np.empty(m2)
+        w, w0n, pos = np.empty((3, self.n1, 3))
+        frames, meas = np.empty((self.n1, 3, 3)), np.empty((m2 // 2, 2))
+        cost, it, status = _fit_and_shape_into(x0, *self.head, kappa, *self.mid, pred, jac, *self.tail,
+                                               x, r, pred, jac, w, w0n, frames, pos, meas)
+        if status == -1:
+            return None  # nothing was written: the warm start still holds
+        self.x = x
+        return _new_result(self.template, positions_mm=pos, frames=frames, curvature=w, w_init=x[:3], kappa_c=x[3:],
+                           eta=x, residuals=r, cost=cost, iterations=it, converged=status == 1, measured=meas,
+                           message=self.messages[status], intrinsic_curvature=w0n)
+
+
 class ShapeEstimator:
     """Shape per sample for a stream: caches what each depth needs and warm-starts each fit.
 
@@ -677,8 +813,13 @@ class ShapeEstimator:
         self.previous: ShapeResult | None = None
         self._cache: tuple | None = None  # (x, prediction, Jacobian) of the last fit
         self._cache_setup: _Setup | None = None
+        self._warm: _WarmFit | None = None  # the same, ready for the next sample of that setup
+        self._last: tuple = (None, None)  # (depth_mm, setup) of the last sample
 
     def _setup_for(self, depth_mm: float) -> _Setup:
+        last_depth, last = self._last
+        if depth_mm.__class__ is float and depth_mm == last_depth:  # a stream's usual case: the most recent entry
+            return last
         key = round(float(depth_mm), 6)
         hit = self._setups.get(key)
         if hit is None:
@@ -688,20 +829,30 @@ class ShapeEstimator:
                 self._setups.popitem(last=False)
         else:
             self._setups.move_to_end(key)
+        self._last = (depth_mm, hit)
         return hit
 
     def update(self, curvatures, depth_mm: float) -> ShapeResult:
         """Estimate the shape of one sample, starting from the previous sample's eta."""
         setup = self._setup_for(depth_mm)
+        warm = self._warm
+        if warm is not None and warm.setup is setup:
+            result = warm.update(curvatures)
+            if result is not None:
+                self.previous = result
+                return result
+            self._cache = (warm.x, warm.pred, warm.jac)
         prev = self.previous
         x0 = prev.eta if prev is not None and prev.eta.size == 3 + setup.n_params else None
         cache = self._cache if self._cache is not None and self._cache_setup is setup else None
         result, self._cache = _solve(setup, self.needle, curvatures, x0, "numba", 100, XTOL, FTOL, cache)
         self._cache_setup = setup
         self.previous = result
+        self._warm = None if self._cache is None else _WarmFit(setup, *self._cache, self.needle.n_aa)
         return result
 
     def reset(self) -> None:
         """Forget the warm start (e.g. after a reference capture)."""
         self.previous = None
         self._cache = None
+        self._warm = None

@@ -156,6 +156,18 @@ def _w0(phi, kc, which, k, out):
 
 
 @njit(cache=True, inline="always")
+def _w0p(phi, kc, which, k, out, p):
+    # _w0 for the first p basis functions (p = kc.size; a constant lets the loop unroll)
+    out[0] = 0.0
+    out[1] = 0.0
+    out[2] = 0.0
+    for i in range(p):
+        out[0] += kc[i] * phi[i, which, k, 0]
+        out[1] += kc[i] * phi[i, which, k, 1]
+        out[2] += kc[i] * phi[i, which, k, 2]
+
+
+@njit(cache=True, inline="always")
 def _fs(u0, u1, u2, w0, w1, w2, b0, b1, b2, i0, i1, i2):
     # scalar u' = -B^{-1} (w x B u) with w = u + w0: the inner loop of integrate_u
     wa, wb, wc = u0 + w0, u1 + w1, u2 + w2
@@ -265,8 +277,18 @@ def curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_s
     jac : ndarray, shape (2 m, 3 + P), output
         d omega / d eta.
     """
-    p = eta.size - 3
-    n = eta.size
+    if eta.size == 4:
+        # the single layer of eq. (2), the lie-group default: with the column count a constant the
+        # compiler unrolls and vectorizes the sensitivity loops (~1.4x faster, the same arithmetic)
+        _curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, omega, jac, 4)
+    else:
+        _curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, omega, jac, eta.size)
+
+
+@njit(cache=True, inline="always")
+def _curvature_and_jacobian(eta, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, omega, jac, n):
+    # the body of curvature_and_jacobian, for n = eta.size columns
+    p = n - 3
     kc = eta[3:]
     u = np.empty(3)
     sens = np.zeros((3, n))
@@ -445,12 +467,33 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
     Each step advances u by RK4, then the frame by the Magnus step (omega at the Gauss points from
     the cubic Hermite of u through both ends, plus the exact omega_0) and the position by the
     corrected trapezoid. One pass lets the two dependency chains overlap.
+
+    Returns ``w, w0n, frames, pos`` of shapes (N+1, 3), (N+1, 3), (N+1, 3, 3), (N+1, 3).
     """
     n1 = n_steps + 1
     w = np.empty((n1, 3))
     w0n = np.empty((n1, 3))
     frames = np.empty((n1, 3, 3))
-    pos = np.zeros((n1, 3))
+    pos = np.empty((n1, 3))
+    solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos)
+    return w, w0n, frames, pos
+
+
+@njit(cache=True, inline="always")
+def solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos):
+    """:func:`solve_kernel` into given arrays ``w, w0n, frames, pos`` (a compiled caller's own buffers)."""
+    if kc.size == 1:
+        # eq. (2) and the bayesian profile: one basis function, a constant loop count in _w0
+        _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, 1)
+    else:
+        _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, kc.size)
+
+
+@njit(cache=True, inline="always")
+def _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, p):
+    # the body of solve_into, for p = kc.size basis functions
+    for i in range(3):
+        pos[0, i] = 0.0
     wa = np.empty(3)
     wm = np.empty(3)
     wb = np.empty(3)
@@ -459,7 +502,7 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
     e = np.empty((3, 3))
     b0, b1, b2 = b[0], b[1], b[2]
     i0, i1, i2 = 1.0 / b0, 1.0 / b1, 1.0 / b2
-    _w0(phi, kc, 1, 0, wa)
+    _w0p(phi, kc, 1, 0, wa, p)
     x0, x1, x2 = w_init[0] - wa[0], w_init[1] - wa[1], w_init[2] - wa[2]
     k10, k11, k12 = _fs(x0, x1, x2, wa[0], wa[1], wa[2], b0, b1, b2, i0, i1, i2)
     for j in range(3):
@@ -471,8 +514,8 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
     h6 = h / 6.0
     c = math.sqrt(3.0) / 12.0 * h * h
     for k in range(n_steps):
-        _w0(phi, kc, 0, k, wm)
-        _w0(phi, kc, 1, k + 1, wb)
+        _w0p(phi, kc, 0, k, wm, p)
+        _w0p(phi, kc, 1, k + 1, wb, p)
         m0, m1, m2 = wm[0], wm[1], wm[2]
         k20, k21, k22 = _fs(x0 + hh * k10, x1 + hh * k11, x2 + hh * k12, m0, m1, m2, b0, b1, b2, i0, i1, i2)
         k30, k31, k32 = _fs(x0 + hh * k20, x1 + hh * k21, x2 + hh * k22, m0, m1, m2, b0, b1, b2, i0, i1, i2)
@@ -484,11 +527,11 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
         w0n[k + 1, 0], w0n[k + 1, 1], w0n[k + 1, 2] = wb[0], wb[1], wb[2]
         w[k + 1, 0], w[k + 1, 1], w[k + 1, 2] = y0 + wb[0], y1 + wb[1], y2 + wb[2]
         # omega at the two Gauss points of the step
-        _w0(phi, kc, 2, k, g)
+        _w0p(phi, kc, 2, k, g, p)
         p0 = _hermite(GAUSS_1, h, x0, y0, k10, n0) + g[0]
         p1 = _hermite(GAUSS_1, h, x1, y1, k11, n1_) + g[1]
         p2 = _hermite(GAUSS_1, h, x2, y2, k12, n2) + g[2]
-        _w0(phi, kc, 3, k, g)
+        _w0p(phi, kc, 3, k, g, p)
         q0 = _hermite(GAUSS_2, h, x0, y0, k10, n0) + g[0]
         q1 = _hermite(GAUSS_2, h, x1, y1, k11, n1_) + g[1]
         q2 = _hermite(GAUSS_2, h, x2, y2, k12, n2) + g[2]
@@ -511,7 +554,6 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
             pos[k + 1, i] = pos[k, i] + hh * (ta + tb) + h * h / 12.0 * (dta - dtb)
         x0, x1, x2 = y0, y1, y2
         k10, k11, k12 = n0, n1_, n2
-    return w, w0n, frames, pos
 
 
 def solve_on_grid(w_init: np.ndarray, kappa_c: np.ndarray, grid: Grid, stiffness: np.ndarray,
