@@ -144,24 +144,13 @@ def make_grid(depth_mm: float, ds_mm: float, intrinsic: Intrinsic) -> Grid:
 
 
 # ---------------------------------------------------------------------- kernels
-@njit(cache=True, fastmath=False)
+# inline: called with literal ``which`` (and k = 0), numba would compile one copy per literal value
+@njit(cache=True, inline="always")
 def _w0(phi, kc, which, k, out):
     out[0] = 0.0
     out[1] = 0.0
     out[2] = 0.0
     for i in range(kc.size):
-        out[0] += kc[i] * phi[i, which, k, 0]
-        out[1] += kc[i] * phi[i, which, k, 1]
-        out[2] += kc[i] * phi[i, which, k, 2]
-
-
-@njit(cache=True, inline="always")
-def _w0p(phi, kc, which, k, out, p):
-    # _w0 for the first p basis functions (p = kc.size; a constant lets the loop unroll)
-    out[0] = 0.0
-    out[1] = 0.0
-    out[2] = 0.0
-    for i in range(p):
         out[0] += kc[i] * phi[i, which, k, 0]
         out[1] += kc[i] * phi[i, which, k, 1]
         out[2] += kc[i] * phi[i, which, k, 2]
@@ -479,19 +468,9 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
     return w, w0n, frames, pos
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos):
     """:func:`solve_kernel` into given arrays ``w, w0n, frames, pos`` (a compiled caller's own buffers)."""
-    if kc.size == 1:
-        # eq. (2) and the bayesian profile: one basis function, a constant loop count in _w0
-        _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, 1)
-    else:
-        _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, kc.size)
-
-
-@njit(cache=True, inline="always")
-def _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, p):
-    # the body of solve_into, for p = kc.size basis functions
     for i in range(3):
         pos[0, i] = 0.0
     wa = np.empty(3)
@@ -502,7 +481,7 @@ def _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, p):
     e = np.empty((3, 3))
     b0, b1, b2 = b[0], b[1], b[2]
     i0, i1, i2 = 1.0 / b0, 1.0 / b1, 1.0 / b2
-    _w0p(phi, kc, 1, 0, wa, p)
+    _w0(phi, kc, 1, 0, wa)
     x0, x1, x2 = w_init[0] - wa[0], w_init[1] - wa[1], w_init[2] - wa[2]
     k10, k11, k12 = _fs(x0, x1, x2, wa[0], wa[1], wa[2], b0, b1, b2, i0, i1, i2)
     for j in range(3):
@@ -514,8 +493,8 @@ def _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, p):
     h6 = h / 6.0
     c = math.sqrt(3.0) / 12.0 * h * h
     for k in range(n_steps):
-        _w0p(phi, kc, 0, k, wm, p)
-        _w0p(phi, kc, 1, k + 1, wb, p)
+        _w0(phi, kc, 0, k, wm)
+        _w0(phi, kc, 1, k + 1, wb)
         m0, m1, m2 = wm[0], wm[1], wm[2]
         k20, k21, k22 = _fs(x0 + hh * k10, x1 + hh * k11, x2 + hh * k12, m0, m1, m2, b0, b1, b2, i0, i1, i2)
         k30, k31, k32 = _fs(x0 + hh * k20, x1 + hh * k21, x2 + hh * k22, m0, m1, m2, b0, b1, b2, i0, i1, i2)
@@ -527,11 +506,11 @@ def _solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos, p):
         w0n[k + 1, 0], w0n[k + 1, 1], w0n[k + 1, 2] = wb[0], wb[1], wb[2]
         w[k + 1, 0], w[k + 1, 1], w[k + 1, 2] = y0 + wb[0], y1 + wb[1], y2 + wb[2]
         # omega at the two Gauss points of the step
-        _w0p(phi, kc, 2, k, g, p)
+        _w0(phi, kc, 2, k, g)
         p0 = _hermite(GAUSS_1, h, x0, y0, k10, n0) + g[0]
         p1 = _hermite(GAUSS_1, h, x1, y1, k11, n1_) + g[1]
         p2 = _hermite(GAUSS_1, h, x2, y2, k12, n2) + g[2]
-        _w0p(phi, kc, 3, k, g, p)
+        _w0(phi, kc, 3, k, g)
         q0 = _hermite(GAUSS_2, h, x0, y0, k10, n0) + g[0]
         q1 = _hermite(GAUSS_2, h, x1, y1, k11, n1_) + g[1]
         q2 = _hermite(GAUSS_2, h, x2, y2, k12, n2) + g[2]

@@ -80,6 +80,10 @@ MAX_CLIENTS = 256  # the most --max-clients may ask for
 MAX_MESSAGE_BYTES = 4096  # of a message from a client (a command)
 COMMANDS_PER_SECOND = 20  # per client
 LATENCY_WINDOW = 600_000  # latencies kept for statistics: 10 min at 1 kHz
+#: A shape waits for the event loop's turn (one write for every shape of the turn) only while it
+#: is younger than this, s; an older one (a burst of buffered frames, a slow fit) is written at
+#: once with the shapes before it: receipt -> written stays about one shape's processing time.
+FLUSH_AFTER_S = 0.25e-3
 
 
 @functools.lru_cache(maxsize=1)
@@ -457,8 +461,10 @@ class ShapeServer:
 
         The frames are written to the sockets once per turn of the event loop (one system call
         for every shape computed in that turn, instead of one per shape): on a busy machine the
-        call costs more than encoding the message. :attr:`latencies_s` gets, per shape, the time
-        from the frame's receipt to that write.
+        call costs more than encoding the message. A shape older than :data:`FLUSH_AFTER_S`
+        (since its frame's receipt) is written at once, with the ones before it: a turn that
+        works off a burst of frames must not hold the first shapes back for the whole burst.
+        :attr:`latencies_s` gets, per shape, the time from the frame's receipt to that write.
         """
         if not self._subscribers:
             return 0
@@ -481,7 +487,10 @@ class ShapeServer:
                     sent += 1
         if sent:
             self._pending.append(shape.receipt_s)
-            self._schedule_flush()
+            if time.perf_counter() - self._pending[0] >= FLUSH_AFTER_S:
+                self._flush()
+            else:
+                self._schedule_flush()
         self.sent += sent
         return sent
 

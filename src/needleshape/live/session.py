@@ -10,16 +10,24 @@
 - The processing runs in the event loop right where the frame is read: the shape costs well under
   the 1 ms between samples, and while it is computed later frames wait in the socket buffer
   rather than in a queue of our own (nothing is dropped; a backlog shows as latency).
+- While a session runs (:func:`latency_settings`), the interpreter hands the GIL over every
+  0.5 ms instead of 5 ms, and the objects alive at the start are frozen out of the garbage
+  collector: the recording's HDF5 writes run in a worker thread, which otherwise held the event
+  loop for up to 5 ms per hand-over, and a full collection walked every object of numpy, scipy,
+  numba and h5py (50-100 ms at a time). Measured in ``benchmarks/bench_live.py``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
+import gc
 import logging
 import math
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -35,6 +43,37 @@ log = logging.getLogger(__name__)
 LATENCY_WINDOW = 600_000
 #: The longest silence thresholds (``stale_after_s``, ``reconnect_after_s``) accepted, s.
 MAX_SILENCE_S = 3600.0
+#: The interpreter's thread switch interval while a session runs, s (Python's default: 5 ms).
+SWITCH_INTERVAL_S = 0.5e-3
+
+_latency_users = 0  # sessions running in this process under latency_settings()
+_saved_switch_interval = 0.0
+
+
+@contextlib.contextmanager
+def latency_settings() -> Iterator[None]:
+    """Process-wide settings for a low-latency stream, restored when the last session using them ends.
+
+    - ``sys.setswitchinterval(SWITCH_INTERVAL_S)`` (if shorter than the current one): the thread
+      writing the recording gives the GIL back to the event loop within 0.5 ms, not 5 ms;
+    - ``gc.collect(); gc.freeze()``: the objects alive at the start (modules, compiled kernels,
+      caches) leave the collector's generations, so a full collection looks at the session's own
+      objects only; ``gc.unfreeze()`` at the end. Garbage collection stays on.
+    """
+    global _latency_users, _saved_switch_interval
+    if _latency_users == 0:
+        _saved_switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(_saved_switch_interval, SWITCH_INTERVAL_S))
+        gc.collect()
+        gc.freeze()
+    _latency_users += 1
+    try:
+        yield
+    finally:
+        _latency_users -= 1
+        if _latency_users == 0:
+            sys.setswitchinterval(_saved_switch_interval)
+            gc.unfreeze()
 
 
 class LiveSession:
@@ -313,7 +352,11 @@ class LiveSession:
                 await asyncio.shield(self._write)
 
     async def run(self, duration_s: float | None = None) -> None:
-        """Run until :meth:`stop`, cancellation, or ``duration_s`` seconds."""
+        """Run until :meth:`stop`, cancellation, or ``duration_s`` seconds (under :func:`latency_settings`)."""
+        with latency_settings():
+            await self._run(duration_s)
+
+    async def _run(self, duration_s: float | None) -> None:
         self._t0 = time.perf_counter()
         if self.server is not None:
             await self.server.start()
