@@ -1163,3 +1163,69 @@ def test_console_reports_state_changes_and_a_status_line(needle, source):
     rate = float(line.split(" samples/s")[0])
     assert 300 < rate < 1500 and "p99" in line and "0 without a shape" in line and "live" in line
     assert "0 clients, 0 dropped, 0 commands refused" in line
+
+
+def test_latency_settings_apply_while_sessions_run_and_are_restored():
+    import gc
+    import sys
+
+    from needleshape.live import session as live_session
+
+    before = sys.getswitchinterval()
+    assert gc.get_freeze_count() == 0
+    with live_session.latency_settings():
+        assert sys.getswitchinterval() == min(before, live_session.SWITCH_INTERVAL_S)
+        assert gc.get_freeze_count() > 0 and gc.isenabled()
+        with live_session.latency_settings():  # a second session in the same process
+            pass
+        assert sys.getswitchinterval() == min(before, live_session.SWITCH_INTERVAL_S)  # the first still runs
+        assert gc.get_freeze_count() > 0
+    assert sys.getswitchinterval() == before and gc.get_freeze_count() == 0
+    with pytest.raises(RuntimeError):
+        with live_session.latency_settings():
+            raise RuntimeError("a session that fails")
+    assert sys.getswitchinterval() == before and gc.get_freeze_count() == 0
+
+
+def test_server_writes_an_old_shape_at_once_and_a_fresh_one_on_the_loops_turn(monkeypatch):
+    from needleshape.live import server as live_server
+
+    srv = ShapeServer("127.0.0.1", 0)
+    flushed, scheduled = [], []
+    monkeypatch.setattr(srv, "_flush", lambda: flushed.append(len(srv._pending)) or srv._pending.clear())
+    monkeypatch.setattr(srv, "_schedule_flush", lambda: scheduled.append(len(srv._pending)))
+    monkeypatch.setattr(srv, "_can_send", lambda *a: True)
+    monkeypatch.setattr(srv, "_queue", lambda *a: True)
+    monkeypatch.setattr(live_server, "encode_shape", lambda *a: "{}")
+
+    class Sub:
+        last_sent, min_interval_s, kind = -1e9, 0.0, (None, True)
+
+    srv._subscribers = {object(): Sub()}
+
+    class Shape:
+        def __init__(self, age_s):
+            self.receipt_s = time.perf_counter() - age_s
+
+    srv.publish(Shape(0.0))  # just received: waits for the loop's turn, with whatever follows
+    assert scheduled == [1] and flushed == []
+    time.sleep(live_server.FLUSH_AFTER_S * 4)  # the next frame of a burst took a while
+    srv.publish(Shape(0.0))  # the oldest waiting is now old: both are written at once
+    assert flushed == [2] and srv._pending == []
+    srv.publish(Shape(live_server.FLUSH_AFTER_S * 4))  # a slow fit: written at once
+    assert flushed == [2, 1] and scheduled == [1]
+
+
+def test_latency_settings_leave_an_applications_own_freeze_alone():
+    import gc
+
+    from needleshape.live import session as live_session
+
+    gc.freeze()
+    try:
+        frozen = gc.get_freeze_count()
+        with live_session.latency_settings():
+            assert gc.get_freeze_count() == frozen
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()

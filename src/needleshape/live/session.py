@@ -48,6 +48,7 @@ SWITCH_INTERVAL_S = 0.5e-3
 
 _latency_users = 0  # sessions running in this process under latency_settings()
 _saved_switch_interval = 0.0
+_froze = False  # whether latency_settings() froze the collector (not if the application had)
 
 
 @contextlib.contextmanager
@@ -58,14 +59,17 @@ def latency_settings() -> Iterator[None]:
       writing the recording gives the GIL back to the event loop within 0.5 ms, not 5 ms;
     - ``gc.collect(); gc.freeze()``: the objects alive at the start (modules, compiled kernels,
       caches) leave the collector's generations, so a full collection looks at the session's own
-      objects only; ``gc.unfreeze()`` at the end. Garbage collection stays on.
+      objects only; ``gc.unfreeze()`` at the end. Garbage collection stays on. An application
+      that froze objects itself keeps its own arrangement (nothing is frozen or unfrozen).
     """
-    global _latency_users, _saved_switch_interval
+    global _latency_users, _saved_switch_interval, _froze
     if _latency_users == 0:
         _saved_switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(_saved_switch_interval, SWITCH_INTERVAL_S))
-        gc.collect()
-        gc.freeze()
+        _froze = gc.get_freeze_count() == 0
+        if _froze:
+            gc.collect()
+            gc.freeze()
     _latency_users += 1
     try:
         yield
@@ -73,7 +77,8 @@ def latency_settings() -> Iterator[None]:
         _latency_users -= 1
         if _latency_users == 0:
             sys.setswitchinterval(_saved_switch_interval)
-            gc.unfreeze()
+            if _froze:
+                gc.unfreeze()
 
 
 class LiveSession:
