@@ -57,7 +57,7 @@ def latency_settings() -> Iterator[None]:
 
     - ``sys.setswitchinterval(SWITCH_INTERVAL_S)`` (if shorter than the current one): the thread
       writing the recording gives the GIL back to the event loop within 0.5 ms, not 5 ms;
-    - ``gc.collect(); gc.freeze()``: the objects alive at the start (modules, compiled kernels,
+    - ``gc.freeze()``: the objects alive at the start (modules, compiled kernels,
       caches) leave the collector's generations, so a full collection looks at the session's own
       objects only; ``gc.unfreeze()`` at the end. Garbage collection stays on. An application
       that froze objects itself keeps its own arrangement (nothing is frozen or unfrozen).
@@ -68,7 +68,8 @@ def latency_settings() -> Iterator[None]:
         sys.setswitchinterval(min(_saved_switch_interval, SWITCH_INTERVAL_S))
         _froze = gc.get_freeze_count() == 0
         if _froze:
-            gc.collect()
+            # no gc.collect() first: it takes 0.1-0.5 s with numba and scipy loaded, at the start of
+            # the stream; garbage frozen now is only kept until the unfreeze at the end
             gc.freeze()
     _latency_users += 1
     try:
