@@ -71,6 +71,8 @@ GRATING_LENGTH_MM = 5.0
 #: Interrogator noise per peak (pm) when the caller does not say (an sm130 resolves 1 pm).
 NOISE_PM = 1.0
 _GAUSS = np.polynomial.legendre.leggauss(5)
+#: Smallest curvature scale (1/mm) of a relative prior (a straight needle reads ~0; 0.01 1/m).
+RELATIVE_FLOOR_PER_MM = 1e-5
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,14 @@ class Prior:
     Attributes
     ----------
     arc_per_mm : float
-        The constant (path-following arc) term.
+        The arc: one constant curvature along the whole shaft in the FBGs' frame at depth L (an
+        elastic shaft that smooths a turn).
+    cut_arc_per_mm : float
+        The cut path's arc: one constant curvature along the bevel's direction when each segment was
+        cut (it turns with every rotation: a shaft that lies on the path its bevel cut).
+    segment_arc_per_mm : float
+        Each segment's own constant (independent per segment: a path whose curvature changes at a
+        layer boundary).
     force_per_mm : float
         The tip-force term, coefficient of (1 - s/L).
     load_per_mm : float
@@ -96,10 +105,23 @@ class Prior:
         Its correlation length.
     n_residual : int
         Cosine terms of the residual per bending component.
+    weight : float
+        Prior probability of the regime in a mixture (relative to the others).
+    needs_rotations : bool
+        The regime is used only when the needle was rotated (without rotations it is another
+        regime's duplicate, whose prior weight it would double).
+    relative : bool
+        The ``*_per_mm`` figures are multiples of the largest curvature read (at least
+        :data:`RELATIVE_FLOOR_PER_MM`), not 1/mm: the prior takes the readings' scale, so that the
+        regimes are weighed by the shape of the readings rather than by their size (a stiff needle
+        reads a tenth of a thin one's curvature; with absolute scales the narrowest regime would win
+        on every small reading).
     """
 
     name: str = "general"
     arc_per_mm: float = 0.004
+    cut_arc_per_mm: float = 0.0
+    segment_arc_per_mm: float = 0.0
     force_per_mm: float = 0.006
     load_per_mm: float = 0.006
     perpendicular: float = 1.0
@@ -107,13 +129,18 @@ class Prior:
     residual_relative: float = 0.0
     residual_length_mm: float = 15.0
     n_residual: int = 8
+    weight: float = 1.0
+    needs_rotations: bool = False
+    relative: bool = False
 
     def __post_init__(self) -> None:
-        for k in ("arc_per_mm", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
+        for k in ("arc_per_mm", "cut_arc_per_mm", "segment_arc_per_mm", "weight", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
                   "residual_length_mm"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EstimationError(f"prior: {k} must be a finite number >= 0, got {v!r}")
+        if not self.weight > 0:
+            raise EstimationError(f"prior: weight must be > 0, got {self.weight!r}")
         if not (isinstance(self.n_residual, int) and 0 <= self.n_residual <= 64):
             raise EstimationError(f"prior: n_residual must be an integer in [0, 64], got {self.n_residual!r}")
 
@@ -187,7 +214,7 @@ class _Basis:
 
     @property
     def n_params(self) -> int:
-        return 2 * (2 + self.n_segments + self.n_residual)
+        return 2 * (2 * self.n_segments + 1 + self.n_residual)
 
     def _beta(self, s: np.ndarray) -> np.ndarray:
         r = self.rotations
@@ -195,19 +222,27 @@ class _Basis:
             return np.zeros_like(s)
         return r.angle_at(s) - r.angle_at(self.depth_mm)
 
+    def segment_betas(self) -> np.ndarray:
+        """The bevel's direction (rad, in the FBGs' frame at depth L) while the tip cut each segment."""
+        mid = 0.5 * (self.edges[:-1] + self.edges[1:])
+        return self._beta(mid)
+
     def basis(self, s_mm: np.ndarray) -> np.ndarray:
         s = np.asarray(s_mm, dtype=float).reshape(-1)
         L = self.depth_mm
         out = np.zeros((self.n_params, s.size, 3))
-        # the arc: constant in the FBGs' frame at depth L. (Along the bevel's direction when each part
-        # was cut, d(s), it would jump at a rotation; an elastic shaft smooths that out, and on the
-        # Kirchhoff-rod truth the smooth arc is 5x more accurate on S-shapes, docs/accuracy.md.)
-        out[0, :, 0] = 1.0
-        out[1, :, 1] = 1.0
+        # each segment's constant (the arcs are combinations of these, through the prior's correlations)
+        seg = np.searchsorted(self.edges[1:-1], s, side="right")
+        p = 0
+        for i in range(self.n_segments):
+            ind = (seg == i).astype(float)
+            out[p, :, 0] = ind
+            out[p + 1, :, 1] = ind
+            p += 2
         t = 1.0 - s / L
-        out[2, :, 0] = t
-        out[3, :, 1] = t
-        p = 4
+        out[p, :, 0] = t
+        out[p + 1, :, 1] = t
+        p += 2
         for a, b in zip(self.edges[:-1], self.edges[1:]):
             phi = (np.maximum(b - s, 0.0) ** 2 - np.maximum(a - s, 0.0) ** 2) / L**2
             out[p, :, 0] = phi
@@ -222,18 +257,24 @@ class _Basis:
 
     def prior_covariance(self, prior: Prior) -> tuple[np.ndarray, np.ndarray]:
         """The physical terms' covariance, and the residual's for a unit RMS amplitude."""
-        n = self.n_params
+        n, n_seg = self.n_params, self.n_segments
         cov = np.zeros((n, n))
         q = prior.perpendicular**2
-        cov[0, 0], cov[1, 1] = prior.arc_per_mm**2, q * prior.arc_per_mm**2
-        cov[2, 2], cov[3, 3] = prior.force_per_mm**2, q * prior.force_per_mm**2
-        p = 4
-        for a, b in zip(self.edges[:-1], self.edges[1:]):
+        plane = np.diag([1.0, q])  # in the bevel's plane (about e1) and out of it
+        turn = [np.array([[math.cos(b), -math.sin(b)], [math.sin(b), math.cos(b)]]) for b in self.segment_betas()]
+        for i in range(n_seg):
+            for j in range(n_seg):
+                # the arc (same vector everywhere) and the cut path's arc (turned with the bevel)
+                c = prior.arc_per_mm**2 * plane + prior.cut_arc_per_mm**2 * (turn[i] @ plane @ turn[j].T)
+                if i == j:
+                    c = c + prior.segment_arc_per_mm**2 * (turn[i] @ plane @ turn[i].T)
+                cov[2 * i:2 * i + 2, 2 * j:2 * j + 2] = c
+        p = 2 * n_seg
+        cov[p, p], cov[p + 1, p + 1] = prior.force_per_mm**2, q * prior.force_per_mm**2
+        p += 2
+        for i in range(n_seg):
             # a segment's load lies along the bevel's direction while the tip cut that segment
-            beta = float(self._beta(np.array([0.5 * (a + b)]))[0])
-            d = np.array([math.cos(beta), math.sin(beta)])
-            dp = np.array([-d[1], d[0]])
-            cov[p:p + 2, p:p + 2] = prior.load_per_mm**2 * (np.outer(d, d) + q * np.outer(dp, dp))
+            cov[p:p + 2, p:p + 2] = prior.load_per_mm**2 * (turn[i] @ plane @ turn[i].T)
             p += 2
         res = np.zeros((n, n))
         if self.n_residual:
@@ -269,6 +310,8 @@ class _Setup:
     apa_res: np.ndarray
     res_floor2: np.ndarray  # (K,): residual_per_mm^2
     res_rel2: np.ndarray  # (K,): residual_relative^2
+    log_w: np.ndarray  # (K,): log prior weight of each component
+    rel: np.ndarray  # (K,): 1.0 where the component's prior is relative to the readings
     noise_cov: np.ndarray  # (m, 2, 2): interrogator noise, 1/mm^2
     axes: np.ndarray  # (P,) int: the body axis each basis function bends about (p % 2)
     stiffness: np.ndarray
@@ -299,6 +342,10 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                 grating_length_mm: float) -> _Setup:
     if not (math.isfinite(ds_mm) and ds_mm > 0):
         raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
+    rotated = rotations is not None and len(rotations) > 0
+    prior = tuple(p for p in prior if rotated or not p.needs_rotations)
+    if not prior:
+        raise EstimationError("prior: every regime needs rotations, and the needle was not rotated")
     basis = _Basis(float(depth_mm), _segment_edges(depth_mm, tissue, rotations, theta0_deg), rotations,
                    max(p.n_residual for p in prior))
     grid = rod.make_grid(depth_mm, ds_mm, basis)
@@ -319,7 +366,9 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     pa_phys, pa_res = c_phys @ a.T, c_res @ a.T
     return _Setup(float(depth_mm), aa, aa_s, 1.0 / w, basis, grid, np.ascontiguousarray(a), c_phys, c_res,
                   pa_phys, pa_res, a @ pa_phys, a @ pa_res, np.array([p.residual_per_mm**2 for p in prior]),
-                  np.array([p.residual_relative**2 for p in prior]), np.ascontiguousarray(noise),
+                  np.array([p.residual_relative**2 for p in prior]), np.log([p.weight for p in prior]),
+                  np.array([1.0 if p.relative else 0.0 for p in prior]),
+                  np.ascontiguousarray(noise),
                   np.arange(basis.n_params, dtype=np.int64) % 2,
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
                   math.radians(theta0_deg))
@@ -378,8 +427,9 @@ def _measurement_cov(y, noise, inv_w, cal):
 
 
 @njit(cache=True)
-def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2, res_rel2, scale2):
-    """Per mixture component: posterior mean (K, P), Cholesky factors (K, 2m, 2m), weights (K,)."""
+def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2, res_rel2, log_w, rel, scale2):
+    """Per mixture component: posterior mean (K, P), Cholesky factors (K, 2m, 2m), weights (K,), the
+    residual's variance (K,) and the physical terms' variance scale (K,)."""
     k_n, p_n, m2 = pa_phys.shape
     ymax = 0.0
     for v in y.ravel():
@@ -390,28 +440,32 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
     chols = np.zeros((k_n, m2, m2))
     logev = np.zeros(k_n)
     var = np.zeros(k_n)
+    phys = np.ones(k_n)
+    yref2 = max(ymax, RELATIVE_FLOOR_PER_MM) ** 2
     for k in range(k_n):
-        var[k] = scale2 * (res_floor2[k] + res_rel2[k] * ymax * ymax)
-        s = apa_phys[k] + var[k] * apa_res[k] + meas
+        if rel[k] != 0.0:
+            phys[k] = yref2
+        var[k] = scale2 * (res_floor2[k] * phys[k] + res_rel2[k] * ymax * ymax)
+        s = phys[k] * apa_phys[k] + var[k] * apa_res[k] + meas
         chol = np.linalg.cholesky(s)
         z = _chol_solve_lower(chol, yv)
         alpha = _chol_solve_upper(chol, z)
-        means[k] = (pa_phys[k] + var[k] * pa_res[k]) @ alpha
+        means[k] = (phys[k] * pa_phys[k] + var[k] * pa_res[k]) @ alpha
         chols[k] = chol
         ld = 0.0
         for i in range(m2):
             ld += math.log(chol[i, i])
-        logev[k] = -0.5 * (z @ z) - ld
+        logev[k] = log_w[k] - 0.5 * (z @ z) - ld
     w = np.exp(logev - logev.max())
-    return means, chols, w / w.sum(), var
+    return means, chols, w / w.sum(), var, phys
 
 
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
-                  bar_scale2, phi, h, n_steps, b, r0, axes):
+                  log_w, rel, bar_scale2, phi, h, n_steps, b, r0, axes):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture."""
-    means, chols, wts, var = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
-                                        res_rel2, 1.0)
+    means, chols, wts, var, phys = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
+                                              res_rel2, log_w, rel, 1.0)
     k_n, p_n = means.shape
     mean = np.zeros(p_n)
     for k in range(k_n):
@@ -432,14 +486,14 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     jac = rod.tip_jacobian_axes(h, frames, pos, phi[:, 1], axes)
     # the error bar's residual amplitude, and tip covariance sum_k w_k [J Sigma_k J^T + d d^T]
     if bar_scale2 != 1.0:
-        means, chols, wts, var = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
-                                            res_rel2, bar_scale2)
+        means, chols, wts, var, phys = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res,
+                                                  res_floor2, res_rel2, log_w, rel, bar_scale2)
     cov = np.zeros((3, 3))
     for k in range(k_n):
         if wts[k] < 1e-12:
             continue
-        c0 = c_phys[k] + var[k] * c_res[k]
-        jpa = jac @ (pa_phys[k] + var[k] * pa_res[k])  # (3, 2m)
+        c0 = phys[k] * c_phys[k] + var[k] * c_res[k]
+        jpa = jac @ (phys[k] * pa_phys[k] + var[k] * pa_res[k])  # (3, 2m)
         half = _chol_solve_lower(chols[k], np.ascontiguousarray(jpa.T))
         d = jac @ (means[k] - mean)
         cov += wts[k] * (jac @ c0 @ jac.T - half.T @ half + np.outer(d, d))
@@ -452,7 +506,8 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                      cal.floor_per_mm**2])
     mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
                                               setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
-                                              setup.res_floor2, setup.res_rel2, ERROR_BAR_RESIDUAL_SCALE**2,
+                                              setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
+                                              ERROR_BAR_RESIDUAL_SCALE**2,
                                               g.phi, g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
     radius = float(radius_kernel(cov, *radius95_kernel_args()))
     r = setup.a @ mean - y.reshape(-1)
