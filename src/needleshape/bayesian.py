@@ -71,6 +71,9 @@ GRATING_LENGTH_MM = 5.0
 #: Interrogator noise per peak (pm) when the caller does not say (an sm130 resolves 1 pm).
 NOISE_PM = 1.0
 _GAUSS = np.polynomial.legendre.leggauss(5)
+#: Length (mm) over which a free tip's curvature falls to zero on a shaft the tissue holds on its
+#: path: about (4 EI / k)^(1/4), 27-50 mm for the paper's needle in 10-50 kPa tissue.
+FREE_TIP_LENGTH_MM = 30.0
 #: Smallest curvature scale (1/mm) of a relative prior (a straight needle reads ~0; 0.01 1/m).
 RELATIVE_FLOOR_PER_MM = 1e-5
 
@@ -90,6 +93,10 @@ class Prior:
     segment_arc_per_mm : float
         Each segment's own constant (independent per segment: a path whose curvature changes at a
         layer boundary).
+    free_tip_per_mm : float
+        A shaft held on its path by the tissue with a free tip: the path's curvature, falling
+        linearly to zero over the last :data:`FREE_TIP_LENGTH_MM` (a beam on an elastic foundation
+        under a force at its free end).
     force_per_mm : float
         The tip-force term, coefficient of (1 - s/L).
     load_per_mm : float
@@ -122,6 +129,7 @@ class Prior:
     arc_per_mm: float = 0.004
     cut_arc_per_mm: float = 0.0
     segment_arc_per_mm: float = 0.0
+    free_tip_per_mm: float = 0.0
     force_per_mm: float = 0.006
     load_per_mm: float = 0.006
     perpendicular: float = 1.0
@@ -134,7 +142,7 @@ class Prior:
     relative: bool = False
 
     def __post_init__(self) -> None:
-        for k in ("arc_per_mm", "cut_arc_per_mm", "segment_arc_per_mm", "weight", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
+        for k in ("arc_per_mm", "cut_arc_per_mm", "segment_arc_per_mm", "free_tip_per_mm", "weight", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
                   "residual_length_mm"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -214,7 +222,7 @@ class _Basis:
 
     @property
     def n_params(self) -> int:
-        return 2 * (2 * self.n_segments + 1 + self.n_residual)
+        return 2 * (2 * self.n_segments + 2 + self.n_residual)
 
     def _beta(self, s: np.ndarray) -> np.ndarray:
         r = self.rotations
@@ -242,6 +250,10 @@ class _Basis:
         t = 1.0 - s / L
         out[p, :, 0] = t
         out[p + 1, :, 1] = t
+        p += 2
+        ramp = np.minimum(1.0, np.maximum(L - s, 0.0) / FREE_TIP_LENGTH_MM)
+        out[p, :, 0] = ramp
+        out[p + 1, :, 1] = ramp
         p += 2
         for a, b in zip(self.edges[:-1], self.edges[1:]):
             phi = (np.maximum(b - s, 0.0) ** 2 - np.maximum(a - s, 0.0) ** 2) / L**2
@@ -271,6 +283,8 @@ class _Basis:
                 cov[2 * i:2 * i + 2, 2 * j:2 * j + 2] = c
         p = 2 * n_seg
         cov[p, p], cov[p + 1, p + 1] = prior.force_per_mm**2, q * prior.force_per_mm**2
+        p += 2
+        cov[p, p], cov[p + 1, p + 1] = prior.free_tip_per_mm**2, q * prior.free_tip_per_mm**2
         p += 2
         for i in range(n_seg):
             # a segment's load lies along the bevel's direction while the tip cut that segment
