@@ -1,6 +1,7 @@
 """The default method (needleshape.bayesian), its error bar, and the 95 % sphere radius."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -50,6 +51,78 @@ def test_recovers_the_papers_model_exactly():
     truth = rod.integrate([kc, 0, 0], kc, L, n.stiffness, ds_mm=0.5)
     assert np.linalg.norm(res.tip_mm - truth.tip_mm) < 1e-6  # integration error of the same scheme
     np.testing.assert_allclose(res.curvature[:, 0], kc * (1 - res.s_mm / L) ** 2, atol=1e-9)
+
+
+def test_recovers_a_path_cut_across_a_rotation_exactly():
+    # a shaft on the path its bevel cut (truth model B without relaxation): constant curvature that
+    # flips at a 180 deg rotation, in the FBGs' frame; the cut-path regime alone is exact for it
+    from needleshape import tissue
+
+    n = example_needle()
+    L, kappa, turn = 100.0, 0.002, 50.0  # the turn lies between AA 1 (s = 30) and AA 2 (s = 74)
+    rot = tissue.parse_rotations(f"{turn}:180")
+    sim = sm.solve_path(L, [kappa], None, sm.Insertion(theta0_rad=0.0), rotations=rot, relaxation=0.0)
+    s = n.aa_s_mm(L)
+    y = sm.grating_curvatures(sim, n, grating_length_mm=5.0)
+    cut_only = bz.Prior("cut path", arc_per_mm=0.0, cut_arc_per_mm=0.004, force_per_mm=0.0, load_per_mm=0.0,
+                        residual_per_mm=0.0)
+    res = bz.bayesian_shape(n, y, L, rotations=rot, prior=cut_only, calibration_error=EXACT_CAL, noise_pm=0.0)
+    assert np.all(np.abs(s - turn) > 2.5)  # no grating straddles the turn: the readings are exact
+    assert np.linalg.norm(res.tip_mm - sim.tip_mm) < 2e-3  # the rod's integration error
+    # one arc along the whole shaft cannot do it (the pre-turn part bends the other way)
+    arc_only = bz.Prior("arc", arc_per_mm=0.004, force_per_mm=0.0, load_per_mm=0.0, residual_per_mm=0.0)
+    arc = bz.bayesian_shape(n, y, L, rotations=rot, prior=arc_only, calibration_error=EXACT_CAL, noise_pm=0.0)
+    assert np.linalg.norm(arc.tip_mm - sim.tip_mm) > 1.0
+    # the default mixture picks the cut path from the readings (within the calibration error model)
+    mix = bz.bayesian_shape(n, y, L, rotations=rot)
+    assert np.linalg.norm(mix.tip_mm - sim.tip_mm) < 0.1 < np.linalg.norm(arc.tip_mm - sim.tip_mm)
+
+
+def test_recovers_a_free_tip_on_a_held_shaft_exactly():
+    # curvature constant along the shaft, falling linearly to 0 over the last FREE_TIP_LENGTH_MM
+    n = example_needle()
+    L, kappa, lt = 110.0, 0.0015, bz.FREE_TIP_LENGTH_MM
+    prof = lambda p: np.stack([kappa * np.minimum(1.0, (L - p) / lt), 0 * p], -1)  # noqa: E731
+    y = grating_average(prof, n.aa_s_mm(L), L)
+    tip_only = bz.Prior("free tip", arc_per_mm=0.004, free_tip=True, force_per_mm=0.0, load_per_mm=0.0,
+                        residual_per_mm=0.0)
+    res = bz.bayesian_shape(n, y, L, prior=tip_only, calibration_error=EXACT_CAL, noise_pm=0.0)
+    np.testing.assert_allclose(res.curvature[:, 0], kappa * np.minimum(1.0, (L - res.s_mm) / lt), atol=1e-9)
+
+
+def test_relative_prior_weighs_regimes_by_shape_not_size():
+    # with a relative prior, readings c*y give c times the posterior coefficients (regime weights
+    # unchanged), whatever c: a stiff needle's small curvatures are judged like a thin one's
+    n = example_needle()
+    y = np.array([[0.0012, 0.0001], [0.0010, 0.0], [0.0011, -0.0001]])
+    cal = bz.CalibrationError(scale=0.03, angle_deg=0.5, common_angle_deg=1.0, floor_per_mm=0.0)
+    a = bz.bayesian_shape(n, y, 90.0, calibration_error=cal, noise_pm=0.0)
+    for c in (0.1, 3.0):
+        b = bz.bayesian_shape(n, c * y, 90.0, calibration_error=cal, noise_pm=0.0)
+        np.testing.assert_allclose(b.eta, c * a.eta, rtol=1e-9, atol=1e-15)
+    # an absolute prior (sd in 1/mm) is not scale free: the narrowest regime wins on small readings
+    absolute = (bz.Prior("loaded", arc_per_mm=3e-4, force_per_mm=4e-4, load_per_mm=5e-3, residual_per_mm=3e-4),
+                bz.Prior("arc", arc_per_mm=4e-3, force_per_mm=3e-4, load_per_mm=3e-4, residual_per_mm=3e-4))
+    a2 = bz.bayesian_shape(n, y, 90.0, calibration_error=cal, noise_pm=0.0, prior=absolute)
+    b2 = bz.bayesian_shape(n, 0.1 * y, 90.0, calibration_error=cal, noise_pm=0.0, prior=absolute)
+    assert not np.allclose(b2.eta, 0.1 * a2.eta, rtol=1e-3)
+
+
+def test_regimes_weights_and_rotation_only_regimes():
+    n = example_needle()
+    y = np.array([[0.002, 0.0], [0.001, 0.0], [0.0005, 0.0]])
+    only_rot = bz.Prior("cut path", cut_arc_per_mm=0.004, needs_rotations=True)
+    with pytest.raises(EstimationError, match="needs rotations"):
+        bz.bayesian_shape(n, y, 90.0, prior=only_rot)
+    with pytest.raises(EstimationError, match="weight"):
+        bz.Prior(weight=0.0)
+    # a regime's prior weight moves the mixture towards it
+    load = bz.Prior("load", arc_per_mm=0.0, force_per_mm=0.0, load_per_mm=0.005, residual_per_mm=1e-5)
+    arc = bz.Prior("arc", arc_per_mm=0.004, force_per_mm=0.0, load_per_mm=0.0, residual_per_mm=1e-5)
+    tips = [bz.bayesian_shape(n, y, 90.0, prior=(replace(load, weight=w), arc)).tip_mm for w in (1e-200, 1.0, 1e200)]
+    only = [bz.bayesian_shape(n, y, 90.0, prior=p).tip_mm for p in (arc, load)]
+    np.testing.assert_allclose(tips[0], only[0], atol=1e-6)
+    np.testing.assert_allclose(tips[2], only[1], atol=1e-6)
 
 
 def test_tip_jacobian_matches_finite_differences():
@@ -144,6 +217,26 @@ def test_error_bar_covers_the_true_tip(truth):
     assert np.mean(inside) >= 10 / 12  # 95 % spheres: at most two misses in twelve
     assert np.median(radius) <= 6.0 * np.median(error)  # not uselessly wide
     assert np.median(error) < 0.5
+
+
+@pytest.mark.parametrize("truth", ["A", "B", "C"])
+def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth):
+    # the accuracy harness's three truth models, on cases of a seed used neither for tuning (100) nor
+    # for docs/accuracy.md (0): the 95 % sphere holds the tip in most cases and is not uselessly wide
+    from needleshape import accuracy as acc
+
+    inside, radius, error = [], [], []
+    for fam in ("paper-90", "depth-sweep", "two-layers"):
+        for i in range(5):
+            case = acc.draw_case(fam, truth, i, seed=7)
+            res = bz.bayesian_shape(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg,
+                                    tissue=case.tissue, rotations=case.rotations, noise_pm=case.noise_pm)
+            e = np.linalg.norm(res.tip_mm - case.truth.tip_mm)
+            inside.append(e <= res.tip_radius95_mm)
+            radius.append(res.tip_radius95_mm)
+            error.append(e)
+    assert np.mean(inside) >= 12 / 15
+    assert np.median(radius) <= 5.0 * np.median(error)
 
 
 def test_stream_is_the_function():

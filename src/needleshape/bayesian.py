@@ -10,23 +10,33 @@ Why
     unknown, with a prior that spans all of these, and the AA readings condition it.
 
 Model
-    In the body frame at depth L, with t = 1 - s/L, the bending curvature is
+    In the body frame at depth L, with t = 1 - s/L and the shaft split into segments at tissue
+    layer boundaries and rotation depths, the bending curvature is
 
-        omega(s) = c_arc d(s) + c_arc' d_perp(s)                       (the path's arc)
-                 + (c_F e1 + c_F' e2) t                                  (a force at the tip)
-                 + sum_i (c_i e1 + c_i' e2) phi_i(s)                      (a load per segment)
-                 + sum_k (a_k e1 + a_k' e2) cos(k pi s / L)               (a smooth residual)
+        omega(s) = sum_i (c_i e1 + c_i' e2) 1[s in segment i]               (constants per segment)
+                 + (c_F e1 + c_F' e2) t                                    (a force at the tip)
+                 + (c_T e1 + c_T' e2) min(1, (L - s) / l_T)                (a free tip on a held shaft)
+                 + sum_i (g_i e1 + g_i' e2) phi_i(s)                        (a load per segment)
+                 + sum_k (a_k e1 + a_k' e2) cos(k pi s / L)                 (a smooth residual)
 
-    with no torsion. d(s) = [cos beta(s), sin beta(s), 0] is the bevel's direction when the tip
-    was at s (beta as :class:`needleshape.tissue.LayeredIntrinsic`: rotations of the needle turn
-    it), d_perp its normal; phi_i(s) = [(b_i - s)_+^2 - (a_i - s)_+^2] / L^2 is the moment of a
-    uniform load on the segment [a_i, b_i] of a clamped beam (segments split at tissue layer
-    boundaries and rotation depths; one segment gives eq. 2's t^2). Constant, tip force and load
-    are the three exact profiles of the small-deflection beam and of path following; the residual
-    (a Matern-like spectral series, amplitude ``residual_per_mm``, length ``residual_length_mm``)
-    stands for what they miss (foundation, large deflection, layers not told), so the posterior
-    counts model-form error. All coefficients have zero-mean Gaussian priors (:class:`Prior`);
-    the sd out of the bevel's plane is ``perpendicular`` times the in-plane one.
+    with no torsion. phi_i(s) = [(b_i - s)_+^2 - (a_i - s)_+^2] / L^2 is the moment of a uniform
+    load on the segment [a_i, b_i] of a clamped beam (one segment gives eq. 2's t^2); l_T is
+    :data:`FREE_TIP_LENGTH_MM`. The segment constants carry three kinds of arc through their
+    prior correlations: one arc along the whole shaft in the FBGs' frame (all c_i equal), the path
+    the bevel cut (c_i turned by the bevel's direction while the tip cut segment i, beta_i as
+    :class:`needleshape.tissue.LayeredIntrinsic`: it flips at a 180 deg rotation) and a curvature
+    of each layer's own (independent c_i). The residual (a Matern-like spectral series) stands for
+    what the terms miss, so the posterior counts model-form error. Every coefficient has a
+    zero-mean Gaussian prior (:class:`Prior`); out of the bevel's plane the sd is ``perpendicular``
+    times the in-plane one.
+
+    The prior is a mixture of regimes, each a physical picture of the shaft, weighed per sample by
+    prior weight x evidence (:data:`DEFAULT_PRIOR`): a clamped shaft under a tissue load (eq. 2),
+    a shaft on its arc, a shaft on the path its bevel cut across rotations, an elastic shaft that
+    smoothed a rotation, a free tip on a shaft the tissue holds, and a flexible profile for what
+    none of them explains. Their scales are relative to the largest curvature read
+    (``Prior.relative``), so the regimes are compared by the shape of the readings, not their
+    size.
 
     A reading is the curvature averaged over its grating (``grating_length_mm``; the needle is
     straight in the guide, s < 0), plus interrogator noise (``noise_pm`` per peak, through the
@@ -35,23 +45,23 @@ Model
     floor). The calibration part scales with the curvature, so its covariance is taken at the
     reading. AA weights divide an AA's noise variance (weight 0 leaves it out).
 
-    Everything is linear-Gaussian, so the posterior of the coefficients is closed form: a
-    2m x 2m solve per sample (m AAs). The posterior mean profile is integrated by the rod's own
+    Everything is linear-Gaussian within a regime, so each regime's posterior is closed form: a
+    2m x 2m solve per sample (m AAs). The mixture's mean profile is integrated by the rod's own
     schemes (:func:`needleshape.rod.solve_kernel`: frames by the Magnus integrator, positions by
-    the corrected trapezoid); the posterior covariance goes to the tip through the shape's
-    Jacobian (:func:`needleshape.rod.tip_jacobian`) and gives ``tip_radius95_mm``
-    (:func:`needleshape.confidence.sphere_radius`).
+    the corrected trapezoid); the mixture's covariance (within and between regimes) goes to the
+    tip through the shape's Jacobian (:func:`needleshape.rod.tip_jacobian`) and gives
+    ``tip_radius95_mm`` (:func:`needleshape.confidence.sphere_radius`).
 
-The hyperparameters (:data:`DEFAULT_PRIOR`) were set on truth model A (the Kirchhoff rod) of the
-accuracy harness with seeds apart from the reported ones; model B (path following) is held out
-(docs/accuracy.md).
+The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_SCALE`) were set on the accuracy
+harness's training cases (seed 100) of its three truth models; the tables of docs/accuracy.md are
+other cases (seed 0), and say which truth model was held out when.
 """
 
 from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -94,9 +104,12 @@ class Prior:
         Each segment's own constant (independent per segment: a path whose curvature changes at a
         layer boundary).
     free_tip_per_mm : float
-        A shaft held on its path by the tissue with a free tip: the path's curvature, falling
-        linearly to zero over the last :data:`FREE_TIP_LENGTH_MM` (a beam on an elastic foundation
-        under a force at its free end).
+        The tip term max(0, 1 - (L - s) / l_T) (l_T = :data:`FREE_TIP_LENGTH_MM`), independent of
+        the arcs.
+    free_tip : bool
+        The tip is free on a shaft the tissue holds on its path: the tip term is minus the arcs'
+        curvature at the tip, so the curvature falls linearly to zero over the last l_T (a beam on
+        an elastic foundation under a force at its free end).
     force_per_mm : float
         The tip-force term, coefficient of (1 - s/L).
     load_per_mm : float
@@ -117,6 +130,10 @@ class Prior:
     needs_rotations : bool
         The regime is used only when the needle was rotated (without rotations it is another
         regime's duplicate, whose prior weight it would double).
+    error_bar_residual_per_mm : float or None
+        The residual's amplitude in the error bar (None: ``residual_per_mm``). The shape wants a
+        stiff regime (a small residual extrapolates least); the error bar wants the regime's
+        model-form error, which is larger where the regime is only an approximation.
     relative : bool
         The ``*_per_mm`` figures are multiples of the largest curvature read (at least
         :data:`RELATIVE_FLOOR_PER_MM`), not 1/mm: the prior takes the readings' scale, so that the
@@ -130,6 +147,7 @@ class Prior:
     cut_arc_per_mm: float = 0.0
     segment_arc_per_mm: float = 0.0
     free_tip_per_mm: float = 0.0
+    free_tip: bool = False
     force_per_mm: float = 0.006
     load_per_mm: float = 0.006
     perpendicular: float = 1.0
@@ -140,8 +158,13 @@ class Prior:
     weight: float = 1.0
     needs_rotations: bool = False
     relative: bool = False
+    error_bar_residual_per_mm: float | None = None
 
     def __post_init__(self) -> None:
+        if self.error_bar_residual_per_mm is not None:
+            v = self.error_bar_residual_per_mm
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise EstimationError(f"prior: error_bar_residual_per_mm must be a finite number >= 0 or None, got {v!r}")
         for k in ("arc_per_mm", "cut_arc_per_mm", "segment_arc_per_mm", "free_tip_per_mm", "weight", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
                   "residual_length_mm"):
             v = getattr(self, k)
@@ -169,14 +192,17 @@ class CalibrationError:
         Absolute error of each component (1/mm), e.g. the validation scatter of Table I
         (0.014-0.043 1/m).
 
-    The defaults are the stated figures of a jig calibration like the paper's: 3 % scale, 1 deg per
-    AA, 1.5 deg common, 0.03 1/m floor. Give the figures of a validation run when there is one.
+    The defaults are the stated figures of a groove-jig calibration like the paper's (Section
+    III-A): 3 % scale per AA (groove seating, neutral axis), 1.5 deg common to the needle's holder,
+    and what is left of each placement's scatter (1 deg, 2 % and ~1 pm) after the fit averages over
+    5 placements x 12 grooves x 2 planes: 0.25 deg per AA and a 0.01 1/m floor. Give the figures of
+    a validation run when there is one.
     """
 
     scale: float = 0.03
-    angle_deg: float = 1.0
+    angle_deg: float = 0.25
     common_angle_deg: float = 1.5
-    floor_per_mm: float = 3e-5
+    floor_per_mm: float = 1e-5
 
     def __post_init__(self) -> None:
         for k in ("scale", "angle_deg", "common_angle_deg", "floor_per_mm"):
@@ -185,22 +211,46 @@ class CalibrationError:
                 raise EstimationError(f"calibration error: {k} must be a finite number >= 0, got {v!r}")
 
 
-#: The default prior: a mixture of two regimes, weighed per sample by their evidence (set on truth
-#: model A, docs/accuracy.md): a shaft loaded by the tissue (the load's (1 - s/L)^2 dominates, as in
-#: eq. 2) and a shaft on the arc its bevel cut (the constant dominates).
+_SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0, relative=True)
+#: The default prior: a mixture of regimes, each a physical picture of the shaft, weighed per sample
+#: by prior weight x evidence. Scales are relative to the largest curvature read. Set on the accuracy
+#: harness's training cases (seed 100) of its three truth models (docs/accuracy.md):
+#:
+#: - loaded: a shaft clamped in the guide and loaded by the tissue, eq. 2's (1 - s/L)^2 per segment;
+#: - arc: the shaft on one arc (constant in the FBGs' frame, a curvature of each layer's own);
+#: - cut path: on the path its bevel cut, turned with every rotation (only when the needle was turned);
+#: - turned shaft: an elastic shaft that smoothed a rotation, arc plus a tip force (idem);
+#: - free tip: the tissue holds the shaft on its arc and the tip is free (falls to 0 over the last
+#:   FREE_TIP_LENGTH_MM);
+#: - cut path, free tip: both (only when the needle was turned);
+#: - free: a flexible profile (large, long residual) for what none of the others explains.
+#:
+#: ``error_bar_residual_per_mm`` is each regime's model-form error in the error bar.
 DEFAULT_PRIOR: tuple[Prior, ...] = (
-    Prior("loaded", arc_per_mm=3e-4, force_per_mm=4e-4, load_per_mm=5e-3, perpendicular=0.34,
-          residual_per_mm=3e-4, residual_length_mm=15.0),
-    Prior("arc", arc_per_mm=4e-3, force_per_mm=3e-4, load_per_mm=3e-4, perpendicular=0.34,
-          residual_per_mm=3e-4, residual_length_mm=15.0),
+    Prior("loaded", arc_per_mm=0.12, force_per_mm=0.066, load_per_mm=1.8, weight=2.0,
+          error_bar_residual_per_mm=0.04, **_SHAPE),
+    Prior("arc", arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.007, load_per_mm=0.18,
+          error_bar_residual_per_mm=0.0072, **_SHAPE),
+    Prior("cut path", arc_per_mm=0.0, cut_arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.03,
+          load_per_mm=0.18, weight=7.5e-4, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
+    Prior("turned shaft", arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.33, load_per_mm=0.18,
+          weight=0.28, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
+    Prior("free tip", arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019, force_per_mm=0.133,
+          load_per_mm=0.18, error_bar_residual_per_mm=0.12, **_SHAPE),
+    Prior("cut path, free tip", arc_per_mm=0.0, cut_arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019,
+          force_per_mm=0.133, load_per_mm=0.18, weight=0.8, needs_rotations=True, error_bar_residual_per_mm=0.18,
+          **_SHAPE),
+    Prior("free", arc_per_mm=4.7, force_per_mm=4.7, load_per_mm=4.7, weight=0.47, perpendicular=0.25,
+          residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0),
 )
 DEFAULT_CALIBRATION_ERROR = CalibrationError()
-#: The residual's amplitude in the error bar, relative to the prior's. The prior's residual is set
-#: for the shape (a flexible profile where no AA is); as an error model it is pessimistic (95 % spheres
-#: holding 100 % of the tips, 5x the median error, on truth model A). 0.3 was set on truth model A's
-#: training cases (seed 100): 99 % coverage and 2.8x the median error there; docs/accuracy.md shows
-#: the held-out figures.
-ERROR_BAR_RESIDUAL_SCALE = 0.3
+#: Multiplies the 95 % radius (set with the regimes' error-bar residuals on the training cases).
+ERROR_BAR_SCALE = 1.35
+#: Correlation length (mm) of the error bar's residual: model-form error is smooth over the shaft,
+#: and largest where no AA is (the base of a deep insertion).
+ERROR_BAR_RESIDUAL_LENGTH_MM = 30.0
+#: Multiplies the spread between the regimes' tips in the error bar (1: the mixture's own covariance).
+ERROR_BAR_SPREAD = 1.4
 
 
 # ------------------------------------------------------------------------------------------ basis
@@ -251,7 +301,7 @@ class _Basis:
         out[p, :, 0] = t
         out[p + 1, :, 1] = t
         p += 2
-        ramp = np.minimum(1.0, np.maximum(L - s, 0.0) / FREE_TIP_LENGTH_MM)
+        ramp = np.maximum(0.0, 1.0 - np.maximum(L - s, 0.0) / FREE_TIP_LENGTH_MM)
         out[p, :, 0] = ramp
         out[p + 1, :, 1] = ramp
         p += 2
@@ -285,6 +335,12 @@ class _Basis:
         cov[p, p], cov[p + 1, p + 1] = prior.force_per_mm**2, q * prior.force_per_mm**2
         p += 2
         cov[p, p], cov[p + 1, p + 1] = prior.free_tip_per_mm**2, q * prior.free_tip_per_mm**2
+        if prior.free_tip:
+            # the tip term is minus the last segment's constant: the arc falls to 0 at the free tip
+            last = 2 * (n_seg - 1)
+            cov[p:p + 2, :2 * n_seg] -= cov[last:last + 2, :2 * n_seg]
+            cov[:2 * n_seg, p:p + 2] -= cov[:2 * n_seg, last:last + 2]
+            cov[p:p + 2, p:p + 2] += cov[last:last + 2, last:last + 2]
         p += 2
         for i in range(n_seg):
             # a segment's load lies along the bevel's direction while the tip cut that segment
@@ -322,7 +378,11 @@ class _Setup:
     pa_res: np.ndarray
     apa_phys: np.ndarray  # (K, 2m, 2m): A Sigma0 A^T
     apa_res: np.ndarray
+    c_res_bar: np.ndarray  # (K, P, P): the error bar's residual (length ERROR_BAR_RESIDUAL_LENGTH_MM)
+    pa_res_bar: np.ndarray
+    apa_res_bar: np.ndarray
     res_floor2: np.ndarray  # (K,): residual_per_mm^2
+    res_bar2: np.ndarray  # (K,): error_bar_residual_per_mm^2 (the error bar's residual)
     res_rel2: np.ndarray  # (K,): residual_relative^2
     log_w: np.ndarray  # (K,): log prior weight of each component
     rel: np.ndarray  # (K,): 1.0 where the component's prior is relative to the readings
@@ -378,8 +438,14 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     c_phys = np.array([c for c, _ in cov0])
     c_res = np.array([r for _, r in cov0])
     pa_phys, pa_res = c_phys @ a.T, c_res @ a.T
+    c_res_bar = np.array([basis.prior_covariance(replace(p, residual_length_mm=ERROR_BAR_RESIDUAL_LENGTH_MM))[1]
+                          for p in prior])
+    pa_res_bar = c_res_bar @ a.T
     return _Setup(float(depth_mm), aa, aa_s, 1.0 / w, basis, grid, np.ascontiguousarray(a), c_phys, c_res,
-                  pa_phys, pa_res, a @ pa_phys, a @ pa_res, np.array([p.residual_per_mm**2 for p in prior]),
+                  pa_phys, pa_res, a @ pa_phys, a @ pa_res, c_res_bar, pa_res_bar, a @ pa_res_bar,
+                  np.array([p.residual_per_mm**2 for p in prior]),
+                  np.array([(p.residual_per_mm if p.error_bar_residual_per_mm is None else p.error_bar_residual_per_mm) ** 2
+                            for p in prior]),
                   np.array([p.residual_relative**2 for p in prior]), np.log([p.weight for p in prior]),
                   np.array([1.0 if p.relative else 0.0 for p in prior]),
                   np.ascontiguousarray(noise),
@@ -476,8 +542,12 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
-                  log_w, rel, bar_scale2, phi, h, n_steps, b, r0, axes):
-    """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture."""
+                  log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi, h, n_steps, b, r0, axes):
+    """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture.
+
+    The regimes' weights and means are the shape's; within each regime the covariance is that of
+    the error bar's model (residual amplitude ``res_bar2`` in place of ``res_floor2``).
+    """
     means, chols, wts, var, phys = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
                                               res_rel2, log_w, rel, 1.0)
     k_n, p_n = means.shape
@@ -498,19 +568,23 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     w_init = prof[0, 1, 0].copy()
     w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), prof, h, n_steps, b, r0)
     jac = rod.tip_jacobian_axes(h, frames, pos, phi[:, 1], axes)
-    # the error bar's residual amplitude, and tip covariance sum_k w_k [J Sigma_k J^T + d d^T]
-    if bar_scale2 != 1.0:
-        means, chols, wts, var, phys = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res,
-                                                  res_floor2, res_rel2, log_w, rel, bar_scale2)
+    # tip covariance sum_k w_k [J Sigma_k J^T + spread d_k d_k^T], Sigma_k from the error bar's model
+    # (its own residual), for the regimes that carry weight
+    ymax = 0.0
+    for v in y.ravel():
+        ymax = max(ymax, abs(v))
+    meas = _measurement_cov(y, noise, inv_w, cal)
     cov = np.zeros((3, 3))
     for k in range(k_n):
-        if wts[k] < 1e-12:
+        if wts[k] < 1e-9:
             continue
-        c0 = phys[k] * c_phys[k] + var[k] * c_res[k]
-        jpa = jac @ (phys[k] * pa_phys[k] + var[k] * pa_res[k])  # (3, 2m)
-        half = _chol_solve_lower(chols[k], np.ascontiguousarray(jpa.T))
+        var_b = res_bar2[k] * phys[k] + res_rel2[k] * ymax * ymax
+        chol = np.linalg.cholesky(phys[k] * apa_phys[k] + var_b * apa_res_bar[k] + meas)
+        c0 = phys[k] * c_phys[k] + var_b * c_res_bar[k]
+        jpa = jac @ (phys[k] * pa_phys[k] + var_b * pa_res_bar[k])  # (3, 2m)
+        half = _chol_solve_lower(chol, np.ascontiguousarray(jpa.T))
         d = jac @ (means[k] - mean)
-        cov += wts[k] * (jac @ c0 @ jac.T - half.T @ half + np.outer(d, d))
+        cov += wts[k] * (jac @ c0 @ jac.T - half.T @ half + spread2 * np.outer(d, d))
     return mean, w, frames, pos, cov
 
 
@@ -521,9 +595,10 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
     mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
                                               setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
                                               setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
-                                              ERROR_BAR_RESIDUAL_SCALE**2,
+                                              setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
+                                              ERROR_BAR_SPREAD**2,
                                               g.phi, g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
-    radius = float(radius_kernel(cov, *radius95_kernel_args()))
+    radius = ERROR_BAR_SCALE * float(radius_kernel(cov, *radius95_kernel_args()))
     r = setup.a @ mean - y.reshape(-1)
     msg = MESSAGE + (f"; {note}" if note else "")
     res = ShapeResult("bayesian", setup.depth_mm, g.s_mm, pos, frames, w, w[0].copy(), np.empty(0), mean, r,
