@@ -4,6 +4,7 @@ loads is usable (its compensation, decoder and both JSON forms work)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,11 +13,16 @@ from hypothesis import given
 from _fuzz import BUNDLED, assert_held, fuzz_settings, input_case, shared_data
 from needleshape import fbg
 from needleshape.errors import NeedleFileError
-from needleshape.needle import Needle
+from needleshape.needle import CalibrationError, Needle
+
+#: A calibration error as ``needleshape calibrate`` writes it (the own format's ``calibration_error``).
+STATED = CalibrationError(scale=0.12, angle_deg=3.9, common_angle_deg=1.5, floor_per_mm=7.1e-5,
+                          source="needleshape calibrate jig, manifest.csv: floor_per_m from the fit residuals")
 
 
 def originals() -> dict[str, bytes]:
-    """The real needle files (lab format), the bundled ones, and the real ones in needleshape's format."""
+    """The real needle files (lab format), the bundled ones, the real ones in needleshape's format,
+    and those with a ``calibration_error`` (so that its key is mutated too)."""
     files = [BUNDLED / "example_needle.json", BUNDLED / "beam_example" / "true_needle.json"]
     data = shared_data()
     if data is not None:
@@ -24,6 +30,9 @@ def originals() -> dict[str, bytes]:
     out = {f.name: f.read_bytes() for f in files}
     for f in files[2:4]:
         out[f"own-{f.name}"] = json.dumps(Needle.from_file(f).to_dict(), indent=1).encode()
+    for f in files[:1] + files[2:3]:
+        d = replace(Needle.from_file(f), calibration_error=STATED).to_dict()
+        out[f"calerr-{f.name}"] = json.dumps(d, indent=1).encode()
     return out
 
 
@@ -41,7 +50,8 @@ def run(case: tuple[str, bytes], folder) -> None:
     if needle.calibrated:
         decode = fbg.CurvatureDecoder(needle, np.full((needle.n_channels, needle.n_aa), 1550.0))
         assert decode(np.full(needle.n_channels * needle.n_aa, 1550.1)).shape == (needle.n_aa, 2)
-    Needle.from_dict(json.loads(json.dumps(needle.to_dict())), source="round trip")
+    again = Needle.from_dict(json.loads(json.dumps(needle.to_dict())), source="round trip")
+    assert again.calibration_error == needle.calibration_error  # whatever loads, round-trips
     Needle.from_jhu_dict(json.loads(json.dumps(needle.to_jhu_dict())), source="round trip")
 
 
@@ -115,9 +125,42 @@ def test_wrongly_typed_own_fields(tmp_path, needle_0004):
         ({"jhu_extra": {"jhu_zero_weights": 0}}, "'jhu_extra' > 'jhu_zero_weights'"),
         ({"jhu_extra": {"jhu_location_keys": ["65", "x"]}}, "'jhu_extra' > 'jhu_location_keys'"),
     ]
+    ok = STATED.to_dict()
+    cases += [({"calibration_error": v}, m) for v, m in [
+        ([0.03], "'calibration_error' must be an object"),
+        ("3 %", "'calibration_error' must be an object"),
+        (ok | {"scale": "0.03"}, "'calibration_error' > 'scale' must be a number"),
+        (ok | {"scale": True}, "'calibration_error' > 'scale' must be a number"),
+        (ok | {"scale": -0.01}, "'calibration_error' > 'scale' must be a number from 0 to 1"),
+        (ok | {"scale": 3.0}, "'calibration_error' > 'scale' must be a number from 0 to 1"),
+        (ok | {"angle_deg": 1e300}, "'calibration_error' > 'angle_deg' must be a number from 0 to 90"),
+        (ok | {"common_angle_deg": None}, "'calibration_error' > 'common_angle_deg' must be a number"),
+        (ok | {"floor_per_m": 1e5}, "'calibration_error' > 'floor_per_m' must be a number from 0 to 100"),
+        (ok | {"floor_per_m": [0.03]}, "'calibration_error' > 'floor_per_m' must be a number"),
+        (ok | {"floor_per_mm": 3e-5}, "'calibration_error' has unknown key(s) ['floor_per_mm']"),
+        (ok | {"source": {"a": 1}}, "'calibration_error' > 'source' must be a text"),
+        (ok | {"source": "x" * 5000}, "'calibration_error' > 'source' must be a text of at most 2000"),
+        ({k: v for k, v in ok.items() if k != "floor_per_m"}, "'calibration_error' has no 'floor_per_m'"),
+    ]]
     for change, message in cases:
         f = tmp_path / "n.json"
         f.write_text(json.dumps(good | change))
         with pytest.raises(NeedleFileError) as info:
             Needle.from_file(f)
-        assert message in str(info.value), (change, str(info.value))
+        msg = str(info.value)
+        assert message in msg and msg.startswith(str(f)) and "\n" not in msg, (change, msg)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("NaN", "not a finite number"), ("Infinity", "not a finite number"), ("-Infinity", "not a finite number"),
+    ("1e400", "beyond the range"),
+])
+def test_non_finite_calibration_error(tmp_path, needle_0004, text, message):
+    """JSON's non-standard NaN/Infinity and overflowing numbers are refused by the reader, naming the key."""
+    d = needle_0004.to_dict() | {"calibration_error": STATED.to_dict() | {"scale": "@"}}
+    f = tmp_path / "n.json"
+    f.write_text(json.dumps(d).replace('"@"', text))
+    with pytest.raises(NeedleFileError) as info:
+        Needle.from_file(f)
+    msg = str(info.value)
+    assert msg.startswith(str(f)) and "\n" not in msg and "'calibration_error' > 'scale'" in msg and message in msg, msg

@@ -15,6 +15,9 @@ plane (beam), temperature-compensated with :func:`needleshape.fbg.compensate_tem
 each AA's 2 x n_cal matrix C is the (weighted) least-squares solution of kappa = C dlambda
 (:func:`fit_calibration_matrices`). :func:`validate` applies any calibration to the validation
 rows and reports the curvature errors per AA and nominal curvature, like the paper's Table I.
+:func:`estimate_calibration_error` states how wrong the fitted matrices may be, from the fit's
+residuals and, when there is one, its validation; the new needle carries it
+(:attr:`needleshape.needle.Needle.calibration_error`).
 
 Units: curvature in **1/m** throughout this module (the lab's unit, and the unit of the matrices);
 the rest of needleshape works in 1/mm. Conventions: ``docs/conventions.md``; method and measured
@@ -40,12 +43,14 @@ import numpy as np
 from . import fbg
 from ._io import atomic_write_bytes, atomic_write_text, display_path, read_json, read_text, shorten
 from .errors import CalibrationError, InputFileError, NeedleShapeError, RecordingError
-from .needle import FORMAT_NAME, Needle
+from .needle import CalibrationError as NeedleCalibrationError
+from .needle import FORMAT_NAME, MAX_CALIBRATION_ERROR_SOURCE, Needle
 
 __all__ = [
     "DEFAULT_ANGLE_CONVENTION", "AngleConvention", "parse_angle_convention", "ManifestRow", "Manifest",
     "read_manifest", "Measurement", "load_measurements", "beam_curvature", "MatrixFit",
-    "fit_calibration_matrices", "CalibrationResult", "calibrate", "residual_weights",
+    "fit_calibration_matrices", "CalibrationResult", "calibrate", "residual_weights", "estimate_calibration_error",
+    "STATED_CALIBRATION_ERROR", "STATED_FLOOR_PER_M", "MIN_VALIDATED_SCALE", "MIN_VALIDATED_ANGLE_DEG",
     "ValidationGroup", "ValidationReport", "validate", "comparison_markdown", "infer_angle_convention",
     "needle_file_format", "write_calibrated_needle", "plot_shifts", "make_beam_example",
     "beam_example_path",
@@ -614,6 +619,11 @@ class CalibrationResult:
         The jig angle convention used.
     notes : tuple of str
         Rows (or AAs of rows) left out and why, and other warnings.
+    validation : ValidationReport or None
+        The validation of the new matrices whose mean errors the needle's ``calibration_error``
+        uses (:meth:`with_validation`); None: the figures come from the fit alone.
+    manifest : Path or None
+        The manifest the rows came from.
     """
 
     needle: Needle
@@ -622,6 +632,32 @@ class CalibrationResult:
     method: str
     convention: str
     notes: tuple[str, ...]
+    validation: ValidationReport | None = None
+    manifest: Path | None = None
+
+    @property
+    def origin(self) -> str:
+        """The calibration's name in its ``calibration_error.source``."""
+        return f"needleshape calibrate {self.method}" + (f", {self.manifest.name}" if self.manifest is not None else "")
+
+    def with_validation(self, report: ValidationReport) -> CalibrationResult:
+        """This result with ``report`` (a validation of *these* matrices) as evidence of its error.
+
+        The new needle's ``calibration_error`` then takes its scale and per-AA orientation figures
+        from the report's mean errors (:func:`estimate_calibration_error`).
+        """
+        err = estimate_calibration_error(self.fit, method=self.method, validation=report, origin=self.origin)
+        return replace(self, needle=replace(self.needle, calibration_error=err), validation=report)
+
+    def error_markdown(self) -> str:
+        """The new needle's calibration error (1 sd), each figure with what it came from."""
+        e = self.needle.calibration_error
+        if e is None:
+            return ""
+        return ("Calibration error written to the needle (1 sd; `calibration_error`, docs/calibration.md): "
+                f"scale {100 * e.scale:.2f} %, per-AA angle {e.angle_deg:.2f} deg, common angle "
+                f"{e.common_angle_deg:.2f} deg, floor {1e3 * e.floor_per_mm:.4f} 1/m per component.\n"
+                f"Source: {e.source}\n")
 
     def summary_markdown(self) -> str:
         """Per-AA table: rows used, residual RMS (1/m) and condition number."""
@@ -680,8 +716,116 @@ def calibrate(manifest: Manifest | str | os.PathLike, needle: Needle, *,
             raise CalibrationError(f"AA weights {weights.tolist()}: need {needle.n_aa} values >= 0")
     else:
         weights = None
-    new = needle.with_calibration(fit.calibration, weights)
-    return CalibrationResult(new, fit, tuple(meas), man.kind, conv.spec, tuple(notes))
+    result = CalibrationResult(needle, fit, tuple(meas), man.kind, conv.spec, tuple(notes), manifest=man.path)
+    err = estimate_calibration_error(fit, method=man.kind, origin=result.origin)
+    return replace(result, needle=needle.with_calibration(fit.calibration, weights, err))
+
+
+# ====================================================================== calibration error
+#: Figures no residual can show (1 sd), per method: (scale, per-AA angle deg, common angle deg). Jig:
+#: the groove seating and neutral axis (3 % per AA), a per-AA orientation of 1 deg, the holder's
+#: misalignment common to the session (1.5 deg); the grooves fix each row's curvature, so a scale
+#: or holder error moves every row alike and the fit absorbs it. Beam: the effective clamp point
+#: (1 mm in ~120 mm scales every AA by 3 dl / l = 2.5 %) and the AA positions (0.5 mm) as 3 %, and
+#: the deflection planes' orientation (1 deg). The same figures as ``simulate.miscalibrate``'s
+#: experiments draw their errors from.
+STATED_CALIBRATION_ERROR = {"jig": (0.03, 1.0, 1.5), "beam": (0.03, 1.0, 1.0)}
+#: The floor when the residuals cannot give one (an AA fitted on 2 rows): the validation scatter of
+#: the paper's Table I (0.014-0.043 1/m), 1/m.
+STATED_FLOOR_PER_M = 0.03
+#: Floors of the figures a validation gives: a few grooves, each a single placement, cannot show a
+#: scale error below the grooves' own curvature tolerance (1 %) nor an orientation below 0.25 deg.
+MIN_VALIDATED_SCALE = 0.01
+MIN_VALIDATED_ANGLE_DEG = 0.25
+#: Parameters per curvature component of each AA's fit (the two bending directions).
+_FIT_PARAMETERS = 2
+
+
+def _span(n: np.ndarray) -> str:
+    lo, hi = int(n.min()), int(n.max())
+    return f"{lo}" if lo == hi else f"{lo}-{hi}"
+
+
+def estimate_calibration_error(fit: MatrixFit, *, method: str = "jig", validation: ValidationReport | None = None,
+                               origin: str = "") -> NeedleCalibrationError:
+    """How wrong a fit's matrices may be (1 sd), from the fit's own evidence (``docs/calibration.md``).
+
+    - ``floor_per_mm``: the random error of the fitted matrices, from the residuals. AA a's rows
+      scatter by sigma_a^2 = sum |r|^2 / (2 (n_a - 2)) per component (n_a rows, two parameters
+      per component); the fit's prediction at the calibration's own curvatures errs by
+      sigma_a^2 * 2 / n_a on average, i.e. rho_a^2 / (n_a - 2) with rho_a the residual RMS.
+      Pooled over the AAs: floor^2 = mean_a rho_a^2 / (n_a - 2). An AA with 2 rows has no
+      residual to show: the floor is then :data:`STATED_FLOOR_PER_M`, and ``source`` says so.
+    - ``scale``, ``angle_deg``: with a ``validation`` of these matrices, from its mean errors over
+      the groups of nominal curvature k_g > 0 (magnitude error m_g, direction error t_g), each
+      less the floor it holds: scale^2 = sum (m_g^2 - f_a^2) / sum k_g^2,
+      angle^2 = sum ((k_g t_g)^2 - f_a^2) / sum k_g^2 (k-weighted: a 0.25 1/m groove's relative
+      error is mostly floor), not below :data:`MIN_VALIDATED_SCALE` and
+      :data:`MIN_VALIDATED_ANGLE_DEG`. Without one: :data:`STATED_CALIBRATION_ERROR`.
+    - ``common_angle_deg``: always the stated figure (the holder's misalignment moves every row
+      and every validation row in the same holder alike: neither residual nor validation shows it).
+
+    Parameters
+    ----------
+    fit : MatrixFit
+    method : {"jig", "beam"}
+        Which stated figures apply.
+    validation : ValidationReport, optional
+        A validation of ``fit``'s matrices (not of other ones) on rows the fit did not use.
+    origin : str
+        The calibration's name, the first clause of ``source``.
+
+    Returns
+    -------
+    needleshape.needle.CalibrationError
+        ``source`` says what each figure came from.
+    """
+    if method not in STATED_CALIBRATION_ERROR:
+        raise CalibrationError(f"calibration method {method!r}: expected one of {', '.join(STATED_CALIBRATION_ERROR)}")
+    scale, angle_deg, common_deg = STATED_CALIBRATION_ERROR[method]
+    n = np.asarray(fit.n_rows_used, dtype=float)
+    rho = np.asarray(fit.residual_rms_1_per_m, dtype=float)
+    dof = n - _FIT_PARAMETERS
+    n_aa = rho.size
+    if np.all(dof > 0):
+        f2 = rho**2 / dof  # per AA, (1/m)^2 per component
+        floor = float(np.sqrt(f2.mean()))
+        parts = [f"floor_per_m from the fit residuals (random error of the matrices: sqrt(mean over {n_aa} AAs of "
+                 f"residual RMS^2 / (rows - 2)), {_span(n)} rows per AA)"]
+    else:
+        f2 = np.zeros(n_aa)
+        floor = STATED_FLOOR_PER_M
+        parts = [f"floor_per_m the stated {floor:g} 1/m (an AA fitted on 2 rows leaves no residual)"]
+    groups = [] if validation is None else [
+        g for g in validation.groups
+        if g.nominal_1_per_m > 0 and 1 <= g.aa <= n_aa
+        and math.isfinite(g.magnitude_error_mean) and math.isfinite(g.direction_error_mean_deg)]
+    if groups:
+        k2 = sum(g.nominal_1_per_m**2 for g in groups)
+        fl = np.array([f2[g.aa - 1] for g in groups])
+        s2 = sum(g.magnitude_error_mean**2 for g in groups) - fl.sum()
+        a2 = sum((g.nominal_1_per_m * math.radians(g.direction_error_mean_deg)) ** 2 for g in groups) - fl.sum()
+        scale = max(math.sqrt(max(s2, 0.0) / k2), MIN_VALIDATED_SCALE)
+        angle_deg = max(math.degrees(math.sqrt(max(a2, 0.0) / k2)), MIN_VALIDATED_ANGLE_DEG)
+        parts.append(f"scale and angle_deg from the validation ({len(groups)} groups of {validation.label}: "
+                     f"k-weighted RMS of the mean magnitude and direction errors less the floor, at least "
+                     f"{100 * MIN_VALIDATED_SCALE:g} % and {MIN_VALIDATED_ANGLE_DEG:g} deg)")
+    else:
+        parts.append(f"scale and angle_deg the stated {method} figures ({100 * scale:g} %, {angle_deg:g} deg; "
+                     f"{'no validation' if validation is None else 'no validation group with a curvature'})")
+    common = "the holder's misalignment" if method == "jig" else "the deflection planes' orientation"
+    parts.append(f"common_angle_deg the stated {method} figure ({common}: invisible to residuals "
+                 "and to a validation in the same set-up)")
+    source = ("; ".join(parts) if not origin else f"{origin}: " + "; ".join(parts))
+    # figures past the needle file's limits mean a calibration that does not hold: say so, never clip
+    for what, value, high in (("residual floor", floor / 1e3, 0.1), ("validated scale error", scale, 1.0),
+                              ("validated orientation error", angle_deg, 90.0)):
+        if value > high:
+            raise CalibrationError(
+                f"{origin or 'calibration'}: the {what} is {value:.3g} (more than {high:g}{' 1/mm' if 'floor' in what else ''}): "
+                "the matrices do not describe the data (check the manifest and --angles)")
+    return NeedleCalibrationError(scale=scale, angle_deg=angle_deg, common_angle_deg=common_deg,
+                                  floor_per_mm=floor / 1e3, source=source[:MAX_CALIBRATION_ERROR_SOURCE])
 
 
 # ====================================================================== validation

@@ -6,7 +6,8 @@ Two file formats are read:
   **base**, calibration matrices keyed by location strings ("65.0", "99"), optional ``weights``,
   ``Reference Wavelengths`` and ``Central Core CH``;
 - needleshape's own JSON (``"format": "needleshape-needle"``): explicit units, AA positions from the
-  **tip**, versioned. Both convert into each other without loss.
+  **tip**, versioned. Both convert into each other without loss, except the own format's optional
+  ``calibration_error`` (:class:`CalibrationError`), which the lab's format has no key for.
 
 See ``docs/conventions.md`` for units, AA and channel order.
 """
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_write_text, check_output_path, display_path, read_json, shorten
-from .errors import NeedleFileError
+from .errors import EstimationError, NeedleFileError
 
 FORMAT_NAME = "needleshape-needle"
 FORMAT_VERSION = 1
@@ -45,6 +46,108 @@ _JHU_KNOWN = {
 #: interrogators have at most 16 channels, with a few dozen gratings each.
 MAX_CHANNELS = 64
 MAX_AAS = 256
+
+
+#: Upper bounds of the calibration-error figures (a file saying 1e300 is refused, not believed):
+#: a relative scale error of 100 %, an orientation error of 90 deg, a floor of 100 1/m (0.1 1/mm,
+#: a 10 mm bend radius, past any needle's elastic range).
+CALIBRATION_ERROR_LIMITS = {"scale": 1.0, "angle_deg": 90.0, "common_angle_deg": 90.0, "floor_per_mm": 0.1}
+#: Longest ``source`` text of a calibration error (characters).
+MAX_CALIBRATION_ERROR_SOURCE = 2000
+# The own format's ``calibration_error`` keys: file key -> (field, file value per field value: 1/m per 1/mm).
+_CALERR_KEYS = {"scale": ("scale", 1.0), "angle_deg": ("angle_deg", 1.0),
+                "common_angle_deg": ("common_angle_deg", 1.0), "floor_per_m": ("floor_per_mm", 1e3)}
+
+
+@dataclass(frozen=True)
+class CalibrationError:
+    """How wrong a needle's calibration may be (each figure 1 sd), for the measurement model.
+
+    A reading y (omega_1, omega_2) of an AA is modelled as the true curvature turned and scaled
+    by the calibration's errors, plus an absolute floor (``needleshape.bayesian`` uses it so).
+
+    Attributes
+    ----------
+    scale : float
+        Relative scale error of each AA's curvature, independent between AAs (dimensionless,
+        e.g. 0.03 = 3 %): the jig's groove seating, the neutral axis.
+    angle_deg : float
+        Orientation error of each AA's calibration, independent between AAs (degrees).
+    common_angle_deg : float
+        Orientation error common to every AA (the holder's misalignment in the jig; degrees).
+    floor_per_mm : float
+        Absolute error of each curvature component (**1/mm**; the needle file stores it in 1/m
+        as ``floor_per_m``, like its matrices), e.g. the random error of the fitted matrices.
+    source : str
+        What each figure came from (free text; ``""`` when not said).
+
+    Every figure must be a finite number from 0 to :data:`CALIBRATION_ERROR_LIMITS` (scale <= 1,
+    angles <= 90 deg, floor <= 0.1 1/mm). The error type says where a bad value came from: built
+    in code, :class:`~needleshape.errors.EstimationError` (like every estimation option); read
+    from a needle file, :class:`~needleshape.errors.NeedleFileError` naming the file and the key
+    (:meth:`from_dict`). The defaults are those of ``needleshape.bayesian``'s measurement model
+    before a needle stated its own; ``needleshape.calibration`` derives the figures of a fit
+    (``docs/calibration.md``).
+    """
+
+    scale: float = 0.03
+    angle_deg: float = 1.0
+    common_angle_deg: float = 1.5
+    floor_per_mm: float = 3e-5
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        for k, high in CALIBRATION_ERROR_LIMITS.items():
+            v = getattr(self, k)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real) or not (0 <= v <= high):
+                raise EstimationError(f"calibration error: {k} must be a finite number from 0 to {high:g}, got {shorten(v, 60)}")
+            object.__setattr__(self, k, float(v))
+        if not isinstance(self.source, str) or len(self.source) > MAX_CALIBRATION_ERROR_SOURCE:
+            raise EstimationError(f"calibration error: source must be a text of at most "
+                                  f"{MAX_CALIBRATION_ERROR_SOURCE} characters, got {shorten(self.source, 60)}")
+
+    def to_dict(self) -> dict:
+        """The needle file's ``calibration_error`` object (the floor in 1/m, as ``floor_per_m``)."""
+        out: dict[str, Any] = {}
+        for key, (name, per) in _CALERR_KEYS.items():
+            # 12 significant digits both ways: file -> 1/mm -> file and 1/mm -> file -> 1/mm are exact
+            out[key] = float(f"{getattr(self, name) * per:.12g}")
+        out["source"] = self.source
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Any, source: str = "<dict>") -> CalibrationError:
+        """Parse a needle file's ``calibration_error`` object; every key but ``source`` is required.
+
+        Raises
+        ------
+        NeedleFileError
+            Not an object, a missing or unknown key, a value that is not a number from 0 to its
+            limit (NaN, negative, huge, a string, a boolean), a ``source`` that is not short text.
+        """
+        where = "'calibration_error'"
+        if not isinstance(d, dict):
+            raise NeedleFileError(f"{source}: {where} must be an object, got {shorten(d, 60)}")
+        unknown = [k for k in d if k not in _CALERR_KEYS and k != "source"]
+        if unknown:
+            raise NeedleFileError(f"{source}: {where} has unknown key(s) {shorten(unknown, 80)} "
+                                  f"(expected {', '.join(_CALERR_KEYS)}, source)")
+        values = {}
+        for key, (name, per) in _CALERR_KEYS.items():
+            if key not in d:
+                raise NeedleFileError(f"{source}: {where} has no {key!r}")
+            high = CALIBRATION_ERROR_LIMITS[name] * per
+            x = _number(d[key], f"{where} > {key!r}", source)
+            if not 0 <= x <= high:
+                raise NeedleFileError(f"{source}: {where} > {key!r} must be a number from 0 to {high:g}, got {shorten(d[key], 60)}")
+            values[name] = float(f"{x / per:.12g}")  # 0.03 1/m is 3e-05 1/mm, not 2.9999999999999997e-05
+        text = d.get("source", "")
+        if text is None:
+            text = ""
+        if not isinstance(text, str) or len(text) > MAX_CALIBRATION_ERROR_SOURCE:
+            raise NeedleFileError(f"{source}: {where} > 'source' must be a text of at most "
+                                  f"{MAX_CALIBRATION_ERROR_SOURCE} characters, got {shorten(text, 60)}")
+        return cls(**values, source=text)
 
 
 def _holds_bool(value: Any) -> bool:
@@ -169,6 +272,10 @@ class Needle:
         What the loader had to assume (e.g. default material), for the user to see.
     extra : dict
         Keys of the lab's format that needleshape does not interpret, kept for writing back.
+    calibration_error : CalibrationError or None
+        How wrong the calibration matrices may be, as stated by the file (needleshape's own
+        format, key ``calibration_error``; written by ``needleshape calibrate``); None if the file
+        states none (the lab's format never does), and the estimator then uses its default.
     """
 
     serial: str
@@ -186,6 +293,7 @@ class Needle:
     assumptions: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
     source: str = "<memory>"
+    calibration_error: CalibrationError | None = None
 
     def __post_init__(self) -> None:
         src = self.source
@@ -227,6 +335,9 @@ class Needle:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise NeedleFileError(f"{src}: {name} must be positive, got {v!r}")
+        if self.calibration_error is not None and not isinstance(self.calibration_error, CalibrationError):
+            raise NeedleFileError(f"{src}: calibration_error must be a needle.CalibrationError or None, "
+                                  f"got {type(self.calibration_error).__name__}")
         if self.poisson_ratio is not None and not (-1 < self.poisson_ratio < 0.5):
             raise NeedleFileError(f"{src}: Poisson ratio must lie in (-1, 0.5), got {self.poisson_ratio!r}")
         for arr in (self.aa_from_tip_mm, self.calibration, self.weights, self.reference_wavelengths_nm):
@@ -417,8 +528,11 @@ class Needle:
 
     # ------------------------------------------------------------------ own format
     def to_dict(self) -> dict:
-        """needleshape's own JSON structure (versioned, explicit units, AAs from the tip)."""
-        return {
+        """needleshape's own JSON structure (versioned, explicit units, AAs from the tip).
+
+        ``calibration_error`` is written only when the needle has one (a file without it stays as it was).
+        """
+        out = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
             "serial": self.serial,
@@ -441,6 +555,9 @@ class Needle:
             "assumptions": list(self.assumptions),
             "jhu_extra": self.extra,
         }
+        if self.calibration_error is not None:
+            out["calibration_error"] = self.calibration_error.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> Needle:
@@ -480,6 +597,7 @@ class Needle:
             raise NeedleFileError(f"{source}: 'assumptions' must be a list of strings")
         extra = _check_extra(d.get("jhu_extra") or {}, source)
         central = d.get("central_core_channel")
+        calerr = d.get("calibration_error")
         return cls(
             serial=str(serial),
             length_mm=_number(d["length_mm"], "'length_mm'", source, positive=True),
@@ -499,6 +617,7 @@ class Needle:
             assumptions=tuple(assumptions),
             extra=dict(extra),
             source=source,
+            calibration_error=None if calerr is None else CalibrationError.from_dict(calerr, source),
         )
 
     # ------------------------------------------------------------------ files
@@ -520,7 +639,8 @@ class Needle:
     def save(self, path: str | os.PathLike, format: str = "needleshape", *, inputs: tuple = ()) -> Path:
         """Write the needle as JSON, atomically; ``format`` is ``"needleshape"`` or ``"jhu"``.
 
-        ``inputs`` are paths that must not be overwritten (the needle's own source is one).
+        ``inputs`` are paths that must not be overwritten (the needle's own source is one). The lab's
+        format has no key for ``calibration_error``: a ``"jhu"`` file leaves it out.
         """
         if format not in ("needleshape", "jhu"):
             raise NeedleFileError(f"{path}: unknown needle file format {format!r} (needleshape or jhu)")
@@ -528,10 +648,15 @@ class Needle:
         payload = self.to_dict() if format == "needleshape" else self.to_jhu_dict()
         return atomic_write_text(out, json.dumps(payload, indent=2) + "\n")
 
-    def with_calibration(self, calibration: np.ndarray, weights: np.ndarray | None = None) -> Needle:
-        """A copy with new calibration matrices (and optionally weights)."""
+    def with_calibration(self, calibration: np.ndarray, weights: np.ndarray | None = None,
+                         calibration_error: CalibrationError | None = None) -> Needle:
+        """A copy with new calibration matrices (and optionally weights) and their calibration error.
+
+        The old ``calibration_error`` is dropped: it described the old matrices, not these.
+        """
         return replace(self, calibration=np.asarray(calibration, float), calibrated=True,
-                       weights=self.weights if weights is None else np.asarray(weights, float))
+                       weights=self.weights if weights is None else np.asarray(weights, float),
+                       calibration_error=calibration_error)
 
 
 def lab_to_fit_weights(lab_weights: np.ndarray) -> np.ndarray:

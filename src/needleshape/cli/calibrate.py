@@ -1,5 +1,9 @@
 """``needleshape calibrate jig|beam|validate``: fit and validate FBG calibration matrices.
 
+``jig`` and ``beam`` write the new needle with its calibration error (``calibration_error``, from the
+fit's residuals and the validation rows; ``docs/calibration.md``) when the output is needleshape's
+format; the lab's format has no key for it, so the command then warns and the report alone has it.
+
 Examples::
 
     needleshape calibrate jig manifest.csv --needle needle.json -o new_needle.json --report report.md
@@ -121,6 +125,7 @@ def _fit(args) -> int:
         if manifest.with_role("validation"):
             measurements = cal.load_measurements(manifest, needle, ("validation",), args.angles)
             new = cal.validate(manifest, result.needle, label=f"new fit ({args.output.name})", measurements=measurements)
+            result = result.with_validation(new)  # its mean errors are the evidence of the scale error
             parts.append(new.to_markdown())
             reports = [new]
             if needle.calibrated:
@@ -130,8 +135,12 @@ def _fit(args) -> int:
         else:
             reports = []
             parts.append("No validation rows in the manifest.\n")
+    parts.append(result.error_markdown())
     for w in caught:
         _warn(args, str(w.message))
+    if (args.format or cal.needle_file_format(args.needle)) == "jhu":
+        _warn(args, f"the lab's needle format has no key for the calibration error: {args.output} leaves it out "
+                    "(it is in the report; --format needleshape keeps it in the needle file)")
     text = "\n".join(parts)
     if args.plot is not None:
         _plot(args, result.measurements, result.needle, f"calibration_{method}_shifts.png")
