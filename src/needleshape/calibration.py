@@ -723,13 +723,14 @@ def calibrate(manifest: Manifest | str | os.PathLike, needle: Needle, *,
 
 # ====================================================================== calibration error
 #: Figures no residual can show (1 sd), per method: (scale, per-AA angle deg, common angle deg). Jig:
-#: the groove seating and neutral axis (3 % per AA), a per-AA orientation of 1 deg, the holder's
-#: misalignment common to the session (1.5 deg); the grooves fix each row's curvature, so a scale
-#: or holder error moves every row alike and the fit absorbs it. Beam: the effective clamp point
-#: (1 mm in ~120 mm scales every AA by 3 dl / l = 2.5 %) and the AA positions (0.5 mm) as 3 %, and
-#: the deflection planes' orientation (1 deg). The same figures as ``simulate.miscalibrate``'s
-#: experiments draw their errors from.
-STATED_CALIBRATION_ERROR = {"jig": (0.03, 1.0, 1.5), "beam": (0.03, 1.0, 1.0)}
+#: the groove seating and neutral axis (3 % per AA) and the holder's misalignment common to the
+#: session (1.5 deg): the grooves fix each row's curvature, so a scale or holder error moves every
+#: row alike and the fit absorbs it; per AA, what is left of each placement's 1 deg after the fit
+#: averages over its rows (0.25 deg). Beam: the effective clamp point (1 mm in ~120 mm scales every
+#: AA by 3 dl / l = 2.5 %) and the AA positions (0.5 mm) as 3 %, 0.25 deg per AA, and the deflection
+#: planes' orientation (1 deg). The figures ``simulate.miscalibrate``'s experiments draw their errors
+#: from, and (jig) ``needleshape.bayesian``'s defaults.
+STATED_CALIBRATION_ERROR = {"jig": (0.03, 0.25, 1.5), "beam": (0.03, 0.25, 1.0)}
 #: The floor when the residuals cannot give one (an AA fitted on 2 rows): the validation scatter of
 #: the paper's Table I (0.014-0.043 1/m), 1/m.
 STATED_FLOOR_PER_M = 0.03

@@ -86,14 +86,15 @@ class CalibrationError:
     in code, :class:`~needleshape.errors.EstimationError` (like every estimation option); read
     from a needle file, :class:`~needleshape.errors.NeedleFileError` naming the file and the key
     (:meth:`from_dict`). The defaults are those of ``needleshape.bayesian``'s measurement model
-    before a needle stated its own; ``needleshape.calibration`` derives the figures of a fit
+    (the stated figures of a groove-jig calibration like the paper's: 3 %, 0.25 deg per AA,
+    1.5 deg common, 0.01 1/m); ``needleshape.calibration`` derives the figures of a fit
     (``docs/calibration.md``).
     """
 
     scale: float = 0.03
-    angle_deg: float = 1.0
+    angle_deg: float = 0.25
     common_angle_deg: float = 1.5
-    floor_per_mm: float = 3e-5
+    floor_per_mm: float = 1e-5
     source: str = ""
 
     def __post_init__(self) -> None:
