@@ -273,7 +273,7 @@ def test_the_table_and_the_runner_take_three_truth_models(tmp_path):
     table = _table(out.read_text())
     assert "| paper-90 | C | 1 |" in table[2] and "| s-shape | C | 1 |" in table[3]
     assert not any(" | A | " in r or " | B | " in r for r in table)
-    assert "--seed 0 --truth C`" in out.read_text()
+    assert "--seed 0 --truth C --families " in out.read_text()
     assert len(list((tmp_path / "c").glob("*-C-*.npz"))) == 2
 
 
@@ -296,3 +296,23 @@ def test_bad_requests_and_a_broken_cache_file(tmp_path):
         again = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]
         assert np.array_equal(first.curvatures, again.curvatures)
     assert np.load(path)["curvatures"].shape == (3, 2)  # and rewritten
+
+
+def test_calibration_kinds_change_only_the_needle_file(tmp_path):
+    # the aligned holder and the exact calibration keep the truth, the readings' wavelengths and the
+    # random stream; only the estimator's needle file (and so its decoded curvatures) changes
+    jig = acc.draw_case("paper-90", "A", 3, seed=5)
+    aligned = acc.draw_case("paper-90", "A", 3, seed=5, calibration_error="jig-aligned")
+    exact = acc.draw_case("paper-90", "A", 3, seed=5, calibration_error="exact")
+    assert acc.draw_case("paper-90", "A", 3, seed=5, calibration_error="jig").needle.to_dict() == jig.needle.to_dict()
+    for other in (aligned, exact):
+        np.testing.assert_array_equal(other.wavelengths_nm, jig.wavelengths_nm)
+        np.testing.assert_array_equal(other.truth.positions_mm, jig.truth.positions_mm)
+        assert not np.allclose(other.needle.calibration, jig.needle.calibration)
+    np.testing.assert_allclose(exact.curvatures, exact.truth.aa_curvature, atol=5e-5)  # noise only
+    # a separate cache entry per kind
+    a = acc.draw_cases("paper-90", "A", 1, seed=5, cache_dir=tmp_path, calibration_error="jig-aligned")
+    b = acc.draw_cases("paper-90", "A", 1, seed=5, cache_dir=tmp_path)
+    assert len(list(tmp_path.iterdir())) == 2 and not np.allclose(a[0].curvatures, b[0].curvatures)
+    with pytest.raises(NeedleShapeError, match="calibration must be one of"):
+        acc.draw_case("paper-90", "A", 0, calibration_error="beam")

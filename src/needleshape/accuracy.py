@@ -68,12 +68,25 @@ TRUTH_MODELS = {
 #: Environment variable naming the cache folder of drawn cases.
 CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
 #: Bump when the drawing changes in a way the source hash below would miss.
-_DRAW_VERSION = 1
+_DRAW_VERSION = 2  # 2: the exact calibration draws the jig too (same truth and readings)
 
 # Simulation settings of every family unless it says otherwise (issue 10's measured table).
 GRATING_LENGTH_MM = 5.0
 NOISE_PM = 1.0
 CALIBRATION = "jig"  # 3 % per-AA scale error, 1.5 deg holder misalignment (simulate.miscalibrate)
+#: What the estimator's needle file may be: "jig" (simulate.miscalibrate's jig, the default), "jig-aligned"
+#: (the same with a perfectly aligned holder: the issue's "3 % calibration error") or "exact".
+CALIBRATIONS = ("jig", "jig-aligned", "exact")
+
+
+def _calibration_kind(calibration_error) -> str:
+    if calibration_error is True or calibration_error == "jig":
+        return "jig"
+    if calibration_error is False or calibration_error == "exact":
+        return "exact"
+    if calibration_error == "jig-aligned":
+        return "jig-aligned"
+    raise NeedleShapeError(f"calibration must be one of {', '.join(CALIBRATIONS)} (or True / False), got {calibration_error!r}")
 #: Nominal path curvature (1/mm) of the bevel in the path-following and S-shape families (radius 500 mm).
 BEVEL_CURVATURE_PER_MM = 0.002
 #: Foundation (N/mm^2) of the tissue channel that holds the shaft on its path in model A's
@@ -302,7 +315,7 @@ def _source_hash() -> str:
 
 
 def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, noise_pm: float | None = None,
-              calibration_error: bool = True, relaxation: float | None = None) -> Case:
+              calibration_error: bool | str = True, relaxation: float | None = None) -> Case:
     """Draw one case (no cache); see :func:`draw_cases`."""
     fam = _check(family, truth)
     fam_id = list(FAMILIES).index(family)
@@ -310,7 +323,10 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     rng = np.random.default_rng([seed, fam_id, list(TRUTH_MODELS).index(truth), index])
     physical = _physical_needle(fam.needle)
     ref = physical.reference_wavelengths_nm
-    est_needle = sm.miscalibrate(physical, rng, CALIBRATION) if calibration_error else physical
+    kind = _calibration_kind(calibration_error)
+    # drawn whatever the kind, so that the truth and the readings do not depend on it
+    jig = sm.miscalibrate(physical, rng, CALIBRATION, holder_deg=0.0 if kind == "jig-aligned" else 1.5)
+    est_needle = physical if kind == "exact" else jig
     sim_t, model_t = _sim_tissue(fam, rng)
     depth = float(rng.uniform(*fam.depth_mm)) if fam.depth_mm[1] > fam.depth_mm[0] else float(fam.depth_mm[0])
     ins = sm.sample_insertion(sim_t, rng)
@@ -420,7 +436,7 @@ def _load(path: Path) -> Case:
 
 
 def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cache_dir: str | os.PathLike | None = None,
-               noise_pm: float | None = None, calibration_error: bool = True,
+               noise_pm: float | None = None, calibration_error: bool | str = True,
                relaxation: float | None = None) -> list[Case]:
     """``n`` held-out insertions of one family from one truth model.
 
@@ -439,8 +455,10 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
         default ``$NEEDLESHAPE_ACCURACY_CACHE``, else no cache. ``False``: never cache.
     noise_pm : float, optional
         Override the family's interrogator noise (pm); 0 for noiseless readings.
-    calibration_error : bool
-        False: the estimator gets the physical needle's exact calibration.
+    calibration_error : bool or {"jig", "jig-aligned", "exact"}
+        True / "jig": the simulated jig's calibration (3 % per AA, 1.5 deg holder misalignment);
+        "jig-aligned": the same with an aligned holder; False / "exact": the physical needle's own.
+        The truth and the readings are the same whichever is chosen.
     relaxation : float, optional
         Override model B's relaxation rho (0: the shaft lies exactly on its path).
 
@@ -452,7 +470,9 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise NeedleShapeError(f"need at least one case, got n = {n!r}")
     folder = _cache_dir(cache_dir)
-    opts = (noise_pm, calibration_error, relaxation)
+    kind = _calibration_kind(calibration_error)
+    # the key of the default stays (.., True, ..): cached cases drawn before the option existed still count
+    opts = (noise_pm, {"jig": True, "exact": False}.get(kind, kind), relaxation)
     out = []
     for i in range(int(n)):
         path = None if folder is None else _case_file(folder, family, truth, i, seed, opts)
@@ -760,12 +780,20 @@ def accuracy_table(evaluation: Evaluation, default: str | None = None) -> str:
 _START, _END = "<!-- accuracy-table:start -->", "<!-- accuracy-table:end -->"
 
 
-def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float) -> str:
+def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float,
+            calibration: str = "jig") -> str:
     truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
     only = "" if truths == list(TRUTH_MODELS) else " --truth " + " ".join(truths)
+    families = list(dict.fromkeys(ev.families))
+    if families != list(FAMILIES):
+        only += " --families " + " ".join(families)
+    if calibration != "jig":
+        only += f" --calibration {calibration}"
+    cal_text = {"jig": f"{CALIBRATION} calibration error", "jig-aligned": "jig calibration error with an aligned holder",
+                "exact": "exact calibration"}[calibration]
     lines = [_START, "",
              f"Mean tip error [mm] (3D distance to the true tip), {n} cases per family and truth model, seed {seed}, "
-             f"{CALIBRATION} calibration error, {NOISE_PM:g} pm noise unless the family says otherwise, "
+             f"{cal_text}, {NOISE_PM:g} pm noise unless the family says otherwise, "
              f"{GRATING_LENGTH_MM:g} mm gratings, one interrogator sample per case, true theta0. Bold: the lowest "
              "in the row."
              + (f" \"{default} / best other\": the default's mean over the lowest mean of the other methods." if default else ""),
@@ -808,6 +836,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    "(default: needleshape.methods.DEFAULT_METHOD if it exists)")
     p.add_argument("--families", nargs="+", choices=list(FAMILIES), default=list(FAMILIES))
     p.add_argument("--truth", nargs="+", choices=list(TRUTH_MODELS), default=list(TRUTH_MODELS))
+    p.add_argument("--calibration", choices=CALIBRATIONS, default="jig",
+                   help="the estimator's needle file: the simulated jig's calibration (default), the same with an "
+                        "aligned holder, or the exact one")
     p.add_argument("--cache", type=Path, help=f"cache folder of drawn cases (default ${CACHE_ENV}, else "
                    "~/.cache/needleshape/accuracy)")
     p.add_argument("--quiet", action="store_true")
@@ -830,12 +861,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         cases = []
         for f in a.families:
             for t in a.truth:
-                cases += draw_cases(f, t, a.n, a.seed, cache_dir=cache)
+                cases += draw_cases(f, t, a.n, a.seed, cache_dir=cache, calibration_error=a.calibration)
                 if log:
                     log.write(f"drew {f}/{t} ({time.perf_counter() - t0:.0f} s)\n")
         t_draw = time.perf_counter() - t0
         ev = evaluate(methods, cases, progress=log)
-        report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw)
+        report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw, a.calibration)
         if a.output is None:
             sys.stdout.write(report)
         else:

@@ -872,7 +872,7 @@ def fbg_samples(needle, curvature_per_mm: np.ndarray, rng: np.random.Generator, 
 
 
 def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repeats: int = 5,
-                 noise_pm: float = 1.0):
+                 noise_pm: float = 1.0, holder_deg: float = 1.5):
     """The needle with the calibration a simulated calibration experiment would give it.
 
     The physical strain map is the one ``needle``'s calibration inverts exactly. The experiment
@@ -900,6 +900,9 @@ def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repea
         Placements per curvature and plane.
     noise_pm : float
         Noise of the averaged shift per grating (pm).
+    holder_deg : float
+        Std of the jig's holder misalignment (deg; 0: a perfectly aligned holder). The random stream
+        is the same whatever its value.
 
     Returns
     -------
@@ -916,7 +919,9 @@ def miscalibrate(needle, rng: np.random.Generator, method: str = "jig", *, repea
     d_tip = needle.aa_from_tip_mm
     if method == "jig":
         levels = np.linspace(0.0, 2.9412, 12)  # groove curvatures, 1/m
-        bias = math.radians(rng.normal(0.0, 1.5))
+        if not (math.isfinite(holder_deg) and holder_deg >= 0):
+            raise NeedleShapeError(f"holder misalignment must be a finite number >= 0 deg, got {holder_deg!r}")
+        bias = math.radians(rng.normal(0.0, holder_deg))
         scale = 1.0 + rng.normal(0.0, 0.03, size=n_aa)
     else:
         free_l = max(120.0, float(d_tip.max()) + 20.0)
