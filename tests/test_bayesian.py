@@ -287,3 +287,22 @@ def test_bad_input_is_refused():
         bz.bayesian_shape(n, np.zeros((3, 2)), 90.0, prior="flat")
     with pytest.raises(EstimationError, match="arc_per_mm"):
         bz.Prior(arc_per_mm=float("nan"))
+
+
+def test_calibration_error_comes_from_the_caller_then_the_needle_file():
+    from needleshape.needle import CalibrationError
+
+    n = example_needle()
+    y = np.array([[0.0012, 0.0001], [0.0010, 0.0], [0.0011, -0.0001]])
+    assert n.calibration_error is None
+    default = bz.bayesian_shape(n, y, 90.0)
+    poor = CalibrationError(scale=0.12, angle_deg=3.9, common_angle_deg=1.5, floor_per_mm=7e-5, source="a validation run")
+    from_file = bz.bayesian_shape(replace(n, calibration_error=poor), y, 90.0)
+    given = bz.bayesian_shape(n, y, 90.0, calibration_error=poor)
+    # a needle file that states a poor calibration widens the error bar; the caller's figures win
+    assert from_file.tip_radius95_mm > 1.5 * default.tip_radius95_mm
+    assert given.tip_radius95_mm == from_file.tip_radius95_mm
+    assert bz.bayesian_shape(replace(n, calibration_error=poor), y, 90.0,
+                             calibration_error=bz.DEFAULT_CALIBRATION_ERROR).tip_radius95_mm == default.tip_radius95_mm
+    est = bz.BayesianEstimator(replace(n, calibration_error=poor))
+    assert est.update(y, 90.0).tip_radius95_mm == from_file.tip_radius95_mm

@@ -70,6 +70,7 @@ from . import rod
 from .confidence import radius95_kernel_args, radius_kernel
 from .errors import EstimationError
 from .estimate import ShapeResult, select_aas
+from .needle import CalibrationError
 
 __all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM",
            "NOISE_PM", "bayesian_shape", "BayesianEstimator"]
@@ -176,41 +177,6 @@ class Prior:
             raise EstimationError(f"prior: n_residual must be an integer in [0, 64], got {self.n_residual!r}")
 
 
-@dataclass(frozen=True)
-class CalibrationError:
-    """How wrong the needle's calibration may be (1 sd), for the measurement model.
-
-    Attributes
-    ----------
-    scale : float
-        Relative scale error of each AA's curvature (the jig's groove seating, neutral axis).
-    angle_deg : float
-        Orientation error of each AA's calibration (deg).
-    common_angle_deg : float
-        Orientation error common to every AA (the holder's misalignment, deg).
-    floor_per_mm : float
-        Absolute error of each component (1/mm), e.g. the validation scatter of Table I
-        (0.014-0.043 1/m).
-
-    The defaults are the stated figures of a groove-jig calibration like the paper's (Section
-    III-A): 3 % scale per AA (groove seating, neutral axis), 1.5 deg common to the needle's holder,
-    and what is left of each placement's scatter (1 deg, 2 % and ~1 pm) after the fit averages over
-    5 placements x 12 grooves x 2 planes: 0.25 deg per AA and a 0.01 1/m floor. Give the figures of
-    a validation run when there is one.
-    """
-
-    scale: float = 0.03
-    angle_deg: float = 0.25
-    common_angle_deg: float = 1.5
-    floor_per_mm: float = 1e-5
-
-    def __post_init__(self) -> None:
-        for k in ("scale", "angle_deg", "common_angle_deg", "floor_per_mm"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise EstimationError(f"calibration error: {k} must be a finite number >= 0, got {v!r}")
-
-
 _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0, relative=True)
 #: The default prior: a mixture of regimes, each a physical picture of the shaft, weighed per sample
 #: by prior weight x evidence. Scales are relative to the largest curvature read. Set on the accuracy
@@ -243,6 +209,8 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
     Prior("free", arc_per_mm=4.7, force_per_mm=4.7, load_per_mm=4.7, weight=0.47, perpendicular=0.25,
           residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0),
 )
+#: The measurement model's calibration error when neither the caller nor the needle file states one:
+#: the stated figures of a groove jig like the paper's (:class:`needleshape.needle.CalibrationError`).
 DEFAULT_CALIBRATION_ERROR = CalibrationError()
 #: Multiplies the 95 % radius (set with the regimes' error-bar residuals on the training cases).
 ERROR_BAR_SCALE = 1.35
@@ -611,6 +579,14 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
     return res
 
 
+def _calibration_error(needle, calibration_error) -> CalibrationError:
+    """The caller's figures, else the needle file's, else the stated jig default."""
+    if calibration_error is not None:
+        return calibration_error
+    own = getattr(needle, "calibration_error", None)
+    return own if own is not None else DEFAULT_CALIBRATION_ERROR
+
+
 def _check_options(noise_pm, grating_length_mm, prior, calibration_error):
     if not (isinstance(noise_pm, (int, float)) and math.isfinite(noise_pm) and noise_pm >= 0):
         raise EstimationError(f"noise_pm must be a finite number >= 0, got {noise_pm!r}")
@@ -619,8 +595,9 @@ def _check_options(noise_pm, grating_length_mm, prior, calibration_error):
     prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
     if not prior or not all(isinstance(p, Prior) for p in prior):
         raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture)")
-    if not isinstance(calibration_error, CalibrationError):
-        raise EstimationError(f"calibration_error must be a bayesian.CalibrationError, got {type(calibration_error).__name__}")
+    if calibration_error is not None and not isinstance(calibration_error, CalibrationError):
+        raise EstimationError("calibration_error must be a needleshape.needle.CalibrationError or None, got "
+                              f"{type(calibration_error).__name__}")
     return prior
 
 
@@ -642,7 +619,7 @@ def _readings(needle, curvatures, depth_mm, weights, selected=None):
 def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
                    weights=None, tissue=None, rotations=None, noise_pm: float = NOISE_PM,
                    grating_length_mm: float = GRATING_LENGTH_MM, prior=DEFAULT_PRIOR,
-                   calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR) -> ShapeResult:
+                   calibration_error: CalibrationError | None = None) -> ShapeResult:
     """Shape and error bar from the posterior of the curvature profile (module docstring).
 
     Parameters
@@ -668,7 +645,9 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     grating_length_mm : float
         Length over which each AA averages the curvature (0: a point).
     prior : Prior
-    calibration_error : CalibrationError
+    calibration_error : needleshape.needle.CalibrationError, optional
+        How wrong the needle's calibration may be; default the needle file's ``calibration_error``
+        (written by ``needleshape calibrate``), else :data:`DEFAULT_CALIBRATION_ERROR`.
 
     Returns
     -------
@@ -687,7 +666,7 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
                         rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm)
-    return _shape(setup, needle, y, calibration_error, note, rotations)
+    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations)
 
 
 class BayesianEstimator:
@@ -698,12 +677,12 @@ class BayesianEstimator:
 
     def __init__(self, needle, *, theta0_deg: float = 0.0, ds_mm: float = 0.5, weights=None, tissue=None,
                  rotations=None, noise_pm: float = NOISE_PM, grating_length_mm: float = GRATING_LENGTH_MM,
-                 prior=DEFAULT_PRIOR, calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR,
+                 prior=DEFAULT_PRIOR, calibration_error: CalibrationError | None = None,
                  cache_size: int = 64) -> None:
         prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error)
         self.needle = needle
         self.rotations = rotations
-        self.calibration_error = calibration_error
+        self.calibration_error = _calibration_error(needle, calibration_error)
         self._weights = weights
         self._kw = dict(ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue, rotations=rotations, prior=prior,
                         noise_pm=noise_pm, grating_length_mm=grating_length_mm)
