@@ -1229,3 +1229,23 @@ def test_latency_settings_leave_an_applications_own_freeze_alone():
         assert gc.get_freeze_count() == frozen
     finally:
         gc.unfreeze()
+
+
+def test_message_numbers_are_printfs_text_digit_for_digit():
+    # the compiled formatter of the shape messages (live.server._fill) against printf, on values
+    # built to sit on and next to the rounding ties of each decimal count
+    from needleshape.live.server import _fill
+
+    rng = np.random.default_rng(5)
+    for d in (0, 3, 4, 8):
+        ties = (rng.integers(-10**6, 10**6, 400) + 0.5) / 10**d
+        values = np.concatenate([
+            rng.normal(size=400) * 10.0 ** rng.uniform(-10, 6, 400),
+            ties, np.nextafter(ties, np.inf), np.nextafter(ties, -np.inf),
+            rng.integers(-10**9, 10**9, 400) / 2.0 ** rng.integers(1, 30, 400),  # exact binary ties
+            [0.0, -0.0, -1e-12, 1e-12, 0.5, -0.5, 2.5, -2.5, 0.125, 99.99995],
+        ])
+        template = "[" + ",".join([f"%.{d}f"] * values.size) + "]"
+        assert _fill(template, values) == template % tuple(values.tolist())
+    # beyond 2^52 / 10^d the exact fixed-point path hands over to printf itself
+    assert _fill("[%.4f,%.8f]", np.array([1e300, -0.1])) == "[%.4f,%.8f]" % (1e300, -0.1)

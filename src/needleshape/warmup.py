@@ -72,7 +72,8 @@ def warm_up(stream: TextIO | None = None) -> dict[str, float]:
 
     The kernels are reached through the entry points the commands call: the curvature decoder,
     every method of :data:`needleshape.methods.METHODS` on one sample and as a stream of two
-    (the second warm-started), the lie-group fit's uncertainty and :func:`~needleshape.rod.integrate`,
+    (the second warm-started), the lie-group fit's uncertainty, :func:`~needleshape.rod.integrate`
+    and the live messages' formatting,
     so they are compiled for exactly the argument types the commands pass.
 
     Parameters
@@ -83,7 +84,7 @@ def warm_up(stream: TextIO | None = None) -> dict[str, float]:
     Returns
     -------
     dict
-        Seconds per step: ``decode``, one per method, ``uncertainty``, ``rod``.
+        Seconds per step: ``decode``, one per method, ``uncertainty``, ``rod``, ``live``.
     """
     from importlib import resources
 
@@ -122,4 +123,11 @@ def warm_up(stream: TextIO | None = None) -> dict[str, float]:
     results = {name: step(name, lambda name=name: one_method(name)) for name in methods.METHODS}
     step("uncertainty", lambda: results["lie-group"].noise_uncertainty())  # sense --params-json
     step("rod", lambda: rod.integrate(np.array([1e-3, 0.0, 0.0]), 1e-3, 90.0, needle.stiffness))
+
+    def live_message():
+        from .live import server
+
+        return server._fill("%.4f", np.zeros(1))
+
+    step("live", live_message)  # the live messages' number formatting
     return times

@@ -57,6 +57,7 @@ import ipaddress
 import json
 import logging
 import math
+import re
 import secrets
 import socket
 import time
@@ -65,6 +66,7 @@ from importlib import resources
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
+from numba import njit
 
 from ..errors import NeedleShapeError
 from .pipeline import LiveShape
@@ -140,6 +142,106 @@ def _point_index(n: int, max_points: int) -> np.ndarray:
     return idx
 
 
+_SPLIT = 134217729.0  # 2^27 + 1 (Veltkamp)
+_LIMIT = 4503599627370496.0  # 2^52: x * 10^d below it keeps frac(x * 10^d) exact
+
+
+@njit(cache=True)
+def _render(values, digits, segments, seg_start, out):
+    """printf's "%.{d}f" of every value between the template's literal segments, as ASCII into ``out``.
+
+    Correctly rounded like printf (half to even on the exact binary value): x * 10^d is formed
+    with its exact rounding error (Dekker's product), so no decimal is ever off by one. Returns the
+    length written, or -1 when a value is outside |x| 10^d < 2^52 (the caller then uses printf).
+    """
+    n = values.size
+    pos = 0
+    for i in range(n + 1):
+        for j in range(seg_start[i], seg_start[i + 1]):
+            out[pos] = segments[j]
+            pos += 1
+        if i == n:
+            break
+        x = values[i]
+        d = digits[i]
+        a = abs(x)
+        p = 1.0
+        for _ in range(d):
+            p *= 10.0
+        s = a * p
+        if not s < _LIMIT:
+            return -1
+        # exact error of the product a * p (Dekker, no fused multiply-add needed)
+        c = _SPLIT * a
+        ahi = c - (c - a)
+        alo = a - ahi
+        c = _SPLIT * p
+        phi = c - (c - p)
+        plo = p - phi
+        err = ((ahi * phi - s) + ahi * plo + alo * phi) + alo * plo
+        fl = math.floor(s)
+        frac = s - fl
+        q = np.int64(fl)
+        if frac > 0.5 or (frac == 0.5 and (err > 0.0 or (err == 0.0 and q % 2 == 1))):
+            q += 1
+        if math.copysign(1.0, x) < 0.0:
+            out[pos] = 45  # '-'
+            pos += 1
+        ip = q
+        scale = np.int64(1)
+        for _ in range(d):
+            scale *= 10
+        ip = q // scale
+        fp = q - ip * scale
+        # integer part
+        start = pos
+        if ip == 0:
+            out[pos] = 48
+            pos += 1
+        else:
+            while ip > 0:
+                out[pos] = 48 + ip % 10
+                ip //= 10
+                pos += 1
+            k, m = start, pos - 1
+            while k < m:
+                t = out[k]
+                out[k] = out[m]
+                out[m] = t
+                k += 1
+                m -= 1
+        if d > 0:
+            out[pos] = 46  # '.'
+            pos += 1
+            for k in range(d - 1, -1, -1):
+                out[pos + k] = 48 + fp % 10
+                fp //= 10
+            pos += d
+    return pos
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_template(template: str) -> tuple:
+    """A printf template of ``%.Nf`` fields as :func:`_render`'s literal segments and digit counts."""
+    parts = re.split(r"%\.(\d)f", template)
+    literals = [t.encode() for t in parts[0::2]]
+    segments = np.frombuffer(b"".join(literals), dtype=np.uint8).copy()
+    start = np.zeros(len(literals) + 1, dtype=np.int64)
+    start[1:] = np.cumsum([len(t) for t in literals])
+    digits = np.array([int(v) for v in parts[1::2]], dtype=np.int64)
+    return segments, start, digits, segments.size + 24 * digits.size  # 24 bytes hold any value under 2^52
+
+
+def _fill(template: str, values: np.ndarray) -> str:
+    """``template % tuple(values)`` for a template of ``%.Nf`` fields only, ~6x faster (same text)."""
+    segments, start, digits, size = _compiled_template(template)
+    out = np.empty(size, dtype=np.uint8)
+    n = _render(values, digits, segments, start, out)
+    if n < 0:  # a value too large for the exact fixed-point path
+        return template % tuple(values.tolist())
+    return out[:n].tobytes().decode("ascii")
+
+
 @functools.lru_cache(maxsize=64)
 def _body_template(n_points: int, n_kc: int, n_aa: int, curvature: bool) -> str:
     """printf template of the numeric part of a shape message (all values finite)."""
@@ -181,8 +283,9 @@ def encode_shape(shape: LiveShape, max_points: int = DEFAULT_POINTS, curvature: 
     pieces += [kc, r.w_init, shape.aa_s_mm, shape.curvatures.ravel()]
     values = np.concatenate(pieces)
     if np.isfinite(values).all():
-        # one printf of every number: several times faster than json.dumps at 1000 messages/s
-        parts.append(_body_template(idx.size, kc.size, shape.aa_s_mm.size, curvature) % tuple(values.tolist()))
+        # every number in one compiled pass (printf's text): json.dumps of lists took ~10x, a
+        # printf of the whole template ~6x as long (0.12 ms of the ~0.3 ms a sample costs)
+        parts.append(_fill(_body_template(idx.size, kc.size, shape.aa_s_mm.size, curvature), values))
     else:  # a lost peak (NaN curvature of an AA) or a diverged fit: the slower path with nulls
         aa = ",".join("null" if not np.all(np.isfinite(c)) else _arr(c, 8) for c in shape.curvatures)
         parts.append(f'"tip_mm":{_arr(r.tip_mm, 4)},"s_mm":{_arr(r.s_mm[idx], 3)},'
@@ -368,6 +471,7 @@ class ShapeServer:
         return Response(200, "OK", headers, body)
 
     async def start(self) -> None:
+        _fill("%.1f", np.zeros(1))  # compile (or load) the message kernel before the first shape
         serve, _, _, _ = _websockets()
         self._server = await serve(self._handle, self.host, self.port, process_request=self._process_request,
                                    compression=None, max_size=MAX_MESSAGE_BYTES, max_queue=16, write_limit=1 << 20,
