@@ -114,6 +114,18 @@ def test_regimes_weights_and_rotation_only_regimes():
     only_rot = bz.Prior("cut path", cut_arc_per_mm=0.004, needs_rotations=True)
     with pytest.raises(EstimationError, match="needs rotations"):
         bz.bayesian_shape(n, y, 90.0, prior=only_rot)
+    with pytest.raises(EstimationError, match="needs rotations or layers"):
+        bz.bayesian_shape(n, y, 90.0, prior=bz.Prior("layered", segment_arc_per_mm=0.004, needs_layers=True))
+    # a layer boundary along the shaft lets a layers-only regime in (and only then)
+    from needleshape import tissue as tm
+
+    two = tm.Tissue((tm.Layer("soft", 0.0017, 40.0), tm.Layer("hard", 0.0027)), name="soft-hard")
+    layered = bz.Prior("layered", arc_per_mm=0.0, segment_arc_per_mm=0.004, force_per_mm=0.0, load_per_mm=0.0,
+                       residual_per_mm=0.0, needs_layers=True)
+    res = bz.bayesian_shape(n, y, 90.0, tissue=two, prior=layered, calibration_error=EXACT_CAL, noise_pm=0.0)
+    assert np.isfinite(res.tip_mm).all()
+    with pytest.raises(EstimationError, match="needs rotations or layers"):
+        bz.bayesian_shape(n, y, 30.0, tissue=two, prior=layered)  # the boundary is not reached
     with pytest.raises(EstimationError, match="weight"):
         bz.Prior(weight=0.0)
     # a regime's prior weight moves the mixture towards it

@@ -33,8 +33,8 @@ Model
     The prior is a mixture of regimes, each a physical picture of the shaft, weighed per sample by
     prior weight x evidence (:data:`DEFAULT_PRIOR`): a clamped shaft under a tissue load (eq. 2),
     a shaft on its arc, a shaft on the path its bevel cut across rotations, an elastic shaft that
-    smoothed a rotation, a free tip on a shaft the tissue holds, and a flexible profile for what
-    none of them explains. Their scales are relative to the largest curvature read
+    smoothed a rotation, a free tip on a shaft the tissue holds, a path whose curvature changes at
+    each layer boundary, and a flexible profile for what none of them explains. Their scales are relative to the largest curvature read
     (``Prior.relative``), so the regimes are compared by the shape of the readings, not their
     size.
 
@@ -135,6 +135,8 @@ class Prior:
         The residual's amplitude in the error bar (None: ``residual_per_mm``). The shape wants a
         stiff regime (a small residual extrapolates least); the error bar wants the regime's
         model-form error, which is larger where the regime is only an approximation.
+    needs_layers : bool
+        The regime is used only when a tissue layer boundary lies along the inserted shaft.
     relative : bool
         The ``*_per_mm`` figures are multiples of the largest curvature read (at least
         :data:`RELATIVE_FLOOR_PER_MM`), not 1/mm: the prior takes the readings' scale, so that the
@@ -158,6 +160,7 @@ class Prior:
     n_residual: int = 8
     weight: float = 1.0
     needs_rotations: bool = False
+    needs_layers: bool = False
     relative: bool = False
     error_bar_residual_per_mm: float | None = None
 
@@ -189,6 +192,7 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #: - free tip: the tissue holds the shaft on its arc and the tip is free (falls to 0 over the last
 #:   FREE_TIP_LENGTH_MM);
 #: - cut path, free tip: both (only when the needle was turned);
+#: - layered path: on a path whose curvature changes at each layer boundary (only with layers);
 #: - free: a flexible profile (large, long residual) for what none of the others explains.
 #:
 #: ``error_bar_residual_per_mm`` is each regime's model-form error in the error bar.
@@ -206,6 +210,8 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
     Prior("cut path, free tip", arc_per_mm=0.0, cut_arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019,
           force_per_mm=0.133, load_per_mm=0.18, weight=0.8, needs_rotations=True, error_bar_residual_per_mm=0.18,
           **_SHAPE),
+    Prior("layered path", arc_per_mm=0.56, segment_arc_per_mm=0.3, force_per_mm=0.007, load_per_mm=0.18,
+          needs_layers=True, error_bar_residual_per_mm=0.05, **_SHAPE),
     Prior("free", arc_per_mm=4.7, force_per_mm=4.7, load_per_mm=4.7, weight=0.47, perpendicular=0.25,
           residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0),
 )
@@ -385,11 +391,12 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     if not (math.isfinite(ds_mm) and ds_mm > 0):
         raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
     rotated = rotations is not None and len(rotations) > 0
-    prior = tuple(p for p in prior if rotated or not p.needs_rotations)
+    edges = _segment_edges(depth_mm, tissue, rotations, theta0_deg)
+    layered = _segment_edges(depth_mm, tissue, None, theta0_deg).size > 2
+    prior = tuple(p for p in prior if (rotated or not p.needs_rotations) and (layered or not p.needs_layers))
     if not prior:
-        raise EstimationError("prior: every regime needs rotations, and the needle was not rotated")
-    basis = _Basis(float(depth_mm), _segment_edges(depth_mm, tissue, rotations, theta0_deg), rotations,
-                   max(p.n_residual for p in prior))
+        raise EstimationError("prior: every regime needs rotations or layers, and the shaft has neither")
+    basis = _Basis(float(depth_mm), edges, rotations, max(p.n_residual for p in prior))
     grid = rod.make_grid(depth_mm, ds_mm, basis)
     cov0 = tuple(basis.prior_covariance(p) for p in prior)
     # readings: the profile averaged over each grating (straight in the guide, s < 0; no fibre past the tip)
