@@ -61,7 +61,8 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, fields, replace
+from functools import lru_cache
 
 import numpy as np
 from numba import njit
@@ -69,7 +70,7 @@ from numba import njit
 from . import rod
 from .confidence import radius95_kernel_args, radius_kernel
 from .errors import EstimationError
-from .estimate import ShapeResult, select_aas
+from .estimate import ShapeResult, _new_result, select_aas
 from .needle import CalibrationError
 
 __all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM",
@@ -362,9 +363,12 @@ class _Setup:
     rel: np.ndarray  # (K,): 1.0 where the component's prior is relative to the readings
     noise_cov: np.ndarray  # (m, 2, 2): interrogator noise, 1/mm^2
     axes: np.ndarray  # (P,) int: the body axis each basis function bends about (p % 2)
+    phi_ax: np.ndarray  # (P, 4, N+1): the grid's basis values about each function's own axis
+    phi_nodes: np.ndarray  # (P, N+1, 3): the basis at the grid's nodes (contiguous)
     stiffness: np.ndarray
     r0: np.ndarray
     theta0_rad: float
+    fixed: dict = field(default_factory=dict)  # the ShapeResult fields every sample of this set-up shares
 
 
 def _segment_edges(depth_mm: float, tissue, rotations, theta0_deg: float) -> np.ndarray:
@@ -425,6 +429,8 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                   np.array([1.0 if p.relative else 0.0 for p in prior]),
                   np.ascontiguousarray(noise),
                   np.arange(basis.n_params, dtype=np.int64) % 2,
+                  np.ascontiguousarray(grid.phi[np.arange(basis.n_params), :, :, np.arange(basis.n_params) % 2]),
+                  np.ascontiguousarray(grid.phi[:, 1]),
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
                   math.radians(theta0_deg))
 
@@ -517,18 +523,22 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
-                  log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi, h, n_steps, b, r0, axes):
+                  log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi_ax, phi_nodes, h, n_steps, b,
+                  r0, axes):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture.
 
     The regimes' weights and means are the shape's; within each regime the covariance is that of
-    the error bar's model (residual amplitude ``res_bar2`` in place of ``res_floor2``).
+    the error bar's model (residual amplitude ``res_bar2`` in place of ``res_floor2``). Regimes of
+    weight under 1e-6 are left out of the covariance (their share is below the round-off of the
+    95 % radius's other terms).
     """
     means, chols, wts, var, phys = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
                                               res_rel2, log_w, rel, 1.0)
     k_n, p_n = means.shape
     mean = np.zeros(p_n)
     for k in range(k_n):
-        mean += wts[k] * means[k]
+        for p in range(p_n):
+            mean[p] += wts[k] * means[k, p]
     # the profile on the grid: one basis function for the rod (u = omega - omega_0 stays 0)
     n1 = n_steps + 1
     prof = np.zeros((1, 4, n1, 3))
@@ -539,46 +549,99 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
             continue
         for q in range(4):
             for i in range(n1):
-                prof[0, q, i, ax] += c * phi[p, q, i, ax]
+                prof[0, q, i, ax] += c * phi_ax[p, q, i]
     w_init = prof[0, 1, 0].copy()
     w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), prof, h, n_steps, b, r0)
-    jac = rod.tip_jacobian_axes(h, frames, pos, phi[:, 1], axes)
+    jac = rod.tip_jacobian_axes(h, frames, pos, phi_nodes, axes)
     # tip covariance sum_k w_k [J Sigma_k J^T + spread d_k d_k^T], Sigma_k from the error bar's model
     # (its own residual), for the regimes that carry weight
     ymax = 0.0
     for v in y.ravel():
         ymax = max(ymax, abs(v))
     meas = _measurement_cov(y, noise, inv_w, cal)
+    m2 = meas.shape[0]
     cov = np.zeros((3, 3))
+    s = np.empty((m2, m2))
+    jpa = np.empty((m2, 3))  # (J Sigma0 A^T)^T
+    jc = np.empty((3, p_n))
     for k in range(k_n):
-        if wts[k] < 1e-9:
+        if wts[k] < 1e-6:
             continue
-        var_b = res_bar2[k] * phys[k] + res_rel2[k] * ymax * ymax
-        chol = np.linalg.cholesky(phys[k] * apa_phys[k] + var_b * apa_res_bar[k] + meas)
-        c0 = phys[k] * c_phys[k] + var_b * c_res_bar[k]
-        jpa = jac @ (phys[k] * pa_phys[k] + var_b * pa_res_bar[k])  # (3, 2m)
-        half = _chol_solve_lower(chol, np.ascontiguousarray(jpa.T))
-        d = jac @ (means[k] - mean)
-        cov += wts[k] * (jac @ c0 @ jac.T - half.T @ half + spread2 * np.outer(d, d))
+        pk = phys[k]
+        vb = res_bar2[k] * pk + res_rel2[k] * ymax * ymax
+        for a in range(m2):
+            for c in range(m2):
+                s[a, c] = pk * apa_phys[k, a, c] + vb * apa_res_bar[k, a, c] + meas[a, c]
+        chol = np.linalg.cholesky(s)
+        for r in range(3):
+            for a in range(m2):
+                acc = 0.0
+                for p in range(p_n):
+                    acc += jac[r, p] * (pk * pa_phys[k, p, a] + vb * pa_res_bar[k, p, a])
+                jpa[a, r] = acc
+            for q in range(p_n):
+                acc = 0.0
+                for p in range(p_n):
+                    acc += jac[r, p] * (pk * c_phys[k, p, q] + vb * c_res_bar[k, p, q])
+                jc[r, q] = acc
+        for r in range(3):  # forward substitution L half = jpa, column by column
+            for a in range(m2):
+                v = jpa[a, r]
+                for c in range(a):
+                    v -= chol[a, c] * jpa[c, r]
+                jpa[a, r] = v / chol[a, a]
+        half = jpa
+        d = np.zeros(3)
+        for r in range(3):
+            for p in range(p_n):
+                d[r] += jac[r, p] * (means[k, p] - mean[p])
+        for r in range(3):
+            for t in range(3):
+                v = 0.0
+                for q in range(p_n):
+                    v += jc[r, q] * jac[t, q]
+                for a in range(m2):
+                    v -= half[a, r] * half[a, t]
+                cov[r, t] += wts[k] * (v + spread2 * d[r] * d[t])
     return mean, w, frames, pos, cov
+
+
+@lru_cache(maxsize=64)
+def _calibration_vector(cal: CalibrationError) -> np.ndarray:
+    """[scale^2, angle^2, common angle^2 (rad^2), floor^2 (1/mm^2)] of the kernels."""
+    v = np.array([cal.scale**2, math.radians(cal.angle_deg) ** 2, math.radians(cal.common_angle_deg) ** 2,
+                  cal.floor_per_mm**2])
+    v.flags.writeable = False
+    return v
+
+
+_RESULT_FIELDS = tuple(f.name for f in fields(ShapeResult))
+
+
+@lru_cache(maxsize=1)
+def _radius_args() -> tuple:
+    return radius95_kernel_args()
 
 
 def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations) -> ShapeResult:
     g = setup.grid
-    calv = np.array([cal.scale**2, math.radians(cal.angle_deg) ** 2, math.radians(cal.common_angle_deg) ** 2,
-                     cal.floor_per_mm**2])
+    calv = _calibration_vector(cal)
     mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
                                               setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
                                               setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
                                               setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
-                                              ERROR_BAR_SPREAD**2,
-                                              g.phi, g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
-    radius = ERROR_BAR_SCALE * float(radius_kernel(cov, *radius95_kernel_args()))
+                                              ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
+                                              g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
+    radius = ERROR_BAR_SCALE * float(radius_kernel(cov, *_radius_args()))
     r = setup.a @ mean - y.reshape(-1)
     msg = MESSAGE + (f"; {note}" if note else "")
-    res = ShapeResult("bayesian", setup.depth_mm, g.s_mm, pos, frames, w, w[0].copy(), np.empty(0), mean, r,
-                      0.5 * float(r @ r), 0, True, setup.aa, setup.aa_s, y, setup.theta0_rad, msg, w,
-                      None, radius)
+    if not setup.fixed:
+        setup.fixed.update(method="bayesian", depth_mm=setup.depth_mm, s_mm=g.s_mm, kappa_c=np.empty(0), iterations=0,
+                           converged=True, aa_index=setup.aa, aa_s_mm=setup.aa_s, theta0_rad=setup.theta0_rad, _fit=None)
+    # a result without the frozen dataclass's per-field __init__ (estimate._new_result): ~6 us a sample
+    res = _new_result(dict.fromkeys(_RESULT_FIELDS), **setup.fixed, positions_mm=pos, frames=frames, curvature=w,
+                      w_init=w[0].copy(), eta=mean, residuals=r, cost=0.5 * float(r @ r), measured=y, message=msg,
+                      intrinsic_curvature=w, tip_radius95_mm=radius)
     if rotations is not None and len(rotations):
         from .tissue import to_insertion_frame
 
@@ -614,6 +677,11 @@ def _readings(needle, curvatures, depth_mm, weights, selected=None):
     if kappa.shape != (needle.n_aa, 2):
         raise EstimationError(f"curvatures have shape {kappa.shape}, expected ({needle.n_aa}, 2) (AAs x [w1, w2])")
     y = kappa[idx]
+    if y.size and np.isfinite(y).all():  # the usual sample: nothing lost
+        amax = float(np.abs(y).max(initial=0.0))
+        if amax > 1.0:
+            raise EstimationError(f"curvatures of {amax:.3g} 1/mm (a radius under 1 mm): not a needle's")
+        return idx, s, w, np.ascontiguousarray(y), ""
     good = np.isfinite(y).all(axis=1)
     if not good.any():
         raise EstimationError(f"no usable active area at depth {depth_mm} mm: every inserted AA has a lost peak")
