@@ -20,7 +20,7 @@ from functools import lru_cache
 
 import numpy as np
 from numba import njit
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi-square quantiles; scipy.stats costs ~1 s more at import
 
 __all__ = ["sphere_radius", "chi2_quantile", "radius_kernel", "radius95_kernel_args"]
 
@@ -29,7 +29,7 @@ _H = np.linspace(1.0, 3.0, 401)
 
 @lru_cache(maxsize=8)
 def _table(p: float) -> np.ndarray:
-    return chi2.ppf(p, _H)
+    return chdtri(_H, 1.0 - p)
 
 
 def radius95_kernel_args() -> tuple[np.ndarray, np.ndarray]:
