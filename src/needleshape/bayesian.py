@@ -584,13 +584,7 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                 for p in range(p_n):
                     acc += jac[r, p] * (pk * c_phys[k, p, q] + vb * c_res_bar[k, p, q])
                 jc[r, q] = acc
-        for r in range(3):  # forward substitution L half = jpa, column by column
-            for a in range(m2):
-                v = jpa[a, r]
-                for c in range(a):
-                    v -= chol[a, c] * jpa[c, r]
-                jpa[a, r] = v / chol[a, a]
-        half = jpa
+        half = _chol_solve_lower(chol, jpa)
         d = np.zeros(3)
         for r in range(3):
             for p in range(p_n):
