@@ -318,3 +318,13 @@ def test_calibration_error_comes_from_the_caller_then_the_needle_file():
                              calibration_error=bz.DEFAULT_CALIBRATION_ERROR).tip_radius95_mm == default.tip_radius95_mm
     est = bz.BayesianEstimator(replace(n, calibration_error=poor))
     assert est.update(y, 90.0).tip_radius95_mm == from_file.tip_radius95_mm
+
+
+def test_a_singular_measurement_model_is_an_estimation_error():
+    # no noise, no calibration error and a prior that cannot explain two readings: a clear error
+    n = example_needle()
+    y = np.array([[0.002, 0.0], [0.001, 0.0], [0.0005, 0.0]])
+    none = bz.CalibrationError(scale=0.0, angle_deg=0.0, common_angle_deg=0.0, floor_per_mm=0.0)
+    arc_only = bz.Prior("arc", arc_per_mm=0.004, force_per_mm=0.0, load_per_mm=0.0, residual_per_mm=0.0)
+    with pytest.raises(EstimationError, match="singular"):
+        bz.bayesian_shape(n, y, 90.0, prior=arc_only, calibration_error=none, noise_pm=0.0)

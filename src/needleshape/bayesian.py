@@ -437,6 +437,26 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
 
 # ------------------------------------------------------------------------------------------ kernel
 @njit(cache=True)
+def _cholesky(s):
+    """Lower Cholesky factor of a small symmetric positive-definite matrix (raises on a non-positive pivot)."""
+    n = s.shape[0]
+    out = np.zeros((n, n))
+    for j in range(n):
+        d = s[j, j]
+        for c in range(j):
+            d -= out[j, c] * out[j, c]
+        if not d > 0.0:
+            raise np.linalg.LinAlgError("matrix is not positive definite")
+        out[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            v = s[i, j]
+            for c in range(j):
+                v -= out[i, c] * out[j, c]
+            out[i, j] = v / out[j, j]
+    return out
+
+
+@njit(cache=True)
 def _chol_solve_lower(chol, b):
     # forward substitution L x = b, b (n,) or (n, k)
     n = chol.shape[0]
@@ -490,35 +510,60 @@ def _measurement_cov(y, noise, inv_w, cal):
 @njit(cache=True)
 def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2, res_rel2, log_w, rel, scale2):
     """Per mixture component: posterior mean (K, P), Cholesky factors (K, 2m, 2m), weights (K,), the
-    residual's variance (K,) and the physical terms' variance scale (K,)."""
+    residual's variance (K,) and the physical terms' variance scale (K,).
+
+    Plain loops throughout: matrices of 2m <= 8 rows, and numba compiles loops several times faster
+    than its slice-assignment and matmul variants (the first run's compile).
+    """
     k_n, p_n, m2 = pa_phys.shape
     ymax = 0.0
-    for v in y.ravel():
-        ymax = max(ymax, abs(v))
+    yv = np.empty(m2)
+    for j in range(y.shape[0]):
+        for c in range(2):
+            yv[2 * j + c] = y[j, c]
+            ymax = max(ymax, abs(y[j, c]))
     meas = _measurement_cov(y, noise, inv_w, cal)
-    yv = y.ravel().copy()
     means = np.zeros((k_n, p_n))
     chols = np.zeros((k_n, m2, m2))
     logev = np.zeros(k_n)
     var = np.zeros(k_n)
     phys = np.ones(k_n)
     yref2 = max(ymax, RELATIVE_FLOOR_PER_MM) ** 2
+    s = np.empty((m2, m2))
     for k in range(k_n):
         if rel[k] != 0.0:
             phys[k] = yref2
-        var[k] = scale2 * (res_floor2[k] * phys[k] + res_rel2[k] * ymax * ymax)
-        s = phys[k] * apa_phys[k] + var[k] * apa_res[k] + meas
-        chol = np.linalg.cholesky(s)
+        pk = phys[k]
+        vk = scale2 * (res_floor2[k] * pk + res_rel2[k] * ymax * ymax)
+        var[k] = vk
+        for a in range(m2):
+            for c in range(m2):
+                s[a, c] = pk * apa_phys[k, a, c] + vk * apa_res[k, a, c] + meas[a, c]
+        chol = _cholesky(s)
         z = _chol_solve_lower(chol, yv)
         alpha = _chol_solve_upper(chol, z)
-        means[k] = (phys[k] * pa_phys[k] + var[k] * pa_res[k]) @ alpha
-        chols[k] = chol
+        for p in range(p_n):
+            acc = 0.0
+            for a in range(m2):
+                acc += (pk * pa_phys[k, p, a] + vk * pa_res[k, p, a]) * alpha[a]
+            means[k, p] = acc
+        zz = 0.0
         ld = 0.0
-        for i in range(m2):
-            ld += math.log(chol[i, i])
-        logev[k] = log_w[k] - 0.5 * (z @ z) - ld
-    w = np.exp(logev - logev.max())
-    return means, chols, w / w.sum(), var, phys
+        for a in range(m2):
+            zz += z[a] * z[a]
+            ld += math.log(chol[a, a])
+            for c in range(m2):
+                chols[k, a, c] = chol[a, c]
+        logev[k] = log_w[k] - 0.5 * zz - ld
+    top = logev.max()
+    w = np.empty(k_n)
+    total = 0.0
+    for k in range(k_n):
+        w[k] = math.exp(logev[k] - top)
+        total += w[k]
+    for k in range(k_n):
+        w[k] /= total
+    return means, chols, w, var, phys
 
 
 @njit(cache=True)
@@ -572,7 +617,7 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
         for a in range(m2):
             for c in range(m2):
                 s[a, c] = pk * apa_phys[k, a, c] + vb * apa_res_bar[k, a, c] + meas[a, c]
-        chol = np.linalg.cholesky(s)
+        chol = _cholesky(s)
         for r in range(3):
             for a in range(m2):
                 acc = 0.0
@@ -620,12 +665,16 @@ def _radius_args() -> tuple:
 def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations) -> ShapeResult:
     g = setup.grid
     calv = _calibration_vector(cal)
-    mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
-                                              setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
-                                              setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
-                                              setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
-                                              ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
-                                              g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
+    try:
+        mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
+                                                  setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
+                                                  setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
+                                                  setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
+                                                  ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
+                                                  g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
+    except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
+        raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
+                              "floor > 0") from exc
     radius = ERROR_BAR_SCALE * float(radius_kernel(cov, *_radius_args()))
     r = setup.a @ mean - y.reshape(-1)
     msg = MESSAGE + (f"; {note}" if note else "")
