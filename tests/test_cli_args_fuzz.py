@@ -46,3 +46,15 @@ def test_host_port_gives_a_valid_pair_or_an_argument_error(text):
         assert str(exc) and len(str(exc)) < 200
         return
     assert host and 1 <= port <= 65535 and not any(c.isspace() for c in host)
+
+
+def test_a_short_input_of_escaped_characters_still_gives_a_short_message():
+    # found by the property test above: 18 characters outside the BMP escape to 10 each
+    text = "000000000000000000\x1f\x1f\x1f\x1f\x1f\x08" + "\U000108b0\U00011af9\U00012544" * 6
+    for parse in (_args.host_port(), _args.real(0.0, 1.0), _args.integer(0, 10)):
+        try:
+            parse(text)
+        except argparse.ArgumentTypeError as exc:
+            assert len(str(exc)) < 200 and "\n" not in str(exc)
+        else:
+            raise AssertionError("accepted")

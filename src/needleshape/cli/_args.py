@@ -31,7 +31,10 @@ _INT = re.compile(r"^[+-]?\d{1,30}$")
 
 
 def _show(text: str, limit: int = 40) -> str:
-    return repr(text if len(text) <= limit else text[:limit] + "...")
+    # shortened after escaping: a character outside the BMP escapes to 10 ("\\U0001f600"), so a short
+    # input can make a long line
+    r = repr(text)
+    return r if len(r) <= limit + 2 else r[:limit + 1] + "..." + r[0]
 
 
 def _num(v: float) -> str:
