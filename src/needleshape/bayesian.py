@@ -508,7 +508,7 @@ def _measurement_cov(y, noise, inv_w, cal):
 
 
 @njit(cache=True)
-def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2, res_rel2, log_w, rel, scale2):
+def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2, res_rel2, log_w, rel):
     """Per mixture component: posterior mean (K, P), Cholesky factors (K, 2m, 2m), weights (K,), the
     residual's variance (K,) and the physical terms' variance scale (K,).
 
@@ -534,7 +534,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
         if rel[k] != 0.0:
             phys[k] = yref2
         pk = phys[k]
-        vk = scale2 * (res_floor2[k] * pk + res_rel2[k] * ymax * ymax)
+        vk = res_floor2[k] * pk + res_rel2[k] * ymax * ymax
         var[k] = vk
         for a in range(m2):
             for c in range(m2):
@@ -578,7 +578,7 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     95 % radius's other terms).
     """
     means, chols, wts, var, phys = _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_floor2,
-                                              res_rel2, log_w, rel, 1.0)
+                                              res_rel2, log_w, rel)
     k_n, p_n = means.shape
     mean = np.zeros(p_n)
     for k in range(k_n):
