@@ -35,6 +35,7 @@ from needleshape.ros.bag import BagWriter, bag_info  # noqa: E402
 from needleshape.ros.reprocess import SenseOptions, sense_bag  # noqa: E402
 from needleshape.ros.simulated import T0_NS, write_simulated_bag  # noqa: E402
 from needleshape.ros.topics import Topics  # noqa: E402
+from _net import free_ports  # noqa: E402
 
 STILL_S = 0.3
 # a ramp (40 -> 60 mm), a pause, a second ramp to 90 mm and a pause: the stage moves while sampled
@@ -509,31 +510,6 @@ def test_quaternions_follow_scipy_scalar_last():
     assert np.allclose([o.x, o.y, o.z, o.w], Rotation.from_matrix(r).as_quat())
 
 
-def _free_ports(n: int) -> int:
-    """A port p with p .. p+n-1 free at the moment of asking (simulate-interrogator takes fixed ports)."""
-    import socket
-
-    for _ in range(50):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            p = s.getsockname()[1]
-        if p + n >= 65535:
-            continue
-        socks = []
-        try:
-            for k in range(n):
-                t = socket.socket()
-                socks.append(t)
-                t.bind(("127.0.0.1", p + k))
-            return p
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    pytest.skip("no free ports")
-
-
 def test_live_cli_record_bag_end_to_end(tmp_path):
     """`needleshape live --record-bag` against the simulated Hyperion: the bag is complete and standard."""
     import subprocess
@@ -541,7 +517,7 @@ def test_live_cli_record_bag_end_to_end(tmp_path):
 
     from needleshape.needle import example_needle_path
 
-    port = _free_ports(3)
+    port = free_ports(3)
     ref, out = tmp_path / "ref.txt", tmp_path / "session"
     sim = subprocess.Popen([sys.executable, "-m", "needleshape", "simulate-interrogator", "--port", str(port),
                             "--depth", "80", "--write-reference", str(ref), "--duration", "20"],

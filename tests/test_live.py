@@ -41,6 +41,7 @@ websockets = pytest.importorskip("websockets")
 from needleshape.live.recording import Recorder
 from needleshape.live.replay import replay
 from needleshape.live.server import ShapeServer
+from _net import free_ports
 
 DEPTH = 90.0
 
@@ -400,35 +401,10 @@ def test_live_cli_rejects_bad_arguments(tmp_path, capsys):
         Scenario.from_file(scen)
 
 
-def _free_port(n: int = 1) -> int:
-    """A port p with p .. p+n-1 free at the moment of asking (for the commands that need a fixed port)."""
-    import socket
-
-    for _ in range(50):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            p = s.getsockname()[1]
-        if p + n >= 65535:
-            continue
-        try:
-            socks = []
-            for k in range(n):
-                t = socket.socket()
-                socks.append(t)
-                t.bind(("127.0.0.1", p + k))
-            return p
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    pytest.skip("no free port range")
-
-
 def test_udp_depth_source():
     import socket
 
-    port = _free_port()
+    port = free_ports()
 
     async def main():
         src = StreamDepth(f"udp://127.0.0.1:{port}")
@@ -453,7 +429,7 @@ def test_zmq_publishing(needle, source):
     zmq = pytest.importorskip("zmq")
     from needleshape.live.server import ZmqPublisher
 
-    port = _free_port()
+    port = free_ports()
     pub = ZmqPublisher(f"tcp://127.0.0.1:{port}")
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt_string(zmq.SUBSCRIBE, "")
@@ -483,8 +459,8 @@ def test_cli_simulator_live_and_replay_end_to_end(tmp_path):
 
     from needleshape.needle import example_needle_path
 
-    port = _free_port(3)
-    web = _free_port()
+    port = free_ports(3)
+    web = free_ports()
     ref, rec = tmp_path / "ref.txt", tmp_path / "run.h5"
     sim = subprocess.Popen([sys.executable, "-m", "needleshape", "simulate-interrogator", "--port", str(port),
                             "--depth", "80", "--write-reference", str(ref), "--duration", "20"],
@@ -1106,7 +1082,7 @@ def test_live_says_on_the_terminal_when_it_cannot_reach_the_interrogator_and_its
 
     from needleshape.needle import example_needle_path
 
-    port = _free_port()  # nothing listens there
+    port = free_ports()  # nothing listens there
     live = subprocess.run([sys.executable, "-m", "needleshape", "live", "--interrogator", f"hyperion://127.0.0.1:{port}",
                            "--needle", str(example_needle_path()), "--depth", "90", "--serve", "none",
                            "--duration", "2.5", "--status-every", "0.8"],
