@@ -385,6 +385,17 @@ def tip_jacobian(s_mm: np.ndarray, frames: np.ndarray, positions_mm: np.ndarray,
                                np.ascontiguousarray(delta_omega, dtype=float))
 
 
+@njit(cache=True, inline="always")
+def _lever_cross(frames, pos, n, tip0, tip1, tip2, cross):
+    # row j: (R(s_n) e_j) x (tip - r(s_n)), the tip's move per unit rotation about body axis j at node n
+    l0, l1, l2 = tip0 - pos[n, 0], tip1 - pos[n, 1], tip2 - pos[n, 2]
+    for j in range(3):
+        a0, a1, a2 = frames[n, 0, j], frames[n, 1, j], frames[n, 2, j]
+        cross[j, 0] = a1 * l2 - a2 * l1
+        cross[j, 1] = a2 * l0 - a0 * l2
+        cross[j, 2] = a0 * l1 - a1 * l0
+
+
 @njit(cache=True)
 def tip_jacobian_kernel(h, frames, pos, dw):
     """:func:`tip_jacobian` on a uniform grid of step ``h`` (compiled)."""
@@ -395,13 +406,7 @@ def tip_jacobian_kernel(h, frames, pos, dw):
     cross = np.empty((3, 3))
     for n in range(n1):
         q = 0.5 * h if n == 0 or n == n1 - 1 else h
-        l0, l1, l2 = tip0 - pos[n, 0], tip1 - pos[n, 1], tip2 - pos[n, 2]
-        for j in range(3):
-            # (R e_j) x lever
-            a0, a1, a2 = frames[n, 0, j], frames[n, 1, j], frames[n, 2, j]
-            cross[j, 0] = a1 * l2 - a2 * l1
-            cross[j, 1] = a2 * l0 - a0 * l2
-            cross[j, 2] = a0 * l1 - a1 * l0
+        _lever_cross(frames, pos, n, tip0, tip1, tip2, cross)
         for k in range(k_n):
             d0, d1, d2 = dw[k, n, 0] * q, dw[k, n, 1] * q, dw[k, n, 2] * q
             if d0 == 0.0 and d1 == 0.0 and d2 == 0.0:
@@ -425,12 +430,7 @@ def tip_jacobian_axes(h, frames, pos, values, axes):
     cross = np.empty((3, 3))
     for n in range(n1):
         q = 0.5 * h if n == 0 or n == n1 - 1 else h
-        l0, l1, l2 = tip0 - pos[n, 0], tip1 - pos[n, 1], tip2 - pos[n, 2]
-        for j in range(3):
-            a0, a1, a2 = frames[n, 0, j], frames[n, 1, j], frames[n, 2, j]
-            cross[j, 0] = a1 * l2 - a2 * l1
-            cross[j, 1] = a2 * l0 - a0 * l2
-            cross[j, 2] = a0 * l1 - a1 * l0
+        _lever_cross(frames, pos, n, tip0, tip1, tip2, cross)
         for k in range(k_n):
             d = values[k, n, axes[k]] * q
             if d == 0.0:
