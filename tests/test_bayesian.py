@@ -251,6 +251,34 @@ def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth):
     assert np.median(radius) <= 5.0 * np.median(error)
 
 
+def test_error_bar_counts_a_turned_uninstrumented_base():
+    # a regime that ignores the rotations says nothing about which way the shaft cut before the turn
+    # bends where no AA reads it: a constant curvature of std f * max|y| about either axis over
+    # [0, s_b] moves a near-straight needle's tip by f max|y| (L s_b - s_b^2 / 2) in x and y
+    from needleshape import tissue
+
+    n = example_needle()
+    L, turn, kappa, f = 100.0, 60.0, 1e-5, 1000.0
+    y = np.tile([kappa, 0.0], (3, 1))
+    s_b = min(turn, float(n.aa_s_mm(L).min()) - 2.5)  # short of the deepest AA's grating
+    arc = bz.Prior("arc", arc_per_mm=2.0, force_per_mm=0.0, load_per_mm=0.0, residual_per_mm=0.0, relative=True,
+                   error_bar_turned_base=f)
+    kw = dict(prior=(arc,), calibration_error=EXACT_CAL, noise_pm=0.01)
+    turned = tissue.Rotations.from_degrees([(turn, 180.0)])
+    res = bz.bayesian_shape(n, y, L, rotations=turned, **kw)
+    sigma = f * kappa * (L * s_b - 0.5 * s_b**2)
+    expected = bz.ERROR_BAR_SCALE * math.sqrt(-2.0 * math.log(0.05)) * sigma  # chi-square, 2 dof
+    assert res.tip_radius95_mm == pytest.approx(expected, rel=0.01)
+    # nothing turned, or a turn beyond the readings' reach of the base: no such term
+    plain = bz.bayesian_shape(n, y, L, **kw)
+    assert plain.tip_radius95_mm < 1e-3 * expected
+    early = bz.bayesian_shape(n, y, L, rotations=tissue.Rotations.from_degrees([(0.0, 180.0)]), **kw)
+    assert early.tip_radius95_mm < 1e-3 * expected
+    # a regime that follows the rotations carries no such term
+    follows = bz.bayesian_shape(n, y, L, rotations=turned, **{**kw, "prior": (replace(arc, error_bar_turned_base=0.0),)})
+    assert follows.tip_radius95_mm < 1e-3 * expected
+
+
 def test_stream_is_the_function():
     n = example_needle()
     rng = np.random.default_rng(1)

@@ -50,7 +50,9 @@ Model
     schemes (:func:`needleshape.rod.solve_kernel`: frames by the Magnus integrator, positions by
     the corrected trapezoid); the mixture's covariance (within and between regimes) goes to the
     tip through the shape's Jacobian (:func:`needleshape.rod.tip_jacobian`) and gives
-    ``tip_radius95_mm`` (:func:`needleshape.confidence.sphere_radius`).
+    ``tip_radius95_mm`` (:func:`needleshape.confidence.sphere_radius`). When the needle was
+    turned, the regimes that do not follow rotations add the base cut before the turn that no AA
+    reads: it may bend either way (``Prior.error_bar_turned_base``).
 
 The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_SCALE`) were set on the accuracy
 harness's training cases (seed 100) of its three truth models; the tables of docs/accuracy.md are
@@ -138,6 +140,11 @@ class Prior:
         model-form error, which is larger where the regime is only an approximation.
     needs_layers : bool
         The regime is used only when a tissue layer boundary lies along the inserted shaft.
+    error_bar_turned_base : float
+        For a regime that does not follow the rotations: the error bar's std of the curvature of
+        the turned, uninstrumented base (the shaft cut before the last rotation, short of the
+        deepest AA inserted), relative to the largest reading, constant over that stretch about
+        either bending axis. The regime says nothing about which way that stretch bends.
     relative : bool
         The ``*_per_mm`` figures are multiples of the largest curvature read (at least
         :data:`RELATIVE_FLOOR_PER_MM`), not 1/mm: the prior takes the readings' scale, so that the
@@ -164,6 +171,7 @@ class Prior:
     needs_layers: bool = False
     relative: bool = False
     error_bar_residual_per_mm: float | None = None
+    error_bar_turned_base: float = 0.0
 
     def __post_init__(self) -> None:
         if self.error_bar_residual_per_mm is not None:
@@ -171,7 +179,7 @@ class Prior:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EstimationError(f"prior: error_bar_residual_per_mm must be a finite number >= 0 or None, got {v!r}")
         for k in ("arc_per_mm", "cut_arc_per_mm", "segment_arc_per_mm", "free_tip_per_mm", "weight", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
-                  "residual_length_mm"):
+                  "residual_length_mm", "error_bar_turned_base"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EstimationError(f"prior: {k} must be a finite number >= 0, got {v!r}")
@@ -197,22 +205,25 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #: - free: a flexible profile (large, long residual) for what none of the others explains.
 #:
 #: ``error_bar_residual_per_mm`` is each regime's model-form error in the error bar.
+#: ``error_bar_turned_base`` of the regimes that do not follow rotations (set on C's training s-shapes,
+#: where the shaft before the turn bent the other way and no AA read it).
+TURNED_BASE = 0.5
 DEFAULT_PRIOR: tuple[Prior, ...] = (
     Prior("loaded", arc_per_mm=0.12, force_per_mm=0.066, load_per_mm=1.8, weight=2.0,
-          error_bar_residual_per_mm=0.04, **_SHAPE),
+          error_bar_residual_per_mm=0.04, error_bar_turned_base=TURNED_BASE, **_SHAPE),
     Prior("arc", arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.007, load_per_mm=0.18,
-          error_bar_residual_per_mm=0.0072, **_SHAPE),
+          error_bar_residual_per_mm=0.0072, error_bar_turned_base=TURNED_BASE, **_SHAPE),
     Prior("cut path", arc_per_mm=0.0, cut_arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.03,
           load_per_mm=0.18, weight=7.5e-4, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
     Prior("turned shaft", arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.33, load_per_mm=0.18,
           weight=0.28, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
     Prior("free tip", arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019, force_per_mm=0.133,
-          load_per_mm=0.18, error_bar_residual_per_mm=0.12, **_SHAPE),
+          load_per_mm=0.18, error_bar_residual_per_mm=0.12, error_bar_turned_base=TURNED_BASE, **_SHAPE),
     Prior("cut path, free tip", arc_per_mm=0.0, cut_arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019,
           force_per_mm=0.133, load_per_mm=0.18, weight=0.8, needs_rotations=True, error_bar_residual_per_mm=0.18,
           **_SHAPE),
     Prior("layered path", arc_per_mm=0.56, segment_arc_per_mm=0.3, force_per_mm=0.007, load_per_mm=0.18,
-          needs_layers=True, error_bar_residual_per_mm=0.05, **_SHAPE),
+          needs_layers=True, error_bar_residual_per_mm=0.05, error_bar_turned_base=TURNED_BASE, **_SHAPE),
     Prior("free", arc_per_mm=4.7, force_per_mm=4.7, load_per_mm=4.7, weight=0.47, perpendicular=0.25,
           residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0),
 )
@@ -368,6 +379,8 @@ class _Setup:
     stiffness: np.ndarray
     r0: np.ndarray
     theta0_rad: float
+    turned_base_mm: float  # the turned, uninstrumented base is [0, turned_base_mm] (0: none)
+    blind: np.ndarray  # (K,): error_bar_turned_base^2 per regime
     fixed: dict = field(default_factory=dict)  # the ShapeResult fields every sample of this set-up shares
 
 
@@ -432,7 +445,15 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                   np.ascontiguousarray(grid.phi[np.arange(basis.n_params), :, :, np.arange(basis.n_params) % 2]),
                   np.ascontiguousarray(grid.phi[:, 1]),
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
-                  math.radians(theta0_deg))
+                  math.radians(theta0_deg), _turned_base(rotations, aa_s, half),
+                  np.array([p.error_bar_turned_base**2 for p in prior]))
+
+
+def _turned_base(rotations, aa_s: np.ndarray, half_grating_mm: float) -> float:
+    """Arclength up to which the shaft was cut before the last rotation and no AA reads it (mm)."""
+    if rotations is None or not len(rotations):
+        return 0.0
+    return max(0.0, min(float(np.max(rotations.depths_mm)), float(np.min(aa_s)) - half_grating_mm))
 
 
 # ------------------------------------------------------------------------------------------ kernel
@@ -569,7 +590,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
                   log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi_ax, phi_nodes, h, n_steps, b,
-                  r0, axes):
+                  r0, axes, blind, turned_base_mm):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture.
 
     The regimes' weights and means are the shape's; within each regime the covariance is that of
@@ -642,6 +663,27 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                 for a in range(m2):
                     v -= half[a, r] * half[a, t]
                 cov[r, t] += wts[k] * (v + spread2 * d[r] * d[t])
+    # the turned, uninstrumented base, for the regimes that do not follow the rotations: a constant
+    # curvature over [0, turned_base_mm] about either bending axis turns the rest of the shaft about r(s)
+    n_base = min(int(turned_base_mm / h), pos.shape[0] - 1)
+    bw = 0.0
+    for k in range(k_n):
+        bw += wts[k] * blind[k]
+    if n_base > 0 and bw > 0.0:
+        scale = bw * ymax * ymax
+        for a in range(2):
+            g = np.zeros(3)
+            for i in range(n_base):
+                lx = pos[-1, 0] - pos[i, 0]
+                ly = pos[-1, 1] - pos[i, 1]
+                lz = pos[-1, 2] - pos[i, 2]
+                ex, ey, ez = frames[i, 0, a], frames[i, 1, a], frames[i, 2, a]
+                g[0] += h * (ey * lz - ez * ly)
+                g[1] += h * (ez * lx - ex * lz)
+                g[2] += h * (ex * ly - ey * lx)
+            for r in range(3):
+                for t in range(3):
+                    cov[r, t] += scale * g[r] * g[t]
     return mean, w, frames, pos, cov
 
 
@@ -671,7 +713,8 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                                                   setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
                                                   setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
                                                   ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
-                                                  g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes)
+                                                  g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
+                                                  setup.blind, setup.turned_base_mm)
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
