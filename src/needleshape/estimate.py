@@ -785,9 +785,24 @@ class _WarmFit:
         if status == -1:
             return None  # nothing was written: the warm start still holds
         self.x = x
-        return _new_result(self.template, positions_mm=pos, frames=frames, curvature=w, w_init=x[:3], kappa_c=x[3:],
-                           eta=x, residuals=r, cost=cost, iterations=it, converged=status == 1, measured=meas,
-                           message=self.messages[status], intrinsic_curvature=w0n)
+        # _new_result without its keyword dictionary (~1 us of a sample)
+        d = self.template.copy()
+        d["positions_mm"] = pos
+        d["frames"] = frames
+        d["curvature"] = w
+        d["w_init"] = x[:3]
+        d["kappa_c"] = x[3:]
+        d["eta"] = x
+        d["residuals"] = r
+        d["cost"] = cost
+        d["iterations"] = it
+        d["converged"] = status == 1
+        d["measured"] = meas
+        d["message"] = self.messages[status]
+        d["intrinsic_curvature"] = w0n
+        res = object.__new__(ShapeResult)
+        object.__setattr__(res, "__dict__", d)
+        return res
 
 
 class ShapeEstimator:

@@ -175,23 +175,6 @@ def _hermite(theta, h, ya, yb, da, db):
             + (-2 * t3 + 3 * t2) * yb + (t3 - t2) * h * db)
 
 
-@njit(cache=True, inline="always")
-def _expm_so3_scalars(x, y, z):
-    # Rodrigues: exp(hat(v)) row by row, with a series for tiny angles so that R stays exactly orthonormal
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-4:
-        # Taylor series, exact to rounding for |theta| < 1e-2 (the next terms are < 1e-22)
-        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0))
-        bb = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0)))
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        bb = (1.0 - math.cos(th)) / th2
-    return (1.0 - bb * (y * y + z * z), -a * z + bb * x * y, a * y + bb * x * z,
-            a * z + bb * x * y, 1.0 - bb * (x * x + z * z), -a * x + bb * y * z,
-            -a * y + bb * x * z, a * x + bb * y * z, 1.0 - bb * (x * x + y * y))
-
-
 # ---------------------------------------------------------------------- sensitivities
 @njit(cache=True, inline="always")
 def _f_stage(u0, u1, u2, w00, w01, w02, sens, sprev, coef, phi, which, k, b, bi, fs, n):
@@ -433,11 +416,11 @@ def _as_params(kappa_c, intrinsic: Intrinsic) -> np.ndarray:
 
 @njit(cache=True)
 def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
-    """Curvature, frames and positions at the nodes, in one pass over the grid.
+    """Curvature, frames and positions at the nodes.
 
     Each step advances u by RK4, then the frame by the Magnus step (omega at the Gauss points from
     the cubic Hermite of u through both ends, plus the exact omega_0) and the position by the
-    corrected trapezoid. One pass lets the two dependency chains overlap.
+    corrected trapezoid.
 
     Returns ``w, w0n, frames, pos`` of shapes (N+1, 3), (N+1, 3), (N+1, 3, 3), (N+1, 3).
     """
@@ -453,30 +436,23 @@ def solve_kernel(w_init, kc, phi, h, n_steps, b, r0):
 @njit(cache=True)
 def solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos):
     """:func:`solve_kernel` into given arrays ``w, w0n, frames, pos`` (a compiled caller's own buffers)."""
-    # the state of the step (u, its derivative, omega, the frame, the position) lives in scalars,
-    # not in small arrays: the arrays are only written, so every value stays in a register (1.6x
-    # faster than reading the previous node back from the output, and the same arithmetic)
+    # Three passes, the arithmetic of one fused step loop operation for operation (bitwise the
+    # same), 1.2x faster: (1) the Runge-Kutta chain of u, latency-bound, its state in scalars;
+    # (2) each step's Magnus vector and the series of its exponential, independent across steps
+    # (the compiler vectorizes it); (3) the frame and position recurrences.
+    n = n_steps
+    ud = np.empty((6, n + 1))  # u and u' at the nodes
     b0, b1, b2 = b[0], b[1], b[2]
     i0, i1, i2 = 1.0 / b0, 1.0 / b1, 1.0 / b2
     a0, a1, a2 = _w0_scalars(phi, kc, 1, 0)
     x0, x1, x2 = w_init[0] - a0, w_init[1] - a1, w_init[2] - a2
     k10, k11, k12 = _fs(x0, x1, x2, a0, a1, a2, b0, b1, b2, i0, i1, i2)
     w0n[0, 0], w0n[0, 1], w0n[0, 2] = a0, a1, a2
-    v0, v1, v2 = w_init[0], w_init[1], w_init[2]  # omega at node k
-    w[0, 0], w[0, 1], w[0, 2] = v0, v1, v2
-    f00, f01, f02 = r0[0, 0], r0[0, 1], r0[0, 2]
-    f10, f11, f12 = r0[1, 0], r0[1, 1], r0[1, 2]
-    f20, f21, f22 = r0[2, 0], r0[2, 1], r0[2, 2]
-    frames[0, 0, 0], frames[0, 0, 1], frames[0, 0, 2] = f00, f01, f02
-    frames[0, 1, 0], frames[0, 1, 1], frames[0, 1, 2] = f10, f11, f12
-    frames[0, 2, 0], frames[0, 2, 1], frames[0, 2, 2] = f20, f21, f22
-    r_0, r_1, r_2 = 0.0, 0.0, 0.0
-    pos[0, 0], pos[0, 1], pos[0, 2] = r_0, r_1, r_2
+    w[0, 0], w[0, 1], w[0, 2] = w_init[0], w_init[1], w_init[2]
+    ud[0, 0], ud[1, 0], ud[2, 0], ud[3, 0], ud[4, 0], ud[5, 0] = x0, x1, x2, k10, k11, k12
     hh = 0.5 * h
     h6 = h / 6.0
-    c = math.sqrt(3.0) / 12.0 * h * h
-    h12 = h * h / 12.0
-    for k in range(n_steps):
+    for k in range(n):
         m0, m1, m2 = _w0_scalars(phi, kc, 0, k)
         wb0, wb1, wb2 = _w0_scalars(phi, kc, 1, k + 1)
         k20, k21, k22 = _fs(x0 + hh * k10, x1 + hh * k11, x2 + hh * k12, m0, m1, m2, b0, b1, b2, i0, i1, i2)
@@ -487,23 +463,59 @@ def solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos):
         y2 = x2 + h6 * (k12 + 2.0 * k22 + 2.0 * k32 + k42)
         n0, n1, n2 = _fs(y0, y1, y2, wb0, wb1, wb2, b0, b1, b2, i0, i1, i2)
         w0n[k + 1, 0], w0n[k + 1, 1], w0n[k + 1, 2] = wb0, wb1, wb2
-        z0, z1, z2 = y0 + wb0, y1 + wb1, y2 + wb2  # omega at node k + 1
-        w[k + 1, 0], w[k + 1, 1], w[k + 1, 2] = z0, z1, z2
-        # omega at the two Gauss points of the step
+        w[k + 1, 0], w[k + 1, 1], w[k + 1, 2] = y0 + wb0, y1 + wb1, y2 + wb2
+        ud[0, k + 1], ud[1, k + 1], ud[2, k + 1] = y0, y1, y2
+        ud[3, k + 1], ud[4, k + 1], ud[5, k + 1] = n0, n1, n2
+        x0, x1, x2 = y0, y1, y2
+        k10, k11, k12 = n0, n1, n2
+    # omega at the two Gauss points of each step (cubic Hermite of u plus the exact omega_0), the
+    # fourth-order Magnus vector Omega = h/2 (w_g1 + w_g2) + sqrt(3) h^2 / 12 (w_g1 x w_g2), and
+    # the coefficients of Rodrigues' exp(hat(Omega)) = I + a hat + bb hat^2
+    c = math.sqrt(3.0) / 12.0 * h * h
+    om = np.empty((4, n))
+    ab = np.empty((2, n))
+    for k in range(n):
         g0, g1, g2 = _w0_scalars(phi, kc, 2, k)
-        p0 = _hermite(GAUSS_1, h, x0, y0, k10, n0) + g0
-        p1 = _hermite(GAUSS_1, h, x1, y1, k11, n1) + g1
-        p2 = _hermite(GAUSS_1, h, x2, y2, k12, n2) + g2
+        p0 = _hermite(GAUSS_1, h, ud[0, k], ud[0, k + 1], ud[3, k], ud[3, k + 1]) + g0
+        p1 = _hermite(GAUSS_1, h, ud[1, k], ud[1, k + 1], ud[4, k], ud[4, k + 1]) + g1
+        p2 = _hermite(GAUSS_1, h, ud[2, k], ud[2, k + 1], ud[5, k], ud[5, k + 1]) + g2
         g0, g1, g2 = _w0_scalars(phi, kc, 3, k)
-        q0 = _hermite(GAUSS_2, h, x0, y0, k10, n0) + g0
-        q1 = _hermite(GAUSS_2, h, x1, y1, k11, n1) + g1
-        q2 = _hermite(GAUSS_2, h, x2, y2, k12, n2) + g2
-        # fourth-order Magnus: Omega = h/2 (w_g1 + w_g2) + sqrt(3) h^2 / 12 (w_g1 x w_g2)
-        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _expm_so3_scalars(
-            hh * (p0 + q0) + c * (p1 * q2 - p2 * q1),
-            hh * (p1 + q1) + c * (p2 * q0 - p0 * q2),
-            hh * (p2 + q2) + c * (p0 * q1 - p1 * q0))
-        # R_{k+1} = R_k exp(hat(Omega))
+        q0 = _hermite(GAUSS_2, h, ud[0, k], ud[0, k + 1], ud[3, k], ud[3, k + 1]) + g0
+        q1 = _hermite(GAUSS_2, h, ud[1, k], ud[1, k + 1], ud[4, k], ud[4, k + 1]) + g1
+        q2 = _hermite(GAUSS_2, h, ud[2, k], ud[2, k + 1], ud[5, k], ud[5, k + 1]) + g2
+        v0 = hh * (p0 + q0) + c * (p1 * q2 - p2 * q1)
+        v1 = hh * (p1 + q1) + c * (p2 * q0 - p0 * q2)
+        v2 = hh * (p2 + q2) + c * (p0 * q1 - p1 * q0)
+        th2 = v0 * v0 + v1 * v1 + v2 * v2
+        om[0, k], om[1, k], om[2, k], om[3, k] = v0, v1, v2, th2
+        # Taylor series, exact to rounding for |theta| < 1e-2 (the next terms are < 1e-22), so that
+        # R stays exactly orthonormal; larger turns get the closed form below
+        ab[0, k] = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0 * (1.0 - th2 / 42.0))
+        ab[1, k] = 0.5 * (1.0 - th2 / 12.0 * (1.0 - th2 / 30.0 * (1.0 - th2 / 56.0)))
+    for k in range(n):
+        th2 = om[3, k]
+        if not th2 < 1e-4:
+            th = math.sqrt(th2)
+            ab[0, k] = math.sin(th) / th
+            ab[1, k] = (1.0 - math.cos(th)) / th2
+    # R_{k+1} = R_k exp(hat(Omega_k)); r' = t = R e3, t' = R (w x e3) = R [w2, -w1, 0]: end-point
+    # corrected trapezoid (4th order)
+    f00, f01, f02 = r0[0, 0], r0[0, 1], r0[0, 2]
+    f10, f11, f12 = r0[1, 0], r0[1, 1], r0[1, 2]
+    f20, f21, f22 = r0[2, 0], r0[2, 1], r0[2, 2]
+    frames[0, 0, 0], frames[0, 0, 1], frames[0, 0, 2] = f00, f01, f02
+    frames[0, 1, 0], frames[0, 1, 1], frames[0, 1, 2] = f10, f11, f12
+    frames[0, 2, 0], frames[0, 2, 1], frames[0, 2, 2] = f20, f21, f22
+    r_0, r_1, r_2 = 0.0, 0.0, 0.0
+    pos[0, 0], pos[0, 1], pos[0, 2] = r_0, r_1, r_2
+    h12 = h * h / 12.0
+    v0, v1, v2 = w[0, 0], w[0, 1], w[0, 2]  # omega at node k
+    for k in range(n):
+        x, y, z = om[0, k], om[1, k], om[2, k]
+        a, bb = ab[0, k], ab[1, k]
+        e00, e01, e02 = 1.0 - bb * (y * y + z * z), -a * z + bb * x * y, a * y + bb * x * z
+        e10, e11, e12 = a * z + bb * x * y, 1.0 - bb * (x * x + z * z), -a * x + bb * y * z
+        e20, e21, e22 = -a * y + bb * x * z, a * x + bb * y * z, 1.0 - bb * (x * x + y * y)
         t00 = f00 * e00 + f01 * e10 + f02 * e20
         t01 = f00 * e01 + f01 * e11 + f02 * e21
         t02 = f00 * e02 + f01 * e12 + f02 * e22
@@ -516,15 +528,13 @@ def solve_into(w_init, kc, phi, h, n_steps, b, r0, w, w0n, frames, pos):
         frames[k + 1, 0, 0], frames[k + 1, 0, 1], frames[k + 1, 0, 2] = t00, t01, t02
         frames[k + 1, 1, 0], frames[k + 1, 1, 1], frames[k + 1, 1, 2] = t10, t11, t12
         frames[k + 1, 2, 0], frames[k + 1, 2, 1], frames[k + 1, 2, 2] = t20, t21, t22
-        # r' = t = R e3, t' = R (w x e3) = R [w2, -w1, 0]: end-point corrected trapezoid (4th order)
+        z0, z1, z2 = w[k + 1, 0], w[k + 1, 1], w[k + 1, 2]  # omega at node k + 1
         r_0 = r_0 + hh * (f02 + t02) + h12 * ((f00 * v1 - f01 * v0) - (t00 * z1 - t01 * z0))
         r_1 = r_1 + hh * (f12 + t12) + h12 * ((f10 * v1 - f11 * v0) - (t10 * z1 - t11 * z0))
         r_2 = r_2 + hh * (f22 + t22) + h12 * ((f20 * v1 - f21 * v0) - (t20 * z1 - t21 * z0))
         pos[k + 1, 0], pos[k + 1, 1], pos[k + 1, 2] = r_0, r_1, r_2
         f00, f01, f02, f10, f11, f12, f20, f21, f22 = t00, t01, t02, t10, t11, t12, t20, t21, t22
         v0, v1, v2 = z0, z1, z2
-        x0, x1, x2 = y0, y1, y2
-        k10, k11, k12 = n0, n1, n2
 
 
 def solve_on_grid(w_init: np.ndarray, kappa_c: np.ndarray, grid: Grid, stiffness: np.ndarray,
