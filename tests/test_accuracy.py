@@ -1,4 +1,4 @@
-"""The accuracy harness: families on the three truth models, model B against closed forms, the table."""
+"""The accuracy harness: families on the four truth models, model B against closed forms, the table."""
 
 import math
 import types
@@ -22,7 +22,7 @@ def one_of_each():
 
 
 def test_every_family_draws_on_every_truth_model(one_of_each):
-    assert set(acc.TRUTH_MODELS) == {"A", "B", "C"}
+    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D"]  # D appended last: A, B and C keep their streams
     assert set(acc.families()) == set(acc.FAMILIES)
     for (f, t), c in one_of_each.items():
         fam = acc.FAMILIES[f]
@@ -52,16 +52,18 @@ def test_every_family_draws_on_every_truth_model(one_of_each):
 
 def test_each_truth_model_has_its_own_random_stream_and_a_and_b_kept_theirs():
     # A's and B's cases are drawn from the streams they had before model C existed, [seed, family, 0 | 1,
-    # index]: the calibration drawn first from a case's stream is that stream's, and C's stream differs
+    # index], and C's from the one it had before D: the calibration drawn first from a case's stream is
+    # that stream's, and the streams differ
     fam_id = list(acc.FAMILIES).index("paper-90")
     physical = acc._physical_needle("paper")
     drawn = {t: acc.draw_case("paper-90", t, index=1, seed=4) for t in acc.TRUTH_MODELS}
-    for number, t in enumerate("ABC"):
+    for number, t in enumerate("ABCD"):
         expected = sm.miscalibrate(physical, np.random.default_rng([4, fam_id, number, 1]), acc.CALIBRATION)
         assert np.array_equal(drawn[t].needle.calibration, expected.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["A"].needle.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["B"].needle.calibration)
-    # drawing C in between changes nothing of A (no shared state)
+    assert not np.array_equal(drawn["D"].needle.calibration, drawn["C"].needle.calibration)
+    # drawing C and D in between changes nothing of A (no shared state)
     again = acc.draw_case("paper-90", "A", index=1, seed=4)
     assert np.array_equal(again.curvatures, drawn["A"].curvatures)
     assert np.array_equal(again.truth.positions_mm, drawn["A"].truth.positions_mm)
@@ -89,6 +91,26 @@ def test_model_c_is_calibrated_to_a_and_differs_from_a_and_b_in_kind():
     moved_c = np.abs(np.interp(30.0, c.s_mm, c.positions_mm[:, 1]) - np.interp(30.0, c60.s_mm, c60.positions_mm[:, 1]))
     moved_a = np.abs(np.interp(30.0, a.s_mm, a.positions_mm[:, 1]) - np.interp(30.0, a60.s_mm, a60.positions_mm[:, 1]))
     assert moved_c < 0.5 * moved_a
+
+
+def test_model_d_is_calibrated_to_a_and_its_tissue_varies(monkeypatch):
+    # the bevel force of D's layer deflects a homogeneous 90 mm insertion as far as model A's rod in it
+    soft = sm.TISSUES["soft"].layers[0]
+    k = sm.winkler_modulus(acc.INCREMENTAL_TISSUE_MODULUS_N_PER_MM2["soft"], 0.9, STIFF[0])
+    force = sm.spring_force(STIFF, k, sm.arc_deflection(sm.path_curvature(soft, STIFF), 90.0))
+    d = sm.solve_incremental_rod(STIFF, 90.0, [k], [force], step_mm=acc.INCREMENTAL_STEP_MM, tol=acc.INCREMENTAL_TOL)
+    a = sm.solve_rod(STIFF, 90.0, sm.TISSUES["soft"])
+    assert d.tip_mm[1] == pytest.approx(a.tip_mm[1], rel=2e-4)
+    # ... by another curvature profile (A's load concentrates at the base; D's springs hold it)
+    s = np.linspace(0.0, 90.0, 91)
+    wa, wd = (m.curvature_at(s)[:, 0] for m in (a, d))
+    assert np.abs(wd - wa).max() > 0.2 * wa.max() and wd[0] < 0.8 * wa[0]
+    # every case's tissue varies along z (a field drawn from its stream, never told to the estimator)
+    real = acc.draw_case("paper-90", "D", 0, seed=8)
+    monkeypatch.setattr(sm.TissueField, "random", classmethod(lambda cls, rng, **kw: cls.uniform()))
+    flat = acc.draw_case("paper-90", "D", 0, seed=8)
+    assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
+    assert np.abs(flat.truth.positions_mm - real.truth.positions_mm).max() > 0.05
 
 
 def test_cases_are_deterministic_and_extend(tmp_path):
@@ -258,13 +280,13 @@ def test_runner_writes_between_markers(tmp_path):
     assert acc.main(["--methods", "nope", "--quiet", "--n", "1"]) == 2
 
 
-def test_the_table_and_the_runner_take_three_truth_models(tmp_path):
+def test_the_table_and_the_runner_take_four_truth_models(tmp_path):
     cases = [c for t in acc.TRUTH_MODELS for f in ("paper-90", "depth-sweep")
              for c in acc.draw_cases(f, t, n=1, seed=0, cache_dir=False)]
     ev = acc.evaluate({"exact": _fake(1.0, 0.0), "off": _fake(1.0, 0.5)}, cases)
     rows = [ln for ln in acc.accuracy_table(ev, default="exact").splitlines() if ln.startswith("| ")][2:]
-    assert [r.split(" | ")[1] for r in rows] == ["A"] * 3 + ["B"] * 3 + ["C"] * 3  # A, B, C, each with its mean
-    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 3
+    assert [r.split(" | ")[1] for r in rows] == ["A"] * 3 + ["B"] * 3 + ["C"] * 3 + ["D"] * 3  # each with its mean
+    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 4
     assert ev.summary("off", truth="C").mean_tip_error_mm == pytest.approx(0.5)
     # the CLI draws model C alone
     out = tmp_path / "c.md"
@@ -275,6 +297,12 @@ def test_the_table_and_the_runner_take_three_truth_models(tmp_path):
     assert not any(" | A | " in r or " | B | " in r for r in table)
     assert "--seed 0 --truth C --families " in out.read_text()
     assert len(list((tmp_path / "c").glob("*-C-*.npz"))) == 2
+    # and model D alone
+    out = tmp_path / "d.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "paper-90", "--truth", "D", "--quiet",
+                     "--cache", str(tmp_path / "c"), "--methods", "interpolation"]) == 0
+    assert "| paper-90 | D | 1 |" in _table(out.read_text())[2]
+    assert len(list((tmp_path / "c").glob("*-D-*.npz"))) == 1
 
 
 def _table(text):
@@ -285,7 +313,7 @@ def test_bad_requests_and_a_broken_cache_file(tmp_path):
     with pytest.raises(NeedleShapeError, match="unknown family"):
         acc.draw_cases("nope", "A", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="truth model"):
-        acc.draw_cases("paper-90", "D", n=1, cache_dir=False)
+        acc.draw_cases("paper-90", "E", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="at least one"):
         acc.draw_cases("paper-90", "A", n=0, cache_dir=False)
     first = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]

@@ -1,6 +1,6 @@
-"""Accuracy on held-out simulated insertions: families of insertions, three truth models, a table.
+"""Accuracy on held-out simulated insertions: families of insertions, four truth models, a table.
 
-Every accuracy claim of needleshape is checked here on three truth models that differ in kind
+Every accuracy claim of needleshape is checked here on four truth models that differ in kind
 (``docs/accuracy.md``):
 
 ``"A"``, the Kirchhoff rod (:func:`needleshape.simulate.solve_rod`)
@@ -12,7 +12,12 @@ Every accuracy claim of needleshape is checked here on three truth models that d
 ``"C"``, virtual springs (:func:`needleshape.simulate.solve_springs`)
     a small-deflection beam in a bed of springs that pull each point towards where the tip was when
     it cut it, inserted step by step under a bevel force at the tip (history dependent, elastic,
-    free tip); held out while the default method is tuned on A and B.
+    free tip); held out while the default method was tuned on A and B, then tuned on too.
+``"D"``, incremental rod in heterogeneous tissue (:func:`needleshape.simulate.solve_incremental_rod`)
+    a geometrically exact Kirchhoff rod inserted step by step, held by springs anchored on the path its
+    tip cut, loaded by the bevel at the tip, in tissue whose stiffness and bevel load vary randomly along
+    the depth (a smooth random field per case that no estimator is told); written after the default
+    method was tuned, and held out from its tuning.
 
 A :class:`Case` carries what an estimator may use (the needle file with its calibration error,
 the decoded curvatures, the depth, theta0, rotations and tissue model where the family has them,
@@ -64,6 +69,8 @@ TRUTH_MODELS = {
     "A": "Kirchhoff rod in tissue (clamped, free tip, loads; no memory of the path)",
     "B": "path following (the shaft lies on the path the bevel cut; history dependent, small relaxation)",
     "C": "virtual springs (a beam inserted step by step into springs anchored on the path its tip cut; bevel force)",
+    "D": "incremental Kirchhoff rod in heterogeneous tissue (large deflection, springs on the cut path, bevel force "
+         "or moment, tissue varying randomly along the depth)",
 }
 #: Environment variable naming the cache folder of drawn cases.
 CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
@@ -105,6 +112,20 @@ SPRING_FOUNDATION_N_PER_MM2 = {"soft": 0.01, "hard": 0.02}
 SPRING_CHANNEL_N_PER_MM2 = 0.05
 #: Model C's insertion step (mm); two beam nodes per step.
 SPRING_STEP_MM = 0.5
+#: Model D's tissue: Young's modulus (N/mm^2) per simulator layer, the ~10 and ~20 kPa phantoms of model C; D's
+#: springs are the Winkler modulus of the needle in it after Vesic (simulate.winkler_modulus), about E / 3.
+INCREMENTAL_TISSUE_MODULUS_N_PER_MM2 = {"soft": 0.01, "hard": 0.02}
+#: Model D's tissue in the path-following and S-shape families (N/mm^2): 60 kPa, whose Vesic springs (0.019 N/mm^2
+#: for the paper's needle) are model A's channel there (CHANNEL_FOUNDATION_N_PER_MM2).
+INCREMENTAL_CHANNEL_MODULUS_N_PER_MM2 = 0.06
+#: Model D's tissue variation along z (simulate.TissueField.random): each case draws its relative standard
+#: deviation and its correlation length uniformly from these ranges.
+INCREMENTAL_FIELD_STD = (0.2, 0.4)
+INCREMENTAL_FIELD_CORRELATION_MM = (10.0, 30.0)
+#: Model D's insertion step (mm; the tip moves by 2e-4 mm between 6 and 3 mm steps at 120 mm) and the collocation
+#: tolerance of its rod (1e-5: 3e-6 mm from 1e-6 on an S-shape, at two thirds of the cost).
+INCREMENTAL_STEP_MM = 4.0
+INCREMENTAL_TOL = 1e-5
 #: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
 #: (the paper's Table II); the lie-group adapter fits kappa_c, so they only start it.
 _NOMINAL_KAPPA_C = {"soft": 0.0017, "hard": 0.0027}
@@ -125,13 +146,16 @@ class Family:
     depth_mm : (float, float)
         Uniform range of the insertion depth.
     load_scale : float
-        Multiplies the tissue loads (A), the path curvature (B) and the bevel force (C).
+        Multiplies the tissue loads (A), the path curvature (B) and the bevel force (C) or the bevel force
+        and moment (D).
     noise_pm : float
         Interrogator noise per peak (pm).
     path_following : bool
         The shaft follows the channel its bevel cut: in A a bevel moment at the tip and a foundation
         towards the cut arc; in B the bevel's own curvature (:data:`BEVEL_CURVATURE_PER_MM`); in C stiff
-        springs (:data:`SPRING_CHANNEL_N_PER_MM2`) and the bevel force that cuts that curvature.
+        springs (:data:`SPRING_CHANNEL_N_PER_MM2`) and the bevel force that cuts that curvature; in D the
+        bevel's moment ``EI kappa_b`` at the tip (no force) in the tissue's own springs, so that the path it
+        cuts has the curvature ``kappa_b`` times the tissue's variation where the tip cut it.
     rotation : bool
         A 180 deg needle rotation at 35-65 % of the depth (S-shape); the estimator is told it.
     two_layers : bool
@@ -156,7 +180,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("soft-hard", "the paper's soft-hard phantom (boundary at z = 45 mm), L = 90 mm, one-layer fit",
            tissues=("soft-hard",)),
     Family("depth-sweep", "soft or hard, L = 15-150 mm: 1-3 of the paper's AAs inside", depth_mm=(15.0, 150.0)),
-    Family("large-deflection", "3x load (A) / 3x curvature (B) / 3x bevel force (C) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
+    Family("large-deflection", "3x load (A) / 3x curvature (B) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
            tissues=("hard",), depth_mm=(100.0, 120.0), load_scale=3.0),
     Family("noise-5pm", "the paper's setting with 5 pm interrogator noise", noise_pm=5.0),
     Family("four-aa", "the 3CH-4AA-0004 layout (AAs 100, 65, 30, 10 mm from the tip), L = 60-150 mm: 2-4 AAs inside",
@@ -194,7 +218,7 @@ class CaseTruth:
         Grating-averaged true curvature at each AA (what an exact, noiseless sensor reads), 1/mm.
     bevel_angle_deg : float
     load_scale : ndarray
-        Per-layer load (A), curvature (B) or bevel force (C) scale of the trial.
+        Per-layer load (A), curvature (B), bevel force (C) or bevel force and moment (D) scale of the trial.
     """
 
     tip_mm: np.ndarray
@@ -311,6 +335,8 @@ def _source_hash() -> str:
     h.update(repr((_DRAW_VERSION, GRATING_LENGTH_MM, CALIBRATION, BEVEL_CURVATURE_PER_MM, CHANNEL_FOUNDATION_N_PER_MM2,
                    RELAXATION, RELAXATION_LENGTH_MM, _NOMINAL_KAPPA_C, _TRUTH_SPACING_MM)).encode())
     h.update(repr((sorted(SPRING_FOUNDATION_N_PER_MM2.items()), SPRING_CHANNEL_N_PER_MM2, SPRING_STEP_MM)).encode())
+    h.update(repr((sorted(INCREMENTAL_TISSUE_MODULUS_N_PER_MM2.items()), INCREMENTAL_CHANNEL_MODULUS_N_PER_MM2,
+                   INCREMENTAL_FIELD_STD, INCREMENTAL_FIELD_CORRELATION_MM, INCREMENTAL_STEP_MM, INCREMENTAL_TOL)).encode())
     return h.hexdigest()[:12]
 
 
@@ -319,7 +345,7 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     """Draw one case (no cache); see :func:`draw_cases`."""
     fam = _check(family, truth)
     fam_id = list(FAMILIES).index(family)
-    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2
+    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3
     rng = np.random.default_rng([seed, fam_id, list(TRUTH_MODELS).index(truth), index])
     physical = _physical_needle(fam.needle)
     ref = physical.reference_wavelengths_nm
@@ -352,6 +378,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
             sim = sm.solve_rod(stiffness, depth, sim_t, ins, rotations=rotations)
     elif truth == "C":
         sim = _solve_springs(fam, stiffness, depth, sim_t, ins, rotations)
+    elif truth == "D":
+        sim = _solve_incremental(fam, physical, depth, sim_t, ins, rotations, rng)
     else:
         if fam.path_following:
             curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
@@ -387,6 +415,31 @@ def _solve_springs(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.T
         target = [sm.arc_deflection(sm.path_curvature(layer, stiffness), 90.0) for layer in sim_t.layers]
     force = [sm.spring_force(stiffness, ki, ti, step_mm=SPRING_STEP_MM) for ki, ti in zip(k, target)]
     return sm.solve_springs(stiffness, depth, k, force, sim_t, ins, rotations=rotations, step_mm=SPRING_STEP_MM)
+
+
+def _solve_incremental(fam: Family, physical: Needle, depth: float, sim_t: sm.Tissue, ins: sm.Insertion,
+                       rotations: tm.Rotations | None, rng: np.random.Generator) -> sm.IncrementalRodSimulation:
+    """Model D for one case: per-layer Vesic springs, a random tissue variation along z (drawn from ``rng``),
+    and the bevel force that deflects a homogeneous 90 mm insertion as much as model A does in the layer
+    or, path-following, the bevel's moment ``EI kappa_b``; rotations turn them."""
+    stiffness = physical.stiffness
+    ei = float(stiffness[0])
+    diameter = physical.diameter_mm if physical.diameter_mm is not None else 1.0
+    field = sm.TissueField.random(rng, relative_std=float(rng.uniform(*INCREMENTAL_FIELD_STD)),
+                                  correlation_mm=float(rng.uniform(*INCREMENTAL_FIELD_CORRELATION_MM)))
+    if fam.path_following:
+        k = [sm.winkler_modulus(INCREMENTAL_CHANNEL_MODULUS_N_PER_MM2, diameter, ei)] * len(sim_t.layers)
+        force = [0.0] * len(k)
+        moment = [ei * BEVEL_CURVATURE_PER_MM] * len(k)
+    else:
+        k = [sm.winkler_modulus(INCREMENTAL_TISSUE_MODULUS_N_PER_MM2[layer.name], diameter, ei) for layer in sim_t.layers]
+        # the small-deflection limit of D in homogeneous tissue is C's beam with D's springs (tested), so C's
+        # calibration gives D's force: path_curvature's arc deflects as far as A's rod at 90 mm
+        target = [sm.arc_deflection(sm.path_curvature(layer, stiffness), 90.0) for layer in sim_t.layers]
+        force = [sm.spring_force(stiffness, ki, ti, step_mm=SPRING_STEP_MM) for ki, ti in zip(k, target)]
+        moment = None
+    return sm.solve_incremental_rod(stiffness, depth, k, force, sim_t, ins, field=field, bevel_moment_nmm=moment,
+                                    rotations=rotations, step_mm=INCREMENTAL_STEP_MM, tol=INCREMENTAL_TOL)
 
 
 # ------------------------------------------------------------------------------------------ cache
@@ -446,7 +499,7 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     ----------
     family : str
         A key of :data:`FAMILIES` (see :func:`families`).
-    truth : {"A", "B", "C"}
+    truth : {"A", "B", "C", "D"}
         The truth model (:data:`TRUTH_MODELS`).
     n : int
     seed : int

@@ -65,6 +65,7 @@ __all__ = [
     "TissueLayer", "Tissue", "TISSUES", "tissue_preset", "load_physical_tissue", "Insertion", "sample_insertion",
     "RodSimulation", "RestPath", "solve_rod", "simulate_insertion", "PathSimulation", "path_curvature", "solve_path",
     "SpringSimulation", "spring_beam", "solve_springs", "arc_deflection", "spring_force",
+    "TissueField", "winkler_modulus", "IncrementalRodSimulation", "solve_incremental_rod",
     "grating_curvatures", "fbg_samples",
     "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths", "Trial", "simulate_trials",
     "trial_row", "write_trial",
@@ -429,7 +430,7 @@ class RestPath:
 
 def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None = None,
               insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
-              rotations=None, rest_path: RestPath | None = None,
+              rotations=None, rest_path: RestPath | None = None, field: TissueField | None = None,
               ds_mm: float = 0.25, tol: float = 1e-6) -> RodSimulation:
     """Solve the clamped Kirchhoff rod in tissue (a boundary-value problem).
 
@@ -459,6 +460,10 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         cut), so theta0 alone loads nothing. The path-following family uses the arc the bevel cut
         (:meth:`RestPath.arc`), the S-shape family the shape at the depth of the rotation
         (:meth:`RestPath.of`): the tissue holds the shaft on the channel already cut.
+    field : TissueField, optional
+        Heterogeneous tissue: every load of the tissue at depth z (q, k and the bevel force at the tip's
+        z) is multiplied by ``field.at(z)``. Default: homogeneous layers (truth model D,
+        :func:`solve_incremental_rod`, passes one).
     ds_mm : float
         Spacing of the output grid (mm).
     tol : float
@@ -495,6 +500,9 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         f_layer = scale * [layer.bevel_force_n for layer in tissue.layers]
         tissue_name = tissue.name
         blend = lambda v, z: _smooth_layers(tissue, np.asarray(v, float), z)  # noqa: E731
+    if field is not None:
+        layered = blend
+        blend = lambda v, z: layered(v, z) * field.at(z)  # noqa: E731
     # load direction in the body frame: towards -y (the bevel side, conventions) turned by the bevel angle
     phi = ins.bevel_angle_rad
     d_body = -np.array([math.sin(phi), math.cos(phi), 0.0])
@@ -1396,3 +1404,379 @@ def spring_force(stiffness: Sequence[float], foundation_n_per_mm2: float, tip_de
         raise NeedleShapeError(f"simulation: need a finite deflection >= 0 and a stiffness >= 0, got "
                                f"{tip_deflection_mm!r}, {foundation_n_per_mm2!r}")
     return _spring_force(ei, float(foundation_n_per_mm2), float(tip_deflection_mm), float(depth_mm), float(step_mm))
+
+
+# ---------------------------------------------------------------------------------------- truth model D
+@dataclass(frozen=True, eq=False)
+class TissueField:
+    """A smooth relative variation of the tissue along the insertion axis (heterogeneous tissue).
+
+    The tissue's properties at depth z are those of its layer times ``factor(z)``; real tissue (and a
+    poured phantom) is not homogeneous within a layer.
+
+    Attributes
+    ----------
+    z_mm : ndarray, shape (M,)
+        Increasing depths along the insertion axis (mm).
+    factor : ndarray, shape (M,)
+        The multiplier at ``z_mm`` (> 0, dimensionless); linear in between, the end values beyond.
+    """
+
+    z_mm: np.ndarray
+    factor: np.ndarray
+
+    def __post_init__(self) -> None:
+        z = np.asarray(self.z_mm, float).reshape(-1)
+        f = np.asarray(self.factor, float).reshape(-1)
+        if z.size < 2 or z.shape != f.shape:
+            raise NeedleShapeError(f"tissue field: need >= 2 depths and one factor per depth, got {z.size} and {f.size}")
+        if not (np.all(np.isfinite(z)) and np.all(np.diff(z) > 0)):
+            raise NeedleShapeError("tissue field: depths must be finite and increasing")
+        if not (np.all(np.isfinite(f)) and np.all(f > 0)):
+            raise NeedleShapeError("tissue field: factors must be finite and > 0")
+        object.__setattr__(self, "z_mm", z)
+        object.__setattr__(self, "factor", f)
+
+    def at(self, z_mm: np.ndarray) -> np.ndarray:
+        """The factor at depths ``z_mm`` (any shape; the same shape back)."""
+        return np.interp(z_mm, self.z_mm, self.factor)
+
+    @classmethod
+    def uniform(cls) -> TissueField:
+        """Homogeneous tissue: factor 1 everywhere."""
+        return cls(np.array([0.0, 1.0]), np.ones(2))
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, *, relative_std: float = 0.4, correlation_mm: float = 20.0,
+               extent_mm: tuple[float, float] = (-20.0, 250.0), dz_mm: float = 0.25) -> TissueField:
+        """A log-normal random field of mean 1, smooth, with a squared-exponential correlation.
+
+        ``factor(z) = exp(sigma g(z) - sigma^2 / 2)``, where g is a stationary Gaussian process of unit
+        variance with correlation ``exp(-dz^2 / (2 ell^2))`` (white noise convolved with a Gaussian of
+        standard deviation ell / sqrt 2) and ``sigma^2 = log(1 + relative_std^2)``, so that the factor's
+        mean is 1 and its standard deviation ``relative_std``.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+        relative_std : float
+            Standard deviation of the factor (0.4: the tissue is +-40 % about its layer's value).
+        correlation_mm : float
+            The correlation length ell (mm).
+        extent_mm : (float, float)
+            Depths covered (mm); the end values hold beyond.
+        dz_mm : float
+            Grid step (mm).
+        """
+        lo, hi = (float(x) for x in extent_mm)
+        if not (math.isfinite(relative_std) and relative_std >= 0 and math.isfinite(correlation_mm)
+                and correlation_mm > 0 and math.isfinite(dz_mm) and dz_mm > 0 and math.isfinite(lo)
+                and math.isfinite(hi) and hi > lo):
+            raise NeedleShapeError(f"tissue field: need relative_std >= 0, correlation length > 0, step > 0 and "
+                                   f"a finite extent, got {relative_std!r}, {correlation_mm!r}, {dz_mm!r}, {extent_mm!r}")
+        if (hi - lo) / dz_mm > 1e6:
+            raise NeedleShapeError(f"tissue field: {(hi - lo) / dz_mm:.3g} grid points; use a larger step")
+        z = np.arange(lo, hi + 0.5 * dz_mm, dz_mm)
+        width = correlation_mm / math.sqrt(2.0)
+        half = int(math.ceil(4.0 * width / dz_mm))
+        kernel = np.exp(-0.5 * (np.arange(-half, half + 1) * dz_mm / width) ** 2)
+        kernel /= math.sqrt(float(np.sum(kernel**2)))
+        g = np.convolve(rng.standard_normal(z.size + 2 * half), kernel, mode="valid")
+        sigma2 = math.log1p(relative_std**2)
+        return cls(z, np.exp(math.sqrt(sigma2) * g - 0.5 * sigma2))
+
+
+def winkler_modulus(tissue_modulus_n_per_mm2: float, diameter_mm: float, ei_nmm2: float, *,
+                    poisson_ratio: float = 0.49) -> float:
+    """Winkler foundation modulus k (N/mm^2) of a slender beam in an elastic medium (Vesic 1961).
+
+    ``k = 0.65 (E d^4 / EI)^(1/12) E / (1 - nu^2)``: the foundation that gives a beam of bending
+    stiffness EI and width d on an elastic half-space of modulus E and Poisson ratio nu its exact
+    deflection far from the load. For the paper's needle (d = 0.9 mm, EI = 6441 N mm^2) in a 10 kPa
+    phantom it is 0.0027 N/mm^2, about a third of E.
+
+    Parameters
+    ----------
+    tissue_modulus_n_per_mm2 : float
+        Young's modulus of the tissue (N/mm^2; 1 kPa = 1e-3 N/mm^2).
+    diameter_mm : float
+        Needle diameter (mm).
+    ei_nmm2 : float
+        Needle bending stiffness (N mm^2).
+    poisson_ratio : float
+        Of the tissue (soft tissue is nearly incompressible: 0.45-0.49).
+    """
+    e, d, ei, nu = (float(x) for x in (tissue_modulus_n_per_mm2, diameter_mm, ei_nmm2, poisson_ratio))
+    if not (math.isfinite(e) and e >= 0 and math.isfinite(d) and d > 0 and math.isfinite(ei) and ei > 0
+            and -1.0 < nu < 0.5):
+        raise NeedleShapeError(f"winkler modulus: need E >= 0, d > 0, EI > 0 and -1 < nu < 0.5, got "
+                               f"{tissue_modulus_n_per_mm2!r}, {diameter_mm!r}, {ei_nmm2!r}, {poisson_ratio!r}")
+    return 0.65 * (e * d**4 / ei) ** (1.0 / 12.0) * e / (1.0 - nu**2)
+
+
+@dataclass(frozen=True, eq=False)
+class IncrementalRodSimulation:
+    """A Kirchhoff rod inserted step by step into heterogeneous tissue that remembers its cut (truth model D).
+
+    The same attributes as :class:`RodSimulation` (the rod at the final depth), so
+    :func:`grating_curvatures`, :func:`truth_3d` and :func:`image_truth` take it, plus the insertion's
+    history.
+
+    Attributes
+    ----------
+    depth_mm, s_mm, positions_mm, frames, curvature, force_n, moment_nmm, theta0_rad, tissue, nodes
+        As in :class:`RodSimulation`, at the final depth.
+    cut_depth_mm : ndarray, shape (steps + 1,)
+        Depths at which the insertion stopped, 0..L (mm).
+    cut_path_mm : ndarray, shape (steps + 1, 3)
+        Where the tip was at each of them: the path it cut, where the tissue's springs are anchored
+        (insertion frame, mm).
+    field : TissueField
+        The tissue's variation along z.
+    steps : int
+    """
+
+    depth_mm: float
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    frames: np.ndarray
+    curvature: np.ndarray
+    force_n: np.ndarray
+    moment_nmm: np.ndarray
+    theta0_rad: float
+    tissue: str
+    nodes: int
+    cut_depth_mm: np.ndarray
+    cut_path_mm: np.ndarray
+    field: TissueField
+    steps: int
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Tip position r(L), shape (3,)."""
+        return self.positions_mm[-1]
+
+    def curvature_at(self, s_mm: np.ndarray) -> np.ndarray:
+        """w at arclengths ``s_mm`` (linear interpolation; 0 outside the tissue, s < 0)."""
+        return _curvature_at(self.s_mm, self.curvature, s_mm)
+
+
+def _extrapolated_cut(depths: list, points: list, t0: np.ndarray, new_s: np.ndarray) -> np.ndarray:
+    """Where the tip will cut the tissue at depths ``new_s``: the cut path continued by the parabola through
+    its last three points (the guide's axis t0 before the first cut), shape (len(new_s), 3)."""
+    if len(depths) == 1:
+        return points[0] + np.outer(new_s - depths[0], t0)
+    if len(depths) == 2:  # the tangent at the insertion point is the guide's: a parabola through 2 points and t0
+        (d0, d1), (p0, p1) = depths, points
+        h = d1 - d0
+        a = (p1 - p0 - h * t0) / h**2
+        x = new_s - d0
+        return p0 + np.outer(x, t0) + np.outer(x**2, a)
+    d = np.asarray(depths[-3:], float)
+    p = np.asarray(points[-3:], float)
+    # Lagrange basis of the three last depths, evaluated at the new depths
+    basis = np.empty((new_s.size, 3))
+    for i in range(3):
+        others = [d[j] for j in range(3) if j != i]
+        basis[:, i] = (new_s - others[0]) * (new_s - others[1]) / ((d[i] - others[0]) * (d[i] - others[1]))
+    return basis @ p
+
+
+def _cut_rest_path(segments: list, swing_mm: float, spacing_mm: float = 0.25) -> RestPath:
+    """The cut path as a :class:`RestPath`: each segment (depths, points, start tangent) a cubic spline
+    leaving its first point along its tangent, sampled every ``spacing_mm`` (so that the polyline's chords
+    are 4e-6 mm off the spline at the paths' curvatures, whatever the insertion step); where a rotation
+    swung the tip, the next segment starts ``swing_mm`` further on (the anchors ramp across)."""
+    from scipy.interpolate import CubicSpline
+
+    s_parts, p_parts, t_parts = [], [], []
+    for i, (depths, points, t_start) in enumerate(segments):
+        d = np.asarray(depths, float)
+        p = np.asarray(points, float)
+        if d.size == 1:
+            continue
+        if d.size == 2:  # one step: straight along its tangent (no curvature known yet)
+            spline = CubicSpline(d, p, axis=0, bc_type=((1, t_start), (2, np.zeros(3))))
+        else:
+            spline = CubicSpline(d, p, axis=0, bc_type=((1, t_start), "not-a-knot"))
+        start = d[0] + (swing_mm if i > 0 else 0.0)
+        if start >= d[-1]:
+            start = 0.5 * (d[0] + d[-1])
+        s = np.linspace(start, d[-1], max(2, int(math.ceil((d[-1] - start) / spacing_mm)) + 1))
+        if s_parts and s[0] <= s_parts[-1][-1]:  # the previous segment ends at this one's start depth
+            s_parts[-1], p_parts[-1], t_parts[-1] = s_parts[-1][:-1], p_parts[-1][:-1], t_parts[-1][:-1]
+        tan = spline(s, 1)
+        s_parts.append(s)
+        p_parts.append(spline(s))
+        t_parts.append(tan / np.linalg.norm(tan, axis=1)[:, None])
+    return RestPath(np.concatenate(s_parts), np.concatenate(p_parts), np.concatenate(t_parts))
+
+
+class _TurnedBy:
+    """The needle turned by ``angle_rad`` before the tissue, as :func:`solve_rod` reads rotations.
+
+    Model D has no distributed load, so each step's rod needs only the bevel's current orientation: the
+    base frame ``Rot_x(theta0) Rot_z(alpha)`` and, at the tip, the bevel's own body direction (an event at
+    depth -inf: the blending of :func:`solve_rod` is then exactly 1).
+    """
+
+    def __init__(self, angle_rad: float) -> None:
+        self.depths_mm = np.array([-np.inf])
+        self.angles_rad = np.array([float(angle_rad)])
+
+    def __len__(self) -> int:
+        return 1
+
+    def angle_at(self, s_mm) -> float:
+        return float(self.angles_rad[0])
+
+
+def solve_incremental_rod(stiffness: Sequence[float], depth_mm: float, foundation_n_per_mm2: Sequence[float],
+                          bevel_force_n: Sequence[float], tissue: Tissue | None = None,
+                          insertion: Insertion | None = None, *, field: TissueField | None = None,
+                          bevel_moment_nmm: Sequence[float] | None = None, rotations=None, step_mm: float = 2.0,
+                          swing_mm: float = 2.0, ds_mm: float = 0.25, tol: float = 1e-6) -> IncrementalRodSimulation:
+    """Truth model D: a Kirchhoff rod inserted step by step into heterogeneous tissue that holds the path it cut.
+
+    The needle advances by ``step_mm`` at a time. At each depth L_j the inserted part is the
+    geometrically exact rod of :func:`solve_rod` (inextensible, unshearable, clamped at the insertion
+    point with ``R(0) = Rot_x(theta0) Rot_z(alpha(L_j))``, free at the tip, any deflection), loaded by
+
+    * springs (a Winkler foundation, N/mm^2) that pull the shaft at arclength s towards the point the
+      tip cut at depth s, laterally to the cut path: the tissue remembers where the needle went (as in
+      the virtual-springs model C, :func:`solve_springs`, but geometrically exact);
+    * the bevel force F (N) at the tip, normal to the needle, towards the bevel side turned by the bevel
+      angle and the rotations so far;
+    * optionally the bevel's moment M (N mm) at the tip (the pressure on the bevel face does not act
+      through the needle's axis), bending towards the bevel side: the tip keeps a curvature M / EI;
+
+    each the value of the layer (slab in z) times the tissue's variation ``field(z)`` (springs at the
+    shaft's z, F and M at the tip's): real tissue is not homogeneous. ``insertion.load_scale``
+    multiplies F and M of each layer (trial-to-trial variation); the springs stay. There is no
+    distributed load.
+
+    The cut path is the tip's position at each depth, ``c(L_j) = r_j(L_j)``, and becomes the rest path
+    (:class:`RestPath`, parametrized by depth) of every later step. The tissue a step cuts, L_{j-1} < s
+    <= L_j, is anchored on the cut path continued by the parabola through its last three points (a
+    predictor; the tip then settles where its forces balance, which is the next point of the path):
+    the rest path's error is O(h^3) per step and the insertion converges at second order in the step
+    (tested). Each step is a boundary-value problem solved by collocation from the rest path.
+
+    Parameters
+    ----------
+    stiffness : sequence of 3 floats
+        [EI, EI, GJ] (N mm^2).
+    depth_mm : float
+        Final insertion depth L (mm).
+    foundation_n_per_mm2 : sequence of float
+        Spring stiffness k per tissue layer (N/mm^2), e.g. :func:`winkler_modulus` of the layer.
+    bevel_force_n : sequence of float
+        Bevel force F per tissue layer (N).
+    tissue : Tissue, optional
+        Layer boundaries (slabs in z), their blending width and the name; None: one layer. Its loads are
+        not used (they are model A's).
+    insertion : Insertion, optional
+        theta0, bevel angle phi, per-layer scale of F and M.
+    field : TissueField, optional
+        The tissue's variation along z (default: homogeneous).
+    bevel_moment_nmm : sequence of float, optional
+        The bevel's moment M per tissue layer (N mm); default none.
+    rotations : needleshape.tissue.Rotations, optional
+        Needle rotations during the insertion: they turn the bevel force and moment (a 180 deg turn
+        flips them); the cut path stays where it was cut.
+    step_mm : float
+        Nominal insertion step (mm); the depth is divided into equal steps no longer than it.
+    ds_mm, tol : float
+        Output grid spacing (mm) and collocation tolerance of each solve (:func:`solve_rod`).
+
+    Returns
+    -------
+    IncrementalRodSimulation
+
+    Raises
+    ------
+    NeedleShapeError
+        On bad input, or if a step's rod does not converge.
+    """
+    if not (math.isfinite(depth_mm) and depth_mm > 0):
+        raise NeedleShapeError(f"simulation: insertion depth must be > 0 mm, got {depth_mm!r}")
+    if not (math.isfinite(step_mm) and step_mm > 0 and math.isfinite(swing_mm) and swing_mm > 0):
+        raise NeedleShapeError(f"simulation: insertion step and swing length must be > 0 mm, got {step_mm!r}, {swing_mm!r}")
+    b = np.asarray(stiffness, float).reshape(3)
+    if not (np.all(np.isfinite(b)) and np.all(b > 0)):
+        raise NeedleShapeError(f"simulation: stiffness must be positive, got {b.tolist()}")
+    ins = insertion or Insertion()
+    n_layers = 1 if tissue is None else len(tissue.layers)
+    k_layer = np.asarray(foundation_n_per_mm2, float).reshape(-1)
+    f_layer = np.asarray(bevel_force_n, float).reshape(-1)
+    m_layer = np.zeros(n_layers) if bevel_moment_nmm is None else np.asarray(bevel_moment_nmm, float).reshape(-1)
+    for what, v in (("spring stiffness", k_layer), ("bevel force", f_layer), ("bevel moment", m_layer)):
+        if v.size != n_layers or not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise NeedleShapeError(f"simulation: need {n_layers} finite, non-negative {what}(s), got {v.tolist()}")
+    scale = np.broadcast_to(np.asarray(ins.load_scale, float), (n_layers,))
+    if not (np.all(np.isfinite(scale)) and np.all(scale >= 0)):
+        raise NeedleShapeError(f"simulation: load scales must be finite and >= 0, got {scale.tolist()}")
+    field = TissueField.uniform() if field is None else field
+    if not isinstance(field, TissueField):
+        raise NeedleShapeError(f"simulation: field must be a TissueField, got {type(field).__name__}")
+    # the rod's tissue: D's springs and scaled bevel force per layer, no distributed load
+    names = [f"layer{i + 1}" for i in range(n_layers)] if tissue is None else [x.name for x in tissue.layers]
+    thick = [math.inf] if tissue is None else [x.thickness_mm for x in tissue.layers]
+    rod_tissue = Tissue("none" if tissue is None else tissue.name,
+                        tuple(TissueLayer(nm, th, 0.0, float(k), float(f * sc), 0.0, 0.0)
+                              for nm, th, k, f, sc in zip(names, thick, k_layer, f_layer, scale)),
+                        load_variability=0.0, bevel_angle_std_deg=0.0,
+                        transition_mm=0.5 if tissue is None else tissue.transition_mm)
+    rod_ins = Insertion(theta0_rad=ins.theta0_rad, bevel_angle_rad=ins.bevel_angle_rad, load_scale=np.ones(n_layers))
+    m_scaled = m_layer * scale
+    phi = ins.bevel_angle_rad
+    bevel_dir = np.array([math.cos(phi), -math.sin(phi), 0.0])  # body curvature towards the bevel side (conventions)
+    length = float(depth_mm)
+    has_rot = rotations is not None and len(rotations) > 0
+    ev_d = np.asarray(rotations.depths_mm, float) if has_rot else np.zeros(0)
+    ev_a = np.asarray(rotations.angles_rad, float) if has_rot else np.zeros(0)
+    # the stops: equal steps no longer than step_mm between the rotations (each rotation is made at a stop)
+    breaks = sorted({float(d) for d in ev_d if 0.0 < d < length}) + [length]
+    stops, prev = [], 0.0
+    for end in breaks:
+        n = max(1, int(math.ceil((end - prev) / step_mm - 1e-9)))
+        stops += [prev + (end - prev) * i / n for i in range(1, n)] + [end]
+        prev = end
+    t0 = rot_x(ins.theta0_rad)[:, 2]
+    segments = [([0.0], [np.zeros(3)], t0)]  # the cut path: (depths, tip positions, start tangent) per segment
+    cut_d, cut_p = [0.0], [np.zeros(3)]
+
+    def solve_at(lj: float, turn: float, pred_z: float):
+        tip_m = np.zeros(3)
+        if np.any(m_scaled > 0):
+            # the moment's layer and tissue: where the tip is (predicted to be)
+            m = _smooth_layers(rod_tissue, m_scaled, np.array([pred_z]))[0] if tissue is not None else m_scaled[0]
+            tip_m = float(m * field.at(pred_z)) * bevel_dir
+        rest = _cut_rest_path(segments, swing_mm)
+        return solve_rod(b, lj, rod_tissue, rod_ins, tip_moment_body_nmm=tip_m,
+                         rotations=_TurnedBy(turn) if turn != 0.0 else None, rest_path=rest, field=field,
+                         ds_mm=ds_mm if lj == length else max(ds_mm, 1.0), tol=tol)
+
+    sim = None
+    for lj in stops:
+        depths, points, t_start = segments[-1]
+        pred = _extrapolated_cut(depths, points, t_start, np.array([lj]))[0]
+        segments[-1] = (depths + [lj], points + [pred], t_start)
+        before = float(ev_a[ev_d < lj].sum())  # the turns made before the tip reached lj
+        sim = solve_at(lj, before, float(pred[2]))
+        segments[-1][1][-1] = np.array(sim.tip_mm, float)
+        cut_d.append(lj)
+        cut_p.append(np.array(sim.tip_mm, float))
+        after = float(ev_a[ev_d <= lj].sum())
+        if np.any(ev_d == lj) and after != before:
+            # a rotation at this depth: the needle turns in place, the bevel's load turns with it and the tip
+            # swings to its new equilibrium against the tissue already cut; what it cuts next starts there
+            sim = solve_at(lj, after, float(sim.tip_mm[2]))
+            segments.append(([lj], [np.array(sim.tip_mm, float)], np.array(sim.frames[-1][:, 2], float)))
+            cut_d.append(lj)
+            cut_p.append(np.array(sim.tip_mm, float))
+    return IncrementalRodSimulation(
+        depth_mm=length, s_mm=sim.s_mm, positions_mm=sim.positions_mm, frames=sim.frames, curvature=sim.curvature,
+        force_n=sim.force_n, moment_nmm=sim.moment_nmm, theta0_rad=float(ins.theta0_rad),
+        tissue=rod_tissue.name, nodes=sim.nodes, cut_depth_mm=np.asarray(cut_d), cut_path_mm=np.asarray(cut_p),
+        field=field, steps=len(stops))
