@@ -41,6 +41,11 @@ needle rotations during the insertion and a foundation towards a path already cu
 A third, :func:`solve_springs` (truth model C), is the virtual-springs model: a small-deflection beam
 inserted step by step into springs anchored on the path its tip cut, loaded by a bevel force at the
 tip (elastic and history dependent, free tip).
+
+A fourth, :func:`solve_incremental_rod` (truth model D), inserts the geometrically exact rod above
+step by step into tissue that holds the path its tip cut (springs of :func:`winkler_modulus` anchored
+on it, the bevel's force or moment at the tip) and whose properties vary randomly along the depth
+(:class:`TissueField`): large deflection, memory and heterogeneous tissue together.
 """
 
 from __future__ import annotations
@@ -1526,14 +1531,16 @@ class IncrementalRodSimulation:
     ----------
     depth_mm, s_mm, positions_mm, frames, curvature, force_n, moment_nmm, theta0_rad, tissue, nodes
         As in :class:`RodSimulation`, at the final depth.
-    cut_depth_mm : ndarray, shape (steps + 1,)
-        Depths at which the insertion stopped, 0..L (mm).
-    cut_path_mm : ndarray, shape (steps + 1, 3)
+    cut_depth_mm : ndarray, shape (M,)
+        Depths at which the insertion stopped, 0..L (mm); a rotation's depth appears twice (before and
+        after the swing), so M = steps + 1 + the rotations made.
+    cut_path_mm : ndarray, shape (M, 3)
         Where the tip was at each of them: the path it cut, where the tissue's springs are anchored
         (insertion frame, mm).
     field : TissueField
         The tissue's variation along z.
     steps : int
+        Insertion steps (rod solves but for the swings).
     """
 
     depth_mm: float
@@ -1658,9 +1665,16 @@ def solve_incremental_rod(stiffness: Sequence[float], depth_mm: float, foundatio
     The cut path is the tip's position at each depth, ``c(L_j) = r_j(L_j)``, and becomes the rest path
     (:class:`RestPath`, parametrized by depth) of every later step. The tissue a step cuts, L_{j-1} < s
     <= L_j, is anchored on the cut path continued by the parabola through its last three points (a
-    predictor; the tip then settles where its forces balance, which is the next point of the path):
-    the rest path's error is O(h^3) per step and the insertion converges at second order in the step
-    (tested). Each step is a boundary-value problem solved by collocation from the rest path.
+    predictor; the tip then settles where its forces balance, which is the next point of the path).
+    The cut path between its points is a cubic spline leaving the insertion point along the guide.
+    The insertion converges fast in the step (observed order 4, tested). Each step is a
+    boundary-value problem solved by collocation from the rest path.
+
+    A rotation is made at a stop (the steps are set so that each rotation depth is one): the needle
+    turns in place, the bevel's force and moment turn with it, and the tip swings to its new
+    equilibrium against the tissue already cut, whose anchors stay. The cut path then starts again from
+    the swung tip (the anchors ramp across the swing over ``swing_mm``): the tissue cut before the turn
+    keeps the shape it was cut in.
 
     Parameters
     ----------
@@ -1685,7 +1699,10 @@ def solve_incremental_rod(stiffness: Sequence[float], depth_mm: float, foundatio
         Needle rotations during the insertion: they turn the bevel force and moment (a 180 deg turn
         flips them); the cut path stays where it was cut.
     step_mm : float
-        Nominal insertion step (mm); the depth is divided into equal steps no longer than it.
+        Nominal insertion step (mm); the depth between rotations is divided into equal steps no
+        longer than it.
+    swing_mm : float
+        Length over which the anchors ramp from the cut path before a rotation to the one after (mm).
     ds_mm, tol : float
         Output grid spacing (mm) and collocation tolerance of each solve (:func:`solve_rod`).
 
