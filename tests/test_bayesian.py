@@ -267,7 +267,7 @@ def test_error_bar_counts_a_turned_uninstrumented_base():
     turned = tissue.Rotations.from_degrees([(turn, 180.0)])
     res = bz.bayesian_shape(n, y, L, rotations=turned, **kw)
     sigma = f * kappa * (L * s_b - 0.5 * s_b**2)
-    expected = bz.ERROR_BAR_SCALE * math.sqrt(-2.0 * math.log(0.05)) * sigma  # chi-square, 2 dof
+    expected = bz.ERROR_BAR_MODEL_SCALE * math.sqrt(-2.0 * math.log(0.05)) * sigma  # chi-square, 2 dof
     assert res.tip_radius95_mm == pytest.approx(expected, rel=0.01)
     # nothing turned, or a turn beyond the readings' reach of the base: no such term
     plain = bz.bayesian_shape(n, y, L, **kw)

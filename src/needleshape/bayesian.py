@@ -54,8 +54,8 @@ Model
     turned, the regimes that do not follow rotations add the base cut before the turn that no AA
     reads: it may bend either way (``Prior.error_bar_turned_base``).
 
-The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_SCALE`) were set on the accuracy
-harness's training cases (seed 100) of its three truth models; the tables of docs/accuracy.md are
+The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_MODEL_SCALE`, :data:`ERROR_BAR_SPREAD`)
+were set on the accuracy harness's training cases (seed 100) of its three truth models; the tables of docs/accuracy.md are
 other cases (seed 0), and say which truth model was held out when.
 """
 
@@ -172,6 +172,7 @@ class Prior:
     relative: bool = False
     error_bar_residual_per_mm: float | None = None
     error_bar_turned_base: float = 0.0
+    error_bar_physical: float = 1.0
 
     def __post_init__(self) -> None:
         if self.error_bar_residual_per_mm is not None:
@@ -225,18 +226,20 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
     Prior("layered path", arc_per_mm=0.56, segment_arc_per_mm=0.3, force_per_mm=0.007, load_per_mm=0.18,
           needs_layers=True, error_bar_residual_per_mm=0.05, error_bar_turned_base=TURNED_BASE, **_SHAPE),
     Prior("free", arc_per_mm=4.7, force_per_mm=4.7, load_per_mm=4.7, weight=0.47, perpendicular=0.25,
-          residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0),
+          residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0,
+          error_bar_physical=0.3),
 )
 #: The measurement model's calibration error when neither the caller nor the needle file states one:
 #: the stated figures of a groove jig like the paper's (:class:`needleshape.needle.CalibrationError`).
 DEFAULT_CALIBRATION_ERROR = CalibrationError()
-#: Multiplies the 95 % radius (set with the regimes' error-bar residuals on the training cases).
-ERROR_BAR_SCALE = 1.35
 #: Correlation length (mm) of the error bar's residual: model-form error is smooth over the shaft,
 #: and largest where no AA is (the base of a deep insertion).
 ERROR_BAR_RESIDUAL_LENGTH_MM = 30.0
 #: Multiplies the spread between the regimes' tips in the error bar (1: the mixture's own covariance).
-ERROR_BAR_SPREAD = 1.4
+ERROR_BAR_SPREAD = 1.7
+#: Multiplies the model-form part of the tip's std (the regimes' residuals, their spread, the turned
+#: base); the readings' own error (noise and the stated calibration error) is taken as stated.
+ERROR_BAR_MODEL_SCALE = 1.5
 
 
 # ------------------------------------------------------------------------------------------ basis
@@ -381,6 +384,7 @@ class _Setup:
     theta0_rad: float
     turned_base_mm: float  # the turned, uninstrumented base is [0, turned_base_mm] (0: none)
     blind: np.ndarray  # (K,): error_bar_turned_base^2 per regime
+    bar_phys: np.ndarray  # (K,): error_bar_physical^2 per regime
     fixed: dict = field(default_factory=dict)  # the ShapeResult fields every sample of this set-up shares
 
 
@@ -446,7 +450,8 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                   np.ascontiguousarray(grid.phi[:, 1]),
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
                   math.radians(theta0_deg), _turned_base(rotations, aa_s, half),
-                  np.array([p.error_bar_turned_base**2 for p in prior]))
+                  np.array([p.error_bar_turned_base**2 for p in prior]),
+                  np.array([p.error_bar_physical**2 for p in prior]))
 
 
 def _turned_base(rotations, aa_s: np.ndarray, half_grating_mm: float) -> float:
@@ -590,7 +595,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
                   log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi_ax, phi_nodes, h, n_steps, b,
-                  r0, axes, blind, turned_base_mm):
+                  r0, axes, blind, turned_base_mm, model2, bar_phys):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture.
 
     The regimes' weights and means are the shape's; within each regime the covariance is that of
@@ -633,8 +638,8 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     for k in range(k_n):
         if wts[k] < 1e-6:
             continue
-        pk = phys[k]
-        vb = res_bar2[k] * pk + res_rel2[k] * ymax * ymax
+        vb = res_bar2[k] * phys[k] + res_rel2[k] * ymax * ymax
+        pk = phys[k] * bar_phys[k]
         for a in range(m2):
             for c in range(m2):
                 s[a, c] = pk * apa_phys[k, a, c] + vb * apa_res_bar[k, a, c] + meas[a, c]
@@ -651,6 +656,7 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                     acc += jac[r, p] * (pk * c_phys[k, p, q] + vb * c_res_bar[k, p, q])
                 jc[r, q] = acc
         half = _chol_solve_lower(chol, jpa)
+        z = _chol_solve_upper(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
         d = np.zeros(3)
         for r in range(3):
             for p in range(p_n):
@@ -662,7 +668,15 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                     v += jc[r, q] * jac[t, q]
                 for a in range(m2):
                     v -= half[a, r] * half[a, t]
-                cov[r, t] += wts[k] * (v + spread2 * d[r] * d[t])
+                # of which the readings' own error (noise, calibration) G M G^T; the rest, (I - G A) Sigma0
+                # (I - G A)^T, and the spread are the model-form part, which the error bar scales
+                vm = 0.0
+                for a in range(m2):
+                    acc = 0.0
+                    for c in range(m2):
+                        acc += meas[a, c] * z[c, t]
+                    vm += z[a, r] * acc
+                cov[r, t] += wts[k] * (vm + model2 * (v - vm + spread2 * d[r] * d[t]))
     # the turned, uninstrumented base, for the regimes that do not follow the rotations: a constant
     # curvature over [0, turned_base_mm] about either bending axis turns the rest of the shaft about r(s)
     n_base = min(int(turned_base_mm / h), pos.shape[0] - 1)
@@ -670,7 +684,7 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     for k in range(k_n):
         bw += wts[k] * blind[k]
     if n_base > 0 and bw > 0.0:
-        scale = bw * ymax * ymax
+        scale = model2 * bw * ymax * ymax
         for a in range(2):
             g = np.zeros(3)
             for i in range(n_base):
@@ -714,11 +728,12 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                                                   setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
                                                   ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
                                                   g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
-                                                  setup.blind, setup.turned_base_mm)
+                                                  setup.blind, setup.turned_base_mm, ERROR_BAR_MODEL_SCALE**2,
+                                                  setup.bar_phys)
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
-    radius = ERROR_BAR_SCALE * float(radius_kernel(cov, *_radius_args()))
+    radius = float(radius_kernel(cov, *_radius_args()))
     r = setup.a @ mean - y.reshape(-1)
     msg = MESSAGE + (f"; {note}" if note else "")
     if not setup.fixed:
