@@ -145,6 +145,10 @@ class Prior:
         the turned, uninstrumented base (the shaft cut before the last rotation, short of the
         deepest AA inserted), relative to the largest reading, constant over that stretch about
         either bending axis. The regime says nothing about which way that stretch bends.
+    error_bar_physical : float
+        Multiplies the std of the regime's physical terms in the error bar (1: as in the shape). A
+        catch-all regime has a broad prior so that its mean is not biased, which overstates how
+        uncertain the shaft is.
     relative : bool
         The ``*_per_mm`` figures are multiples of the largest curvature read (at least
         :data:`RELATIVE_FLOOR_PER_MM`), not 1/mm: the prior takes the readings' scale, so that the
@@ -180,7 +184,7 @@ class Prior:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EstimationError(f"prior: error_bar_residual_per_mm must be a finite number >= 0 or None, got {v!r}")
         for k in ("arc_per_mm", "cut_arc_per_mm", "segment_arc_per_mm", "free_tip_per_mm", "weight", "force_per_mm", "load_per_mm", "perpendicular", "residual_per_mm", "residual_relative",
-                  "residual_length_mm", "error_bar_turned_base"):
+                  "residual_length_mm", "error_bar_turned_base", "error_bar_physical"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EstimationError(f"prior: {k} must be a finite number >= 0, got {v!r}")
