@@ -122,8 +122,8 @@ INCREMENTAL_CHANNEL_MODULUS_N_PER_MM2 = 0.06
 #: deviation and its correlation length uniformly from these ranges.
 INCREMENTAL_FIELD_STD = (0.2, 0.4)
 INCREMENTAL_FIELD_CORRELATION_MM = (10.0, 30.0)
-#: Model D's insertion step (mm; the tip moves by 2e-4 mm between 6 and 3 mm steps at 120 mm) and the collocation
-#: tolerance of its rod (1e-5: 3e-6 mm from 1e-6 on an S-shape, at two thirds of the cost).
+#: Model D's insertion step (mm; at 120 mm the tip moves by 2e-5 mm from 4 to 3 mm steps, 2e-4 mm from 6) and
+#: the collocation tolerance of its rod (1e-5: 3e-6 mm from 1e-6 on an S-shape, at two thirds of the cost).
 INCREMENTAL_STEP_MM = 4.0
 INCREMENTAL_TOL = 1e-5
 #: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
