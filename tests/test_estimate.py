@@ -1,3 +1,5 @@
+import types
+
 import numpy as np
 import pytest
 
@@ -237,3 +239,65 @@ def test_uncertainty_needs_a_fit_or_a_sigma(needle_0004):
     assert np.all(np.isfinite(res.uncertainty(sigma_per_mm=1e-5).tip_std_mm))
     with pytest.raises(EstimationError, match="fits nothing"):
         interpolation_shape(needle_0004, k, 40.0).uncertainty()
+
+
+def _lapack_solve(a, g, out):
+    out[:] = np.linalg.solve(a, -g)
+
+
+def _python(fn, **names):
+    """The Python source of compiled ``fn`` as a plain function, with some of its globals replaced."""
+    py = fn.py_func
+    return types.FunctionType(py.__code__, {**py.__globals__, **names}, py.__name__, py.__defaults__)
+
+
+def test_fit_matches_the_lapack_path(needle_0004):
+    # The compiled fit solves its damped normal equations with estimate._solve_small (LU with
+    # partial pivoting written out). The path before it, np.linalg.solve (LAPACK), is run here as
+    # plain Python: the same fit from every kernel's Python source (the same IEEE operations as the
+    # compiled code, which fuses no multiply-adds) with LAPACK's solve. They differ in rounding only,
+    # and must agree to 1e-12 relative with the same iteration counts, for 4 and 3 free parameters.
+    inner = _python(rod._curvature_and_jacobian, _f_stage=_python(rod._f_stage), _w0_scalars=_python(rod._w0_scalars),
+                    _hermite=_python(rod._hermite))
+    rod_py = types.SimpleNamespace(curvature_and_jacobian=_python(rod.curvature_and_jacobian, _curvature_and_jacobian=inner))
+    lm = _python(estimate._lm_into, residual_jacobian=_python(estimate.residual_jacobian, rod=rod_py),
+                 _solve_small=_lapack_solve)
+    rng = np.random.default_rng(5)
+    for depth, kappa_c in ((90.0, None), (120.0, None), (60.0, 0.0015)):
+        setup = estimate._setup(needle_0004, depth, ds_mm=0.5, fit_ds_mm=estimate.FIT_DS_MM, intrinsic=None,
+                                weights=None, bounds=None, kappa_c=kappa_c, theta0_deg=0.0)
+        x0 = np.array([0.0018, 0.0006, 0.0, 0.0017])
+        for _ in range(4):
+            k = measured(needle_0004, np.array([0.0021, 0.0008, 0.0004, 0.0019]), depth)
+            k += 1e-5 * rng.standard_normal(k.shape)
+            fit = estimate.estimate_shape(needle_0004, k, depth, x0=x0, kappa_c=kappa_c)
+            meas = np.ascontiguousarray(k[setup.order])
+            n, m2 = x0.size, 2 * setup.order.size
+            x, r, jac, pred = np.empty(n), np.empty(m2), np.empty((m2, n)), np.empty(m2)
+            cost, it, status = lm(
+                x0, setup.free, setup.lo, setup.hi, 0.0, setup.grid.phi, setup.grid.h, setup.grid.n_steps,
+                setup.stiffness, setup.step, setup.theta, setup.phi_sens, meas, setup.sqrtw, 100, estimate.XTOL,
+                estimate.FTOL, False, *estimate._NO_CACHE, x, r, jac, pred)
+            assert (it, status == 1) == (fit.iterations, fit.converged)
+            np.testing.assert_allclose(fit.eta, x, rtol=1e-12, atol=0)
+            np.testing.assert_allclose(fit.residuals, r, rtol=1e-9, atol=1e-12 * np.abs(k).max())
+            assert fit.cost == pytest.approx(cost, rel=1e-9, abs=1e-30)
+            x0 = fit.eta
+
+
+def test_small_solver_agrees_with_lapack():
+    # the damped normal equations of the fit: J^T J + lam diag + 1e-30, conditioning up to ~1e12
+    rng = np.random.default_rng(2)
+    for n in (1, 2, 3, 4, 7):
+        for scale in (1.0, 1e-3, 1e3):
+            j = rng.standard_normal((2 * n + 2, n)) * np.logspace(0, -6 * (n > 1), n) * scale
+            a = j.T @ j
+            a[np.diag_indices(n)] *= 1.0 + 1e-6
+            a[np.diag_indices(n)] += 1e-30
+            g = rng.standard_normal(n)
+            out = np.empty(n)
+            estimate._solve_small(a.copy(), g, out)
+            np.testing.assert_allclose(out, np.linalg.solve(a, -g), rtol=1e-12 * np.linalg.cond(a), atol=0)
+    out = np.empty(2)
+    estimate._solve_small(np.zeros((2, 2)), np.ones(2), out)  # singular: no step, not an exception
+    assert np.isnan(out).all()

@@ -285,6 +285,53 @@ def _lm(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, ph
 
 
 @njit(cache=True, inline="always")
+def _solve_small(a, g, out):
+    """out = solve(a, -g) for the fit's small (n <= ~10) damped normal equations, overwriting a.
+
+    LU with partial pivoting, as LAPACK's getrf/getrs, written out: a LAPACK call from compiled
+    code costs ~0.6 us of copies and checks per solve, three solves per warm-started sample. The
+    results agree with LAPACK's to rounding (OpenBLAS sums in another order, with fused
+    multiply-adds), ~1e-16 relative in eta (tests/test_estimate.py pins the fit against the
+    LAPACK path). A zero pivot (the damping keeps the matrix regular; not seen in practice) gives
+    a NaN step, which the fit rejects: it ends unconverged instead of raising.
+    """
+    n = g.size
+    for i in range(n):
+        out[i] = -g[i]
+    for c in range(n):
+        p = c
+        best = abs(a[c, c])
+        for i in range(c + 1, n):
+            v = abs(a[i, c])
+            if v > best:
+                best = v
+                p = i
+        if p != c:
+            for j in range(n):
+                t = a[c, j]
+                a[c, j] = a[p, j]
+                a[p, j] = t
+            t = out[c]
+            out[c] = out[p]
+            out[p] = t
+        piv = a[c, c]
+        if piv == 0.0:
+            for i in range(n):
+                out[i] = math.nan
+            return
+        for i in range(c + 1, n):
+            f = a[i, c] / piv
+            for j in range(c + 1, n):
+                a[i, j] -= f * a[c, j]
+            out[i] -= f * out[c]
+    for i in range(n - 1, -1, -1):
+        acc = out[i]
+        for j in range(i + 1, n):
+            acc -= a[i, j] * out[j]
+        out[i] = acc / a[i, i]
+
+
+@njit(cache=True, inline="always")
 def _lm_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_theta, phi_sens, meas, sqrtw,
              max_iter, xtol, ftol, use_cache, pred_cache, jac_cache, x, r, jac, pred):
     """Bounded Levenberg-Marquardt into ``x`` (3+P,), ``r`` (2m,), ``jac`` (2m, 3+P) and ``pred`` (2m,):
@@ -318,6 +365,7 @@ def _lm_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_thet
     a = np.empty((nf, nf))
     am = np.empty((nf, nf))
     g = np.empty(nf)
+    step = np.empty(nf)
     it = 0
     status = 0
     while it < max_iter:
@@ -343,7 +391,7 @@ def _lm_into(x0, free, lo, hi, prior_w, phi, h, n_steps, b, sens_step, sens_thet
                     am[i, j] = a[i, j]
             for i in range(nf):
                 am[i, i] += lam * a[i, i] + 1e-30
-            step = np.linalg.solve(am, -g)
+            _solve_small(am, g, step)
             sn2 = 0.0
             xs2 = 0.0
             for i in range(nf):
