@@ -1,4 +1,4 @@
-"""The accuracy harness: families on the four truth models, model B against closed forms, the table."""
+"""The accuracy harness: families on the five truth models, model B against closed forms, the table."""
 
 import math
 import types
@@ -22,7 +22,7 @@ def one_of_each():
 
 
 def test_every_family_draws_on_every_truth_model(one_of_each):
-    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D"]  # D appended last: A, B and C keep their streams
+    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D", "E"]  # D, then E appended last: the others keep their streams
     assert set(acc.families()) == set(acc.FAMILIES)
     for (f, t), c in one_of_each.items():
         fam = acc.FAMILIES[f]
@@ -52,18 +52,19 @@ def test_every_family_draws_on_every_truth_model(one_of_each):
 
 def test_each_truth_model_has_its_own_random_stream_and_a_and_b_kept_theirs():
     # A's and B's cases are drawn from the streams they had before model C existed, [seed, family, 0 | 1,
-    # index], and C's from the one it had before D: the calibration drawn first from a case's stream is
+    # index], C's from the one it had before D, D's from the one it had before E: the calibration drawn first from a case's stream is
     # that stream's, and the streams differ
     fam_id = list(acc.FAMILIES).index("paper-90")
     physical = acc._physical_needle("paper")
     drawn = {t: acc.draw_case("paper-90", t, index=1, seed=4) for t in acc.TRUTH_MODELS}
-    for number, t in enumerate("ABCD"):
+    for number, t in enumerate("ABCDE"):
         expected = sm.miscalibrate(physical, np.random.default_rng([4, fam_id, number, 1]), acc.CALIBRATION)
         assert np.array_equal(drawn[t].needle.calibration, expected.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["A"].needle.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["B"].needle.calibration)
     assert not np.array_equal(drawn["D"].needle.calibration, drawn["C"].needle.calibration)
-    # drawing C and D in between changes nothing of A (no shared state)
+    assert not np.array_equal(drawn["E"].needle.calibration, drawn["D"].needle.calibration)
+    # drawing C, D and E in between changes nothing of A (no shared state)
     again = acc.draw_case("paper-90", "A", index=1, seed=4)
     assert np.array_equal(again.curvatures, drawn["A"].curvatures)
     assert np.array_equal(again.truth.positions_mm, drawn["A"].truth.positions_mm)
@@ -111,6 +112,25 @@ def test_model_d_is_calibrated_to_a_and_its_tissue_varies(monkeypatch):
     flat = acc.draw_case("paper-90", "D", 0, seed=8)
     assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
     assert np.abs(flat.truth.positions_mm - real.truth.positions_mm).max() > 0.05
+
+
+def test_model_e_is_model_bs_path_plus_the_events_of_its_stream(monkeypatch):
+    # without events, E's paper-90 case is the arc of its layer's path curvature (B's, calibrated to A's deflection
+    # at 90 mm): the rod lies on it; the events, drawn from the case's own stream, turn it
+    real = acc.draw_case("paper-90", "E", 2, seed=8)
+    assert np.array_equal(real.truth.positions_mm, acc.draw_case("paper-90", "E", 2, seed=8).truth.positions_mm)
+    monkeypatch.setattr(sm, "random_events", lambda rng, depth, **kw: ())
+    flat = acc.draw_case("paper-90", "E", 2, seed=8)
+    assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
+    kappa = np.hypot(flat.truth.curvature[:, 0], flat.truth.curvature[:, 1])
+    paths = [sm.path_curvature(sm.TISSUES[n].layers[0], STIFF) * flat.truth.load_scale[0] for n in ("soft", "hard")]
+    assert min(abs(kappa.mean() - k) for k in paths) < 1e-6 * kappa.mean() and np.ptp(kappa) < 1e-6 * kappa.mean()
+    assert np.abs(flat.truth.positions_mm - real.truth.positions_mm).max() > 0.05
+    monkeypatch.undo()
+    # the events a case meets are a Poisson process of EVENT_RATE_PER_MM: most 90 mm cases meet some
+    drawn = [acc._solve_events(acc.FAMILIES["paper-90"], STIFF, 90.0, sm.TISSUES["soft"], sm.Insertion(),
+                               None, np.random.default_rng(i)).events for i in range(8)]
+    assert sum(len(d) > 0 for d in drawn) >= 6
 
 
 def test_cases_are_deterministic_and_extend(tmp_path):
@@ -280,13 +300,13 @@ def test_runner_writes_between_markers(tmp_path):
     assert acc.main(["--methods", "nope", "--quiet", "--n", "1"]) == 2
 
 
-def test_the_table_and_the_runner_take_four_truth_models(tmp_path):
+def test_the_table_and_the_runner_take_five_truth_models(tmp_path):
     cases = [c for t in acc.TRUTH_MODELS for f in ("paper-90", "depth-sweep")
              for c in acc.draw_cases(f, t, n=1, seed=0, cache_dir=False)]
     ev = acc.evaluate({"exact": _fake(1.0, 0.0), "off": _fake(1.0, 0.5)}, cases)
     rows = [ln for ln in acc.accuracy_table(ev, default="exact").splitlines() if ln.startswith("| ")][2:]
-    assert [r.split(" | ")[1] for r in rows] == ["A"] * 3 + ["B"] * 3 + ["C"] * 3 + ["D"] * 3  # each with its mean
-    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 4
+    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDE" for _ in range(3)]  # each with its mean
+    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 5
     assert ev.summary("off", truth="C").mean_tip_error_mm == pytest.approx(0.5)
     # the CLI draws model C alone
     out = tmp_path / "c.md"
@@ -303,6 +323,12 @@ def test_the_table_and_the_runner_take_four_truth_models(tmp_path):
                      "--cache", str(tmp_path / "c"), "--methods", "interpolation"]) == 0
     assert "| paper-90 | D | 1 |" in _table(out.read_text())[2]
     assert len(list((tmp_path / "c").glob("*-D-*.npz"))) == 1
+    # and model E alone
+    out = tmp_path / "e.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "two-layers", "--truth", "E", "--quiet",
+                     "--cache", str(tmp_path / "c"), "--methods", "interpolation"]) == 0
+    assert "| two-layers | E | 1 |" in _table(out.read_text())[2]
+    assert len(list((tmp_path / "c").glob("*-E-*.npz"))) == 1
 
 
 def _table(text):
@@ -313,7 +339,7 @@ def test_bad_requests_and_a_broken_cache_file(tmp_path):
     with pytest.raises(NeedleShapeError, match="unknown family"):
         acc.draw_cases("nope", "A", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="truth model"):
-        acc.draw_cases("paper-90", "E", n=1, cache_dir=False)
+        acc.draw_cases("paper-90", "F", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="at least one"):
         acc.draw_cases("paper-90", "A", n=0, cache_dir=False)
     first = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]

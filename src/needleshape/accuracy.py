@@ -1,6 +1,6 @@
-"""Accuracy on held-out simulated insertions: families of insertions, four truth models, a table.
+"""Accuracy on held-out simulated insertions: families of insertions, five truth models, a table.
 
-Every accuracy claim of needleshape is checked here on four truth models that differ in kind
+Every accuracy claim of needleshape is checked here on five truth models that differ in kind
 (``docs/accuracy.md``):
 
 ``"A"``, the Kirchhoff rod (:func:`needleshape.simulate.solve_rod`)
@@ -18,6 +18,11 @@ Every accuracy claim of needleshape is checked here on four truth models that di
     tip cut, loaded by the bevel at the tip, in tissue whose stiffness and bevel load vary randomly along
     the depth (a smooth random field per case that no estimator is told); written after the default
     method was tuned, and held out from its tuning.
+``"E"``, a rod on a cut path with tissue events (:func:`needleshape.simulate.solve_event_rod`)
+    membranes, fascia and stiff inclusions at random depths turn the cutting tip by a few degrees over a
+    millimetre or two, so the path it cut has localized turns; the Kirchhoff rod is held on that path by
+    the tissue's foundation, the bevel's moment at the tip, and its curvature has localized features of
+    either sign around each event; held out while the default method was tuned on A-D (one evaluation).
 
 A :class:`Case` carries what an estimator may use (the needle file with its calibration error,
 the decoded curvatures, the depth, theta0, rotations and tissue model where the family has them,
@@ -71,6 +76,8 @@ TRUTH_MODELS = {
     "C": "virtual springs (a beam inserted step by step into springs anchored on the path its tip cut; bevel force)",
     "D": "incremental Kirchhoff rod in heterogeneous tissue (large deflection, springs on the cut path, bevel force "
          "or moment, tissue varying randomly along the depth)",
+    "E": "rod on a cut path with tissue events (membranes, fascia, inclusions turn the tip at random depths; "
+         "the tissue holds the rod on that path, the bevel's moment at the tip)",
 }
 #: Environment variable naming the cache folder of drawn cases.
 CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
@@ -126,6 +133,12 @@ INCREMENTAL_FIELD_CORRELATION_MM = (10.0, 30.0)
 #: the collocation tolerance of its rod (1e-5: 3e-6 mm from 1e-6 on an S-shape, at two thirds of the cost).
 INCREMENTAL_STEP_MM = 4.0
 INCREMENTAL_TOL = 1e-5
+#: Model E's tissue events (simulate.random_events): a Poisson process of this rate (1/mm) along the depth, each
+#: turning the tip by an angle (deg) and over a length (mm) drawn uniformly from these ranges. E's foundation is
+#: model C's springs (SPRING_FOUNDATION_N_PER_MM2, SPRING_CHANNEL_N_PER_MM2 when path-following).
+EVENT_RATE_PER_MM = 1.0 / 30.0
+EVENT_ANGLE_DEG = (0.5, 3.0)
+EVENT_LENGTH_MM = (1.0, 3.0)
 #: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
 #: (the paper's Table II); the lie-group adapter fits kappa_c, so they only start it.
 _NOMINAL_KAPPA_C = {"soft": 0.0017, "hard": 0.0027}
@@ -146,7 +159,7 @@ class Family:
     depth_mm : (float, float)
         Uniform range of the insertion depth.
     load_scale : float
-        Multiplies the tissue loads (A), the path curvature (B) and the bevel force (C) or the bevel force
+        Multiplies the tissue loads (A), the path curvature (B, E) and the bevel force (C) or the bevel force
         and moment (D).
     noise_pm : float
         Interrogator noise per peak (pm).
@@ -155,7 +168,8 @@ class Family:
         towards the cut arc; in B the bevel's own curvature (:data:`BEVEL_CURVATURE_PER_MM`); in C stiff
         springs (:data:`SPRING_CHANNEL_N_PER_MM2`) and the bevel force that cuts that curvature; in D the
         bevel's moment ``EI kappa_b`` at the tip (no force) in the tissue's own springs, so that the path it
-        cuts has the curvature ``kappa_b`` times the tissue's variation where the tip cut it.
+        cuts has the curvature ``kappa_b`` times the tissue's variation where the tip cut it; in E the cut path
+        of curvature ``kappa_b`` (with its events) in C's stiff springs, and the bevel's moment at the tip.
     rotation : bool
         A 180 deg needle rotation at 35-65 % of the depth (S-shape); the estimator is told it.
     two_layers : bool
@@ -180,7 +194,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("soft-hard", "the paper's soft-hard phantom (boundary at z = 45 mm), L = 90 mm, one-layer fit",
            tissues=("soft-hard",)),
     Family("depth-sweep", "soft or hard, L = 15-150 mm: 1-3 of the paper's AAs inside", depth_mm=(15.0, 150.0)),
-    Family("large-deflection", "3x load (A) / 3x curvature (B) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
+    Family("large-deflection", "3x load (A) / 3x curvature (B, E) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
            tissues=("hard",), depth_mm=(100.0, 120.0), load_scale=3.0),
     Family("noise-5pm", "the paper's setting with 5 pm interrogator noise", noise_pm=5.0),
     Family("four-aa", "the 3CH-4AA-0004 layout (AAs 100, 65, 30, 10 mm from the tip), L = 60-150 mm: 2-4 AAs inside",
@@ -218,7 +232,7 @@ class CaseTruth:
         Grating-averaged true curvature at each AA (what an exact, noiseless sensor reads), 1/mm.
     bevel_angle_deg : float
     load_scale : ndarray
-        Per-layer load (A), curvature (B), bevel force (C) or bevel force and moment (D) scale of the trial.
+        Per-layer load (A), curvature (B, E), bevel force (C) or bevel force and moment (D) scale of the trial.
     """
 
     tip_mm: np.ndarray
@@ -337,6 +351,7 @@ def _source_hash() -> str:
     h.update(repr((sorted(SPRING_FOUNDATION_N_PER_MM2.items()), SPRING_CHANNEL_N_PER_MM2, SPRING_STEP_MM)).encode())
     h.update(repr((sorted(INCREMENTAL_TISSUE_MODULUS_N_PER_MM2.items()), INCREMENTAL_CHANNEL_MODULUS_N_PER_MM2,
                    INCREMENTAL_FIELD_STD, INCREMENTAL_FIELD_CORRELATION_MM, INCREMENTAL_STEP_MM, INCREMENTAL_TOL)).encode())
+    h.update(repr((EVENT_RATE_PER_MM, EVENT_ANGLE_DEG, EVENT_LENGTH_MM)).encode())
     return h.hexdigest()[:12]
 
 
@@ -345,7 +360,7 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     """Draw one case (no cache); see :func:`draw_cases`."""
     fam = _check(family, truth)
     fam_id = list(FAMILIES).index(family)
-    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3
+    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3, E 4
     rng = np.random.default_rng([seed, fam_id, list(TRUTH_MODELS).index(truth), index])
     physical = _physical_needle(fam.needle)
     ref = physical.reference_wavelengths_nm
@@ -380,6 +395,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
         sim = _solve_springs(fam, stiffness, depth, sim_t, ins, rotations)
     elif truth == "D":
         sim = _solve_incremental(fam, physical, depth, sim_t, ins, rotations, rng)
+    elif truth == "E":
+        sim = _solve_events(fam, stiffness, depth, sim_t, ins, rotations, rng)
     else:
         if fam.path_following:
             curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
@@ -442,6 +459,22 @@ def _solve_incremental(fam: Family, physical: Needle, depth: float, sim_t: sm.Ti
                                     rotations=rotations, step_mm=INCREMENTAL_STEP_MM, tol=INCREMENTAL_TOL)
 
 
+def _solve_events(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Tissue, ins: sm.Insertion,
+                  rotations: tm.Rotations | None, rng: np.random.Generator) -> sm.EventRodSimulation:
+    """Model E for one case: tissue events drawn from ``rng``, model C's springs per layer as the foundation, and the
+    bevel's path curvature of model B (the layer's ``path_curvature``, whose arc deflects a 90 mm insertion as far as
+    model A's rod; path-following, :data:`BEVEL_CURVATURE_PER_MM` in C's stiffer channel); rotations turn it."""
+    events = sm.random_events(rng, depth, rate_per_mm=EVENT_RATE_PER_MM, angle_deg=EVENT_ANGLE_DEG,
+                              length_mm=EVENT_LENGTH_MM)
+    if fam.path_following:
+        k = [SPRING_CHANNEL_N_PER_MM2] * len(sim_t.layers)
+        curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
+    else:
+        k = [SPRING_FOUNDATION_N_PER_MM2[layer.name] for layer in sim_t.layers]
+        curv = [sm.path_curvature(layer, stiffness) for layer in sim_t.layers]
+    return sm.solve_event_rod(stiffness, depth, k, curv, sim_t, ins, events=events, rotations=rotations)
+
+
 # ------------------------------------------------------------------------------------------ cache
 def _cache_dir(cache_dir) -> Path | None:
     if cache_dir is False:
@@ -499,7 +532,7 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     ----------
     family : str
         A key of :data:`FAMILIES` (see :func:`families`).
-    truth : {"A", "B", "C", "D"}
+    truth : {"A", "B", "C", "D", "E"}
         The truth model (:data:`TRUTH_MODELS`).
     n : int
     seed : int
