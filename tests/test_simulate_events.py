@@ -195,7 +195,8 @@ def test_bad_input_is_a_clear_error():
             sm.TissueEvent(**kw)
     rng = np.random.default_rng(0)
     for kw in (dict(depth_mm=0.0), dict(depth_mm=math.inf), dict(rate_per_mm=-1.0), dict(angle_deg=(3.0, 1.0)),
-               dict(angle_deg=(1.0, 95.0)), dict(length_mm=(0.0, 1.0)), dict(length_mm=(1.0, math.inf))):
+               dict(angle_deg=(1.0, 95.0)), dict(length_mm=(0.0, 1.0)), dict(length_mm=(1.0, math.inf)),
+               dict(rate_per_mm=1e3), dict(angle_deg=(math.nan, 1.0))):
         with pytest.raises(NeedleShapeError, match="tissue events"):
             sm.random_events(rng, **(dict(depth_mm=90.0) | kw))
     tissue = sm.TISSUES["soft-hard"]

@@ -1878,6 +1878,8 @@ def random_events(rng: np.random.Generator, depth_mm: float, *, rate_per_mm: flo
             and 0 <= lo_a <= hi_a < 90 and 0 < lo_l <= hi_l and math.isfinite(hi_l)):
         raise NeedleShapeError(f"tissue events: need depth > 0, rate >= 0, 0 <= angles < 90 deg and lengths > 0 "
                                f"(ranges low <= high), got {depth_mm!r}, {rate_per_mm!r}, {angle_deg!r}, {length_mm!r}")
+    if rate_per_mm * depth_mm > 1e4:
+        raise NeedleShapeError(f"tissue events: {rate_per_mm * depth_mm:.3g} events expected; at most 1e4")
     n = int(rng.poisson(rate_per_mm * depth_mm))
     depths = np.sort(rng.uniform(0.0, depth_mm, n))
     angles = np.radians(rng.uniform(lo_a, hi_a, n))
