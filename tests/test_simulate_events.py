@@ -39,7 +39,7 @@ def test_one_event_turns_the_path_by_its_angle_about_its_axis():
     # the turn's curvature is a bump of integral angle inside [depth, depth + length] only
     s = np.linspace(0.0, 80.0, 160001)
     mag = np.linalg.norm(ev.curvature(s), axis=1)
-    assert np.trapezoid(mag, s) == pytest.approx(angle, rel=1e-8)
+    assert np.sum(0.5 * (mag[1:] + mag[:-1]) * np.diff(s)) == pytest.approx(angle, rel=1e-8)  # trapezoid rule
     assert np.all(mag[(s < 30.0) | (s > 32.0)] == 0.0) and mag.max() == pytest.approx(2 * angle / 2.0, rel=1e-6)
 
 
