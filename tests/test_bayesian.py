@@ -90,6 +90,25 @@ def test_recovers_a_free_tip_on_a_held_shaft_exactly():
     np.testing.assert_allclose(res.curvature[:, 0], kappa * np.minimum(1.0, (L - res.s_mm) / lt), atol=1e-9)
 
 
+@pytest.mark.parametrize("lt", [20.0, 60.0])
+def test_each_regime_has_its_own_free_tip_length(lt):
+    # a free tip falling over lt mm is exact for the regime of that length, and the evidence of a
+    # two-length mixture picks it (both lengths' terms are in the basis at once)
+    n = example_needle()
+    L, kappa = 110.0, 0.0015
+    prof = lambda p: np.stack([kappa * np.minimum(1.0, (L - p) / lt), 0 * p], -1)  # noqa: E731
+    y = grating_average(prof, n.aa_s_mm(L), L)
+    regimes = tuple(bz.Prior(f"free tip {v:g}", arc_per_mm=0.004, free_tip=True, free_tip_length_mm=v, force_per_mm=0.0,
+                             load_per_mm=0.0, residual_per_mm=0.0) for v in (20.0, 60.0))
+    own = regimes[0] if lt == 20.0 else regimes[1]
+    res = bz.bayesian_shape(n, y, L, prior=(own,), calibration_error=EXACT_CAL, noise_pm=0.0)
+    np.testing.assert_allclose(res.curvature[:, 0], kappa * np.minimum(1.0, (L - res.s_mm) / lt), atol=1e-9)
+    mix = bz.bayesian_shape(n, y, L, prior=regimes, calibration_error=EXACT_CAL, noise_pm=0.01)
+    np.testing.assert_allclose(mix.curvature[:, 0], kappa * np.minimum(1.0, (L - mix.s_mm) / lt), atol=2e-6)
+    with pytest.raises(EstimationError, match="free_tip_length_mm"):
+        bz.Prior("bad", free_tip_length_mm=0.0)
+
+
 def test_relative_prior_weighs_regimes_by_shape_not_size():
     # with a relative prior, readings c*y give c times the posterior coefficients (regime weights
     # unchanged), whatever c: a stiff needle's small curvatures are judged like a thin one's
@@ -231,9 +250,9 @@ def test_error_bar_covers_the_true_tip(truth):
     assert np.median(error) < 0.5
 
 
-@pytest.mark.parametrize("truth", ["A", "B", "C"])
+@pytest.mark.parametrize("truth", ["A", "B", "C", "D"])
 def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth):
-    # the accuracy harness's three truth models, on cases of a seed used neither for tuning (100) nor
+    # the accuracy harness's truth models the default was tuned on, on cases of a seed used neither for tuning (100) nor
     # for docs/accuracy.md (0): the 95 % sphere holds the tip in most cases and is not uselessly wide
     from needleshape import accuracy as acc
 

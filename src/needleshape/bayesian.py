@@ -55,8 +55,8 @@ Model
     reads: it may bend either way (``Prior.error_bar_turned_base``).
 
 The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_MODEL_SCALE`, :data:`ERROR_BAR_SPREAD`)
-were set on the accuracy harness's training cases (seed 100) of its three truth models; the tables of docs/accuracy.md are
-other cases (seed 0), and say which truth model was held out when.
+were set on the accuracy harness's training cases (seed 100) of its truth models A-D; the tables of
+docs/accuracy.md are other cases (seed 0), and say which truth model was held out when.
 """
 
 from __future__ import annotations
@@ -108,12 +108,16 @@ class Prior:
         Each segment's own constant (independent per segment: a path whose curvature changes at a
         layer boundary).
     free_tip_per_mm : float
-        The tip term max(0, 1 - (L - s) / l_T) (l_T = :data:`FREE_TIP_LENGTH_MM`), independent of
+        The tip term max(0, 1 - (L - s) / l_T) (l_T: ``free_tip_length_mm``), independent of
         the arcs.
     free_tip : bool
         The tip is free on a shaft the tissue holds on its path: the tip term is minus the arcs'
         curvature at the tip, so the curvature falls linearly to zero over the last l_T (a beam on
         an elastic foundation under a force at its free end).
+    free_tip_length_mm : float or None
+        l_T of this regime (None: :data:`FREE_TIP_LENGTH_MM`). It grows with the shaft's elastic
+        length (4 EI / k)^(1/4), so with how soft the tissue is, which the readings do not state:
+        regimes of several lengths let the evidence choose.
     force_per_mm : float
         The tip-force term, coefficient of (1 - s/L).
     load_per_mm : float
@@ -163,6 +167,7 @@ class Prior:
     segment_arc_per_mm: float = 0.0
     free_tip_per_mm: float = 0.0
     free_tip: bool = False
+    free_tip_length_mm: float | None = None
     force_per_mm: float = 0.006
     load_per_mm: float = 0.006
     perpendicular: float = 1.0
@@ -178,6 +183,11 @@ class Prior:
     error_bar_turned_base: float = 0.0
     error_bar_physical: float = 1.0
 
+    @property
+    def tip_length_mm(self) -> float:
+        """l_T of this regime's free-tip term (mm)."""
+        return FREE_TIP_LENGTH_MM if self.free_tip_length_mm is None else float(self.free_tip_length_mm)
+
     def __post_init__(self) -> None:
         if self.error_bar_residual_per_mm is not None:
             v = self.error_bar_residual_per_mm
@@ -188,6 +198,10 @@ class Prior:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise EstimationError(f"prior: {k} must be a finite number >= 0, got {v!r}")
+        if self.free_tip_length_mm is not None:
+            v = self.free_tip_length_mm
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise EstimationError(f"prior: free_tip_length_mm must be a finite number > 0 or None, got {v!r}")
         if not self.weight > 0:
             raise EstimationError(f"prior: weight must be > 0, got {self.weight!r}")
         if not (isinstance(self.n_residual, int) and 0 <= self.n_residual <= 64):
@@ -197,7 +211,7 @@ class Prior:
 _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0, relative=True)
 #: The default prior: a mixture of regimes, each a physical picture of the shaft, weighed per sample
 #: by prior weight x evidence. Scales are relative to the largest curvature read. Set on the accuracy
-#: harness's training cases (seed 100) of its three truth models (docs/accuracy.md):
+#: harness's training cases (seed 100) of its truth models A-D (docs/accuracy.md):
 #:
 #: - loaded: a shaft clamped in the guide and loaded by the tissue, eq. 2's (1 - s/L)^2 per segment;
 #: - arc: the shaft on one arc (constant in the FBGs' frame, a curvature of each layer's own);
@@ -205,6 +219,7 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #: - turned shaft: an elastic shaft that smoothed a rotation, arc plus a tip force (idem);
 #: - free tip: the tissue holds the shaft on its arc and the tip is free (falls to 0 over the last
 #:   FREE_TIP_LENGTH_MM);
+#: - free tip, soft tissue: the same with the fall over 60 mm (a longer elastic length: softer springs);
 #: - cut path, free tip: both (only when the needle was turned);
 #: - layered path: on a path whose curvature changes at each layer boundary (only with layers);
 #: - free: a flexible profile (large, long residual) for what none of the others explains.
@@ -224,6 +239,9 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
           weight=0.28, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
     Prior("free tip", arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019, force_per_mm=0.133,
           load_per_mm=0.18, error_bar_residual_per_mm=0.12, error_bar_turned_base=TURNED_BASE, **_SHAPE),
+    Prior("free tip, soft tissue", arc_per_mm=0.375, free_tip=True, free_tip_length_mm=60.0, free_tip_per_mm=0.019,
+          force_per_mm=0.133, load_per_mm=0.18, weight=0.1, error_bar_residual_per_mm=0.12,
+          error_bar_turned_base=TURNED_BASE, **_SHAPE),
     Prior("cut path, free tip", arc_per_mm=0.0, cut_arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019,
           force_per_mm=0.133, load_per_mm=0.18, weight=0.8, needs_rotations=True, error_bar_residual_per_mm=0.18,
           **_SHAPE),
@@ -258,6 +276,7 @@ class _Basis:
     edges: np.ndarray  # segment edges 0 = e_0 < ... < e_n = L
     rotations: object  # tissue.Rotations or None
     n_residual: int
+    tip_lengths: tuple = (FREE_TIP_LENGTH_MM,)  # l_T of each free-tip term (mm)
 
     @property
     def n_segments(self) -> int:
@@ -265,7 +284,7 @@ class _Basis:
 
     @property
     def n_params(self) -> int:
-        return 2 * (2 * self.n_segments + 2 + self.n_residual)
+        return 2 * (2 * self.n_segments + 1 + len(self.tip_lengths) + self.n_residual)
 
     def _beta(self, s: np.ndarray) -> np.ndarray:
         r = self.rotations
@@ -294,10 +313,11 @@ class _Basis:
         out[p, :, 0] = t
         out[p + 1, :, 1] = t
         p += 2
-        ramp = np.maximum(0.0, 1.0 - np.maximum(L - s, 0.0) / FREE_TIP_LENGTH_MM)
-        out[p, :, 0] = ramp
-        out[p + 1, :, 1] = ramp
-        p += 2
+        for length in self.tip_lengths:
+            ramp = np.maximum(0.0, 1.0 - np.maximum(L - s, 0.0) / length)
+            out[p, :, 0] = ramp
+            out[p + 1, :, 1] = ramp
+            p += 2
         for a, b in zip(self.edges[:-1], self.edges[1:]):
             phi = (np.maximum(b - s, 0.0) ** 2 - np.maximum(a - s, 0.0) ** 2) / L**2
             out[p, :, 0] = phi
@@ -327,6 +347,8 @@ class _Basis:
         p = 2 * n_seg
         cov[p, p], cov[p + 1, p + 1] = prior.force_per_mm**2, q * prior.force_per_mm**2
         p += 2
+        tips = p
+        p = tips + 2 * self.tip_lengths.index(prior.tip_length_mm)  # this regime's own free-tip term
         cov[p, p], cov[p + 1, p + 1] = prior.free_tip_per_mm**2, q * prior.free_tip_per_mm**2
         if prior.free_tip:
             # the tip term is minus the last segment's constant: the arc falls to 0 at the free tip
@@ -334,7 +356,7 @@ class _Basis:
             cov[p:p + 2, :2 * n_seg] -= cov[last:last + 2, :2 * n_seg]
             cov[:2 * n_seg, p:p + 2] -= cov[:2 * n_seg, last:last + 2]
             cov[p:p + 2, p:p + 2] += cov[last:last + 2, last:last + 2]
-        p += 2
+        p = tips + 2 * len(self.tip_lengths)
         for i in range(n_seg):
             # a segment's load lies along the bevel's direction while the tip cut that segment
             cov[p:p + 2, p:p + 2] = prior.load_per_mm**2 * (turn[i] @ plane @ turn[i].T)
@@ -421,7 +443,8 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     prior = tuple(p for p in prior if (rotated or not p.needs_rotations) and (layered or not p.needs_layers))
     if not prior:
         raise EstimationError("prior: every regime needs rotations or layers, and the shaft has neither")
-    basis = _Basis(float(depth_mm), edges, rotations, max(p.n_residual for p in prior))
+    basis = _Basis(float(depth_mm), edges, rotations, max(p.n_residual for p in prior),
+                   tuple(sorted({p.tip_length_mm for p in prior})))
     grid = rod.make_grid(depth_mm, ds_mm, basis)
     cov0 = tuple(basis.prior_covariance(p) for p in prior)
     # readings: the profile averaged over each grating (straight in the guide, s < 0; no fibre past the tip)

@@ -12,12 +12,14 @@ are refused (:class:`~needleshape.errors.EstimationError` naming them), never pa
 Methods
 -------
 ``"bayesian"`` (the default)
-    A Bayesian model of the curvature profile (:mod:`needleshape.bayesian`): the profiles of a
-    loaded clamped shaft and of a path-following arc, plus a smooth residual, conditioned on the
-    grating-averaged readings with interrogator noise and calibration error; closed form. The only
-    method with an error bar that counts calibration and model-form error (``tip_radius95_mm``).
-    It is the default because it is the most accurate on average over the insertion families of
-    docs/accuracy.md, on both truth models, and its error bar holds there.
+    A Bayesian model of the curvature profile (:mod:`needleshape.bayesian`): a mixture of regimes,
+    each a physical picture of the shaft (loaded and clamped as in eq. 2, on one arc, on the path
+    its bevel cut across rotations, held with a free tip, layered, or a flexible profile), weighed
+    by their evidence and conditioned on the grating-averaged readings with interrogator noise and
+    calibration error; closed form. The only method with an error bar that counts calibration and
+    model-form error (``tip_radius95_mm``). It is the default because it has the lowest mean tip
+    error of the four methods on every insertion family of docs/accuracy.md, on each of its truth
+    models, and its error bar holds there.
 ``"lie-group"``
     The paper's model (:func:`needleshape.estimate.estimate_shape`): eq. (6) with the intrinsic
     curvature of eq. (2), fitted by Levenberg-Marquardt; the stream warm-starts each fit
