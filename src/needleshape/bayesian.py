@@ -534,6 +534,39 @@ def _chol_solve_upper(chol, b):
 
 
 @njit(cache=True)
+def _chol_solve_lower_cols(chol, b):
+    # _chol_solve_lower for b (n, k), column by column in loops (the same operations in the same
+    # order): row-slice arithmetic pulls numba's shape-mismatch error formatting into the compile
+    n = chol.shape[0]
+    k = b.shape[1]
+    x = b.copy()
+    for i in range(n):
+        d = chol[i, i]
+        for c in range(k):
+            acc = x[i, c]
+            for j in range(i):
+                acc -= chol[i, j] * x[j, c]
+            x[i, c] = acc / d
+    return x
+
+
+@njit(cache=True)
+def _chol_solve_upper_cols(chol, b):
+    # _chol_solve_upper for b (n, k), in loops
+    n = chol.shape[0]
+    k = b.shape[1]
+    x = b.copy()
+    for i in range(n - 1, -1, -1):
+        d = chol[i, i]
+        for c in range(k):
+            acc = x[i, c]
+            for j in range(i + 1, n):
+                acc -= chol[j, i] * x[j, c]
+            x[i, c] = acc / d
+    return x
+
+
+@njit(cache=True)
 def _measurement_cov(y, noise, inv_w, cal):
     """Noise + calibration covariance of the 2m readings (AA-major), at the readings y (m, 2).
 
@@ -608,7 +641,10 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
             for c in range(m2):
                 chols[k, a, c] = chol[a, c]
         logev[k] = log_w[k] - 0.5 * zz - ld
-    top = logev.max()
+    top = logev[0]  # a loop: logev.max() costs ~1.3 s of compilation
+    for k in range(1, k_n):
+        if logev[k] > top:
+            top = logev[k]
     w = np.empty(k_n)
     total = 0.0
     for k in range(k_n):
@@ -682,8 +718,8 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                 for p in range(p_n):
                     acc += jac[r, p] * (pk * c_phys[k, p, q] + vb * c_res_bar[k, p, q])
                 jc[r, q] = acc
-        half = _chol_solve_lower(chol, jpa)
-        z = _chol_solve_upper(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
+        half = _chol_solve_lower_cols(chol, jpa)
+        z = _chol_solve_upper_cols(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
         d = np.zeros(3)
         for r in range(3):
             for p in range(p_n):

@@ -87,13 +87,34 @@ def _eig3(a):
 
 
 @njit(cache=True)
+def _interp(h, h_grid, q_table):
+    # np.interp on the uniform increasing grid, for h in [h_grid[0], h_grid[-1]]: the same interval
+    # (h_grid[j] <= h < h_grid[j + 1]) and the same formula, so the same bits; numba's np.interp
+    # costs ~1.3 s of compilation
+    n = h_grid.size
+    if h >= h_grid[n - 1]:
+        return q_table[n - 1]
+    j = int((h - h_grid[0]) / (h_grid[n - 1] - h_grid[0]) * (n - 1))
+    j = min(max(j, 0), n - 2)
+    while j > 0 and h < h_grid[j]:
+        j -= 1
+    while j < n - 2 and h >= h_grid[j + 1]:
+        j += 1
+    slope = (q_table[j + 1] - q_table[j]) / (h_grid[j + 1] - h_grid[j])
+    return slope * (h - h_grid[j]) + q_table[j]
+
+
+@njit(cache=True)
 def radius_kernel(cov, h_grid, q_table):
     """:func:`sphere_radius` of a (3, 3) covariance with the chi-square table of one p (compiled)."""
     for i in range(3):
         for j in range(3):
             if not math.isfinite(cov[i, j]):
                 return math.nan
-    a = 0.5 * (cov + cov.T)
+    a = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            a[i, j] = 0.5 * (cov[i, j] + cov[j, i])
     e = _eig3(a)
     l1, l2, l3 = max(e[0], 0.0), max(e[1], 0.0), max(e[2], 0.0)
     c1 = l1 + l2 + l3
@@ -104,5 +125,5 @@ def radius_kernel(cov, h_grid, q_table):
     c3 = l1**3 + l2**3 + l3**3
     b = c3 / c2
     h = min(max(c2**3 / c3**2, 1.0), 3.0)
-    q = b * np.interp(h, h_grid, q_table) + 1.0 - b * h
+    q = b * _interp(h, h_grid, q_table) + 1.0 - b * h
     return math.sqrt(max(q, 0.0) * c1)

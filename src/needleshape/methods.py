@@ -30,24 +30,41 @@ Methods
 
 from __future__ import annotations
 
+import importlib
 import inspect
-from collections.abc import Callable
-from typing import Protocol
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from . import baselines, bayesian, estimate
 from .errors import EstimationError
+
+if TYPE_CHECKING:
+    from . import estimate
 
 __all__ = ["METHODS", "DEFAULT_METHOD", "TAKES_TISSUE", "ShapeStream", "estimator", "estimate_shape", "method_options"]
 
+
+class _Methods(Mapping):
+    """Name -> method function, each module imported on first use (the CLI's --help needs only the names)."""
+
+    _WHERE = {"bayesian": ("bayesian", "bayesian_shape"), "lie-group": ("estimate", "estimate_shape"),
+              "interpolation": ("baselines", "interpolation_shape"),
+              "constant-curvature": ("baselines", "constant_curvature_shape")}
+
+    def __getitem__(self, name: str) -> Callable:
+        module, attr = self._WHERE[name]
+        return getattr(importlib.import_module(f"{__package__}.{module}"), attr)
+
+    def __iter__(self):
+        return iter(self._WHERE)
+
+    def __len__(self) -> int:
+        return len(self._WHERE)
+
+
 #: Name -> ``f(needle, curvatures, depth_mm, **options) -> ShapeResult``.
-METHODS: dict[str, Callable] = {
-    "bayesian": bayesian.bayesian_shape,
-    "lie-group": estimate.estimate_shape,
-    "interpolation": baselines.interpolation_shape,
-    "constant-curvature": baselines.constant_curvature_shape,
-}
+METHODS: Mapping[str, Callable] = _Methods()
 
 #: The method every command and :func:`estimate_shape` use unless told otherwise.
 DEFAULT_METHOD = "bayesian"
@@ -134,9 +151,13 @@ def estimator(method: str, needle, **options) -> ShapeStream:
     """
     fn = _check_method(method)
     if method == "lie-group":
+        from . import estimate
+
         _check_options(method, options, _LIE_GROUP_STREAM)
         return estimate.ShapeEstimator(needle, **options)
     if method == "bayesian":
+        from . import bayesian
+
         _check_options(method, options, (*method_options(method), "cache_size"))
         return bayesian.BayesianEstimator(needle, **options)
     _check_options(method, options, method_options(method))
