@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, MutableMapping
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -45,26 +45,40 @@ if TYPE_CHECKING:
 __all__ = ["METHODS", "DEFAULT_METHOD", "TAKES_TISSUE", "ShapeStream", "estimator", "estimate_shape", "method_options"]
 
 
-class _Methods(Mapping):
-    """Name -> method function, each module imported on first use (the CLI's --help needs only the names)."""
+class _Methods(MutableMapping):
+    """Name -> method function. A built-in method's module is imported on its first use (the CLI's
+    --help needs only the names); a caller may register its own functions."""
 
-    _WHERE = {"bayesian": ("bayesian", "bayesian_shape"), "lie-group": ("estimate", "estimate_shape"),
-              "interpolation": ("baselines", "interpolation_shape"),
-              "constant-curvature": ("baselines", "constant_curvature_shape")}
+    def __init__(self) -> None:
+        self._entries: dict[str, Callable | tuple[str, str]] = {
+            "bayesian": ("bayesian", "bayesian_shape"), "lie-group": ("estimate", "estimate_shape"),
+            "interpolation": ("baselines", "interpolation_shape"),
+            "constant-curvature": ("baselines", "constant_curvature_shape")}
 
     def __getitem__(self, name: str) -> Callable:
-        module, attr = self._WHERE[name]
-        return getattr(importlib.import_module(f"{__package__}.{module}"), attr)
+        entry = self._entries[name]
+        if isinstance(entry, tuple):
+            module, attr = entry
+            entry = getattr(importlib.import_module(f"{__package__}.{module}"), attr)
+        return entry
+
+    def __setitem__(self, name: str, fn: Callable) -> None:
+        if not callable(fn):
+            raise TypeError(f"a method must be callable, got {type(fn).__name__}")
+        self._entries[name] = fn
+
+    def __delitem__(self, name: str) -> None:
+        del self._entries[name]
 
     def __iter__(self):
-        return iter(self._WHERE)
+        return iter(self._entries)
 
     def __len__(self) -> int:
-        return len(self._WHERE)
+        return len(self._entries)
 
 
 #: Name -> ``f(needle, curvatures, depth_mm, **options) -> ShapeResult``.
-METHODS: Mapping[str, Callable] = _Methods()
+METHODS: MutableMapping[str, Callable] = _Methods()
 
 #: The method every command and :func:`estimate_shape` use unless told otherwise.
 DEFAULT_METHOD = "bayesian"
