@@ -1526,7 +1526,7 @@ def winkler_modulus(tissue_modulus_n_per_mm2: float, diameter_mm: float, ei_nmm2
 
 
 @dataclass(frozen=True, eq=False)
-class IncrementalRodSimulation:
+class IncrementalRodSimulation(RodSimulation):
     """A Kirchhoff rod inserted step by step into heterogeneous tissue that remembers its cut (truth model D).
 
     The same attributes as :class:`RodSimulation` (the rod at the final depth), so
@@ -1549,29 +1549,10 @@ class IncrementalRodSimulation:
         Insertion steps (rod solves but for the swings).
     """
 
-    depth_mm: float
-    s_mm: np.ndarray
-    positions_mm: np.ndarray
-    frames: np.ndarray
-    curvature: np.ndarray
-    force_n: np.ndarray
-    moment_nmm: np.ndarray
-    theta0_rad: float
-    tissue: str
-    nodes: int
     cut_depth_mm: np.ndarray
     cut_path_mm: np.ndarray
     field: TissueField
     steps: int
-
-    @property
-    def tip_mm(self) -> np.ndarray:
-        """Tip position r(L), shape (3,)."""
-        return self.positions_mm[-1]
-
-    def curvature_at(self, s_mm: np.ndarray) -> np.ndarray:
-        """w at arclengths ``s_mm`` (linear interpolation; 0 outside the tissue, s < 0)."""
-        return _curvature_at(self.s_mm, self.curvature, s_mm)
 
 
 def _extrapolated_cut(depths: list, points: list, t0: np.ndarray, new_s: np.ndarray) -> np.ndarray:
@@ -1981,7 +1962,7 @@ def event_cut_path(depth_mm: float, curvature_per_mm: Sequence[float], tissue: T
 
 
 @dataclass(frozen=True, eq=False)
-class EventRodSimulation:
+class EventRodSimulation(RodSimulation):
     """A Kirchhoff rod held on a cut path with localized tissue events (truth model E).
 
     The same attributes as :class:`RodSimulation`, so :func:`grating_curvatures`, :func:`truth_3d` and
@@ -1996,27 +1977,8 @@ class EventRodSimulation:
     events : tuple of TissueEvent
     """
 
-    depth_mm: float
-    s_mm: np.ndarray
-    positions_mm: np.ndarray
-    frames: np.ndarray
-    curvature: np.ndarray
-    force_n: np.ndarray
-    moment_nmm: np.ndarray
-    theta0_rad: float
-    tissue: str
-    nodes: int
     cut_path: RestPath
     events: tuple
-
-    @property
-    def tip_mm(self) -> np.ndarray:
-        """Tip position r(L), shape (3,)."""
-        return self.positions_mm[-1]
-
-    def curvature_at(self, s_mm: np.ndarray) -> np.ndarray:
-        """w at arclengths ``s_mm`` (linear interpolation; 0 outside the tissue, s < 0)."""
-        return _curvature_at(self.s_mm, self.curvature, s_mm)
 
 
 def solve_event_rod(stiffness: Sequence[float], depth_mm: float, foundation_n_per_mm2: Sequence[float],
