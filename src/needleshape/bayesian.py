@@ -511,32 +511,8 @@ def _cholesky(s):
 
 @njit(cache=True)
 def _chol_solve_lower(chol, b):
-    # forward substitution L x = b, b (n,) or (n, k)
-    n = chol.shape[0]
-    x = b.copy()
-    for i in range(n):
-        for j in range(i):
-            x[i] -= chol[i, j] * x[j]
-        x[i] /= chol[i, i]
-    return x
-
-
-@njit(cache=True)
-def _chol_solve_upper(chol, b):
-    # back substitution L^T x = b
-    n = chol.shape[0]
-    x = b.copy()
-    for i in range(n - 1, -1, -1):
-        for j in range(i + 1, n):
-            x[i] -= chol[j, i] * x[j]
-        x[i] /= chol[i, i]
-    return x
-
-
-@njit(cache=True)
-def _chol_solve_lower_cols(chol, b):
-    # _chol_solve_lower for b (n, k), column by column in loops (the same operations in the same
-    # order): row-slice arithmetic pulls numba's shape-mismatch error formatting into the compile
+    # forward substitution L x = b for b (n, k), column by column in loops: row-slice arithmetic
+    # pulls numba's shape-mismatch error formatting into the compile
     n = chol.shape[0]
     k = b.shape[1]
     x = b.copy()
@@ -551,8 +527,8 @@ def _chol_solve_lower_cols(chol, b):
 
 
 @njit(cache=True)
-def _chol_solve_upper_cols(chol, b):
-    # _chol_solve_upper for b (n, k), in loops
+def _chol_solve_upper(chol, b):
+    # back substitution L^T x = b for b (n, k), in loops
     n = chol.shape[0]
     k = b.shape[1]
     x = b.copy()
@@ -603,10 +579,10 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
     """
     k_n, p_n, m2 = pa_phys.shape
     ymax = 0.0
-    yv = np.empty(m2)
+    yv = np.empty((m2, 1))  # a column: the triangular solves take (n, k)
     for j in range(y.shape[0]):
         for c in range(2):
-            yv[2 * j + c] = y[j, c]
+            yv[2 * j + c, 0] = y[j, c]
             ymax = max(ymax, abs(y[j, c]))
     meas = _measurement_cov(y, noise, inv_w, cal)
     means = np.zeros((k_n, p_n))
@@ -631,12 +607,12 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
         for p in range(p_n):
             acc = 0.0
             for a in range(m2):
-                acc += (pk * pa_phys[k, p, a] + vk * pa_res[k, p, a]) * alpha[a]
+                acc += (pk * pa_phys[k, p, a] + vk * pa_res[k, p, a]) * alpha[a, 0]
             means[k, p] = acc
         zz = 0.0
         ld = 0.0
         for a in range(m2):
-            zz += z[a] * z[a]
+            zz += z[a, 0] * z[a, 0]
             ld += math.log(chol[a, a])
             for c in range(m2):
                 chols[k, a, c] = chol[a, c]
@@ -718,8 +694,8 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                 for p in range(p_n):
                     acc += jac[r, p] * (pk * c_phys[k, p, q] + vb * c_res_bar[k, p, q])
                 jc[r, q] = acc
-        half = _chol_solve_lower_cols(chol, jpa)
-        z = _chol_solve_upper_cols(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
+        half = _chol_solve_lower(chol, jpa)
+        z = _chol_solve_upper(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
         d = np.zeros(3)
         for r in range(3):
             for p in range(p_n):
