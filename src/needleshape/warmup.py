@@ -15,10 +15,10 @@ import sys
 import time
 from typing import TextIO
 
-#: Seconds the first ``needleshape sense`` spends compiling, rounded: 17-28 s of CPU measured on a
-#: loaded 2-core machine (lie-group 17-22 s, the bayesian default 28 s; ``python
-#: benchmarks/bench_first_run.py``). Only used in the notice.
-COLD_COMPILE_S = 25
+#: Seconds the first ``needleshape sense`` spends compiling, rounded: 15 s wall for a cold ``sense``
+#: with the bayesian default on a quiet 2-core machine (2026-12-15; 24-34 s before the compile work
+#: and under load; ``python benchmarks/bench_first_run.py``). Only used in the notice.
+COLD_COMPILE_S = 15
 
 _announcer = None  # the process's one listener (numba events are process-wide)
 
