@@ -20,8 +20,8 @@ Model
                  + sum_k (a_k e1 + a_k' e2) cos(k pi s / L)                 (a smooth residual)
 
     with no torsion. phi_i(s) = [(b_i - s)_+^2 - (a_i - s)_+^2] / L^2 is the moment of a uniform
-    load on the segment [a_i, b_i] of a clamped beam (one segment gives eq. 2's t^2); l_T is
-    :data:`FREE_TIP_LENGTH_MM`. The segment constants carry three kinds of arc through their
+    load on the segment [a_i, b_i] of a clamped beam (one segment gives eq. 2's t^2); l_T is the
+    regime's ``Prior.free_tip_length_mm`` (one such term per length). The segment constants carry three kinds of arc through their
     prior correlations: one arc along the whole shaft in the FBGs' frame (all c_i equal), the path
     the bevel cut (c_i turned by the bevel's direction while the tip cut segment i, beta_i as
     :class:`needleshape.tissue.LayeredIntrinsic`: it flips at a 180 deg rotation) and a curvature
@@ -33,10 +33,10 @@ Model
     The prior is a mixture of regimes, each a physical picture of the shaft, weighed per sample by
     prior weight x evidence (:data:`DEFAULT_PRIOR`): a clamped shaft under a tissue load (eq. 2),
     a shaft on its arc, a shaft on the path its bevel cut across rotations, an elastic shaft that
-    smoothed a rotation, a free tip on a shaft the tissue holds, a path whose curvature changes at
-    each layer boundary, and a flexible profile for what none of them explains. Their scales are relative to the largest curvature read
-    (``Prior.relative``), so the regimes are compared by the shape of the readings, not their
-    size.
+    smoothed a rotation, a free tip on a shaft the tissue holds (over two lengths: firm and soft
+    tissue), a path whose curvature changes at each layer boundary, and a flexible profile for what
+    none of them explains. Their scales are relative to the largest curvature read
+    (``Prior.relative``), so the regimes are compared by the shape of the readings, not their size.
 
     A reading is the curvature averaged over its grating (``grating_length_mm``; the needle is
     straight in the guide, s < 0), plus interrogator noise (``noise_pm`` per peak, through the
