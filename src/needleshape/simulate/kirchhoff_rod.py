@@ -1,0 +1,316 @@
+"""Truth model A: the Kirchhoff rod in tissue, solved as a boundary-value problem.
+
+The needle is an inextensible, unshearable Kirchhoff rod with no intrinsic curvature, clamped at the insertion
+point (s = 0, ``R(0) = Rot_x(theta0)``: the guide hole's misalignment) and free at the tip (s = L). The tissue
+loads it with
+
+* a distributed load ``q`` (N/mm) normal to the needle, towards the bevel side (the reaction of the
+  tissue the bevel pushes aside, the paper's uniform-load analogy, ref. [24]);
+* an elastic (Winkler) foundation ``k`` (N/mm^2) pulling each point back towards the guide's
+  axis (the straight path through the insertion point along R(0) e3), the tissue's resistance to
+  lateral displacement;
+* the bevel force ``F`` (N) at the tip, normal to the needle.
+
+Each property is set per tissue layer (:class:`~needleshape.simulate.physical_tissue.Tissue`). The bevel
+direction is turned about the needle by a small angle per trial, which bends the needle out of the yz plane a
+little.
+
+In the insertion frame (``docs/conventions.md``) the static balance of a rod with internal force
+``n`` and moment ``m`` (both in the insertion frame) is
+
+    r' = R e3,   R' = R [w]x,   n' = -f,   m' = -r' x n,   w = B^-1 R^T m,
+
+with ``r(0) = 0``, ``R(0) = Rot_x(theta0)``, ``n(L) = F R(L) d``, ``m(L) = 0`` and
+``f = q R d - k (r - (r . t0) t0)``, ``t0 = R(0) e3``. It is solved as a
+boundary-value problem with :func:`scipy.integrate.solve_bvp` (collocation), continuing in the load
+if Newton does not converge from the straight needle.
+
+The rod gains needle rotations during the insertion and a foundation towards a path already cut
+(:class:`RestPath`) for the accuracy families of :mod:`needleshape.accuracy`; truth models D and E reuse it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_bvp
+
+from ..errors import NeedleShapeError
+from ..rod import rot_x
+from ._geometry import _align, _arc, _curvature_at, _rot_z
+from .physical_tissue import Insertion, Tissue, TissueField, _smooth_layers
+
+
+@dataclass(frozen=True, eq=False)
+class RodSimulation:
+    """A solved rod, sampled on a uniform arclength grid.
+
+    Attributes
+    ----------
+    depth_mm : float
+        Inserted length L (mm).
+    s_mm : ndarray, shape (N,)
+        Arclength from the insertion point, 0..L.
+    positions_mm : ndarray, shape (N, 3)
+        r(s) in the insertion frame (mm).
+    frames : ndarray, shape (N, 3, 3)
+        R(s) (columns: body axes in the insertion frame).
+    curvature : ndarray, shape (N, 3)
+        Body curvature and torsion w(s) = B^-1 R^T m (1/mm).
+    force_n : ndarray, shape (N, 3)
+        Internal force n(s), insertion frame (N).
+    moment_nmm : ndarray, shape (N, 3)
+        Internal moment m(s), insertion frame (N mm).
+    theta0_rad : float
+    tissue : str
+    nodes : int
+        Collocation nodes of the final mesh.
+    """
+
+    depth_mm: float
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    frames: np.ndarray
+    curvature: np.ndarray
+    force_n: np.ndarray
+    moment_nmm: np.ndarray
+    theta0_rad: float
+    tissue: str
+    nodes: int
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Tip position r(L), shape (3,)."""
+        return self.positions_mm[-1]
+
+    def curvature_at(self, s_mm: np.ndarray) -> np.ndarray:
+        """w at arclengths ``s_mm`` (linear interpolation; 0 outside the tissue, s < 0).
+
+        The needle is clamped in the guide before the insertion point, so it is straight there.
+        """
+        return _curvature_at(self.s_mm, self.curvature, s_mm)
+
+
+@dataclass(frozen=True, eq=False)
+class RestPath:
+    """A path in the insertion frame that the tissue's foundation pulls the shaft towards.
+
+    Attributes
+    ----------
+    s_mm : ndarray, shape (N,)
+        Arclength along the path, from 0 (the insertion point).
+    positions_mm : ndarray, shape (N, 3)
+    tangents : ndarray, shape (N, 3)
+        Unit tangents. Beyond the last point the path goes on straight along the last tangent.
+    """
+
+    s_mm: np.ndarray
+    positions_mm: np.ndarray
+    tangents: np.ndarray
+
+    def at(self, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points and unit tangents at arclengths ``s_mm``, each shape (3, len(s))."""
+        s = np.atleast_1d(np.asarray(s_mm, float))
+        end = self.s_mm[-1]
+        inside = np.minimum(s, end)
+        pts = np.stack([np.interp(inside, self.s_mm, self.positions_mm[:, i]) for i in range(3)])
+        tan = np.stack([np.interp(inside, self.s_mm, self.tangents[:, i]) for i in range(3)])
+        tan /= np.linalg.norm(tan, axis=0)
+        pts = pts + tan * np.maximum(s - end, 0.0)
+        return pts, tan
+
+    @classmethod
+    def arc(cls, r0: np.ndarray, w_body: np.ndarray, length_mm: float, ds_mm: float = 0.1) -> RestPath:
+        """The circular arc of constant body curvature ``w_body`` (1/mm) from r = 0, R = r0."""
+        s = np.linspace(0.0, length_mm, max(2, int(math.ceil(length_mm / ds_mm)) + 1))
+        pos, frames = _arc(np.asarray(r0, float), np.asarray(w_body, float), s)
+        return cls(s, pos, frames[:, :, 2])
+
+    @classmethod
+    def of(cls, sim) -> RestPath:
+        """The centreline of a solved needle (:class:`RodSimulation` or :class:`PathSimulation`)."""
+        return cls(np.asarray(sim.s_mm, float), np.asarray(sim.positions_mm, float), np.asarray(sim.frames)[:, :, 2])
+
+
+def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None = None,
+              insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
+              rotations=None, rest_path: RestPath | None = None, field: TissueField | None = None,
+              ds_mm: float = 0.25, tol: float = 1e-6) -> RodSimulation:
+    """Solve the clamped Kirchhoff rod in tissue (a boundary-value problem).
+
+    Parameters
+    ----------
+    stiffness : sequence of 3 floats
+        [EI, EI, GJ] (N mm^2), e.g. ``Needle.stiffness``.
+    depth_mm : float
+        Inserted length L (mm).
+    tissue : Tissue, optional
+        Loads; ``None`` for no tissue (only ``tip_moment_body_nmm`` loads the rod).
+    insertion : Insertion, optional
+        theta0, bevel angle and load scales of this trial (default: none of them).
+    tip_moment_body_nmm : sequence of 3 floats
+        An extra moment applied at the tip, in the tip's body frame (N mm); for validation (a pure end
+        moment bends the rod into an exact circular arc); the bevel's moment in the path-following
+        family.
+    rotations : needleshape.tissue.Rotations, optional
+        Needle rotations during the insertion (S-shapes). The tissue around arclength s was cut while
+        the tip was at depth s, with the bevel turned by alpha(s); its load keeps that direction, so in
+        the body frame at depth L the load direction is d(s) = -(sin(phi - beta), cos(phi - beta), 0),
+        beta(s) = alpha(s) - alpha(L) (blended over ``transition_mm`` at each event), and the base
+        frame is R(0) = Rot_x(theta0) Rot_z(alpha(L)) (``docs/conventions.md``).
+    rest_path : RestPath, optional
+        Where the foundation pulls the shaft: the point at arclength s towards the rest path's point at
+        s, laterally to its tangent. Default: the guide's axis (s t0, the path a straight needle would
+        cut), so theta0 alone loads nothing. The path-following family uses the arc the bevel cut
+        (:meth:`RestPath.arc`), the S-shape family the shape at the depth of the rotation
+        (:meth:`RestPath.of`): the tissue holds the shaft on the channel already cut.
+    field : TissueField, optional
+        Heterogeneous tissue: every load of the tissue at depth z (q, k and the bevel force at the tip's
+        z) is multiplied by ``field.at(z)``. Default: homogeneous layers (truth model D,
+        :func:`solve_incremental_rod`, passes one).
+    ds_mm : float
+        Spacing of the output grid (mm).
+    tol : float
+        Relative collocation tolerance of :func:`scipy.integrate.solve_bvp`.
+
+    Returns
+    -------
+    RodSimulation
+
+    Raises
+    ------
+    NeedleShapeError
+        If the depth is not positive or the solver does not converge even with load continuation.
+    """
+    b = np.asarray(stiffness, dtype=float).reshape(3)
+    if not (depth_mm > 0 and math.isfinite(depth_mm)):
+        raise NeedleShapeError(f"simulation: insertion depth must be > 0 mm, got {depth_mm!r}")
+    if np.any(b <= 0):
+        raise NeedleShapeError(f"simulation: stiffness must be positive, got {b.tolist()}")
+    ins = insertion or Insertion()
+    length = float(depth_mm)
+    has_rot = rotations is not None and len(rotations) > 0
+    alpha_l = float(rotations.angle_at(length)) if has_rot else 0.0
+    r0 = rot_x(ins.theta0_rad) @ _rot_z(alpha_l)
+    t0 = r0[:, 2]
+    if tissue is None:
+        q_layer = k_layer = f_layer = np.zeros(1)
+        tissue_name = "none"
+        blend = lambda v, z: np.full_like(z, v[0], dtype=float)  # noqa: E731
+    else:
+        scale = np.broadcast_to(np.asarray(ins.load_scale, float), (len(tissue.layers),))
+        q_layer = scale * [layer.distributed_load_n_per_mm for layer in tissue.layers]
+        k_layer = scale * [layer.foundation_n_per_mm2 for layer in tissue.layers]
+        f_layer = scale * [layer.bevel_force_n for layer in tissue.layers]
+        tissue_name = tissue.name
+        blend = lambda v, z: _smooth_layers(tissue, np.asarray(v, float), z)  # noqa: E731
+    if field is not None:
+        layered = blend
+        blend = lambda v, z: layered(v, z) * field.at(z)  # noqa: E731
+    # load direction in the body frame: towards -y (the bevel side, conventions) turned by the bevel angle
+    phi = ins.bevel_angle_rad
+    d_body = -np.array([math.sin(phi), math.cos(phi), 0.0])
+    tip_m = np.asarray(tip_moment_body_nmm, dtype=float).reshape(3)
+    width = tissue.transition_mm if tissue is not None else 0.5
+    if has_rot:
+        ev_d, ev_a = np.asarray(rotations.depths_mm, float), np.asarray(rotations.angles_rad, float)
+
+        def d_of_s(s):
+            # beta(s) = alpha(s) - alpha(L), each event blended with a tanh step so the BVP stays smooth
+            beta = (ev_a[:, None] * 0.5 * (1.0 + np.tanh((s[None, :] - ev_d[:, None]) / width))).sum(axis=0) - alpha_l
+            return -np.array([np.sin(phi - beta), np.cos(phi - beta), np.zeros_like(s)])
+    else:
+        def d_of_s(s):
+            return np.broadcast_to(d_body[:, None], (3, np.size(s)))
+    if rest_path is None:
+        def lateral_of(p, s):
+            return p - np.outer(t0, t0 @ p)
+    else:
+        def lateral_of(p, s):
+            pts, tan = rest_path.at(s)
+            v = p - pts
+            return v - tan * np.einsum("ik,ik->k", tan, v)
+
+    def make(load: float):
+        def fun(s, y):
+            m = y.shape[1]
+            rot = y[3:12].reshape(3, 3, m)
+            nf, mm = y[12:15], y[15:18]
+            w = np.einsum("ijk,ik->jk", rot, mm) / b[:, None]
+            dr = rot[:, 2, :]
+            # R' = R [w]x, column by column: (R [w]x) e_j = R (w x e_j)
+            drot = np.empty_like(rot)
+            drot[:, 0] = rot[:, 1] * w[2] - rot[:, 2] * w[1]
+            drot[:, 1] = rot[:, 2] * w[0] - rot[:, 0] * w[2]
+            drot[:, 2] = rot[:, 0] * w[1] - rot[:, 1] * w[0]
+            z = y[2]
+            direction = np.einsum("ijk,jk->ik", rot, d_of_s(s))
+            f = load * blend(q_layer, z) * direction
+            # the foundation resists displacement away from the guide's axis t0 (the path a straight
+            # needle would cut), so theta0 alone tilts the needle without loading it; or away from the
+            # path already cut (rest_path)
+            f -= load * blend(k_layer, z) * lateral_of(y[:3], s)
+            dm = -np.cross(dr, nf, axis=0)
+            return np.concatenate([dr, drot.reshape(9, m), -f, dm])
+
+        def bc(ya, yb):
+            rot_l = yb[3:12].reshape(3, 3)
+            f_tip = load * blend(f_layer, np.array([yb[2]]))[0] * (rot_l @ d_of_s(np.array([length]))[:, 0])
+            return np.concatenate([ya[:3], ya[3:12] - r0.ravel(), yb[12:15] - f_tip,
+                                   yb[15:18] - load * (rot_l @ tip_m)])
+
+        return fun, bc
+
+    n0 = max(21, int(length / 2.0) + 1)
+    s_init = np.linspace(0.0, length, n0)
+    y = np.zeros((18, n0))
+    y[:3] = np.outer(r0[:, 2], s_init)
+    y[3:12] = r0.ravel()[:, None]
+    if rest_path is not None:
+        # start on the rest path: Newton from the straight needle may be far from it
+        pts, tan = rest_path.at(s_init)
+        y[:3] = pts
+        for j in range(n0):
+            y[3:12, j] = (_align(t0, tan[:, j]) @ r0).ravel()
+    guess = (s_init, y)
+    sol = None
+    # continuation in the load: try the full load first, then ramp up if Newton fails
+    for ramp in ((1.0,), (0.25, 0.5, 0.75, 1.0), tuple(np.linspace(0.1, 1.0, 10))):
+        guess_i = guess
+        ok = True
+        for load in ramp:
+            fun, bc = make(load)
+            sol = solve_bvp(fun, bc, guess_i[0], guess_i[1], tol=tol, bc_tol=1e-9, max_nodes=20000)
+            if sol.status != 0:
+                ok = False
+                break
+            guess_i = (sol.x, sol.y)
+        if ok:
+            break
+    else:
+        raise NeedleShapeError(f"simulation: the rod did not converge in tissue {tissue_name!r} at "
+                               f"{length} mm ({sol.message}); loads too large?")
+
+    n_out = max(2, int(round(length / ds_mm)) + 1)
+    s = np.linspace(0.0, length, n_out)
+    yy = sol.sol(s)
+    rot = yy[3:12].reshape(3, 3, n_out).transpose(2, 0, 1)
+    # the collocation solution is orthonormal only to the tolerance: project onto SO(3) (polar part)
+    u, _, vt = np.linalg.svd(rot)
+    rot = u @ vt
+    mm = yy[15:18].T
+    w = np.einsum("kij,ki->kj", rot, mm) / b
+    return RodSimulation(depth_mm=length, s_mm=s, positions_mm=yy[:3].T.copy(), frames=rot, curvature=w,
+                         force_n=yy[12:15].T.copy(), moment_nmm=mm.copy(), theta0_rad=float(ins.theta0_rad),
+                         tissue=tissue_name, nodes=int(sol.x.size))
+
+
+def simulate_insertion(needle, tissue: Tissue, depth_mm: float, insertion: Insertion | None = None,
+                       **kwargs) -> RodSimulation:
+    """The needle's rod (its stiffness) inserted ``depth_mm`` into ``tissue``; see :func:`solve_rod`."""
+    if depth_mm > needle.length_mm:
+        raise NeedleShapeError(f"simulation: depth {depth_mm} mm exceeds the needle length {needle.length_mm} mm")
+    return solve_rod(needle.stiffness, depth_mm, tissue, insertion, **kwargs)
