@@ -344,7 +344,9 @@ def _sim_tissue(fam: Family, rng: np.random.Generator) -> tuple[sm.Tissue, tm.Ti
 def _source_hash() -> str:
     """Changes whenever the simulator or the family definitions change (the cache key)."""
     h = hashlib.sha256()
-    h.update(Path(sm.__file__).read_bytes())
+    for part in sorted(Path(sm.__file__).parent.glob("*.py")):  # every module of the simulator package
+        h.update(part.name.encode())
+        h.update(part.read_bytes())
     h.update(repr(sorted(FAMILIES.items())).encode())
     h.update(repr((_DRAW_VERSION, GRATING_LENGTH_MM, CALIBRATION, BEVEL_CURVATURE_PER_MM, CHANNEL_FOUNDATION_N_PER_MM2,
                    RELAXATION, RELAXATION_LENGTH_MM, _NOMINAL_KAPPA_C, _TRUTH_SPACING_MM)).encode())
@@ -537,8 +539,8 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     n : int
     seed : int
     cache_dir : path, optional
-        Folder of cached cases (one ``.npz`` each, keyed by the simulator's source and the options);
-        default ``$NEEDLESHAPE_ACCURACY_CACHE``, else no cache. ``False``: never cache.
+        Folder of cached cases (one ``.npz`` each, keyed by the source of every module of the simulator
+        package and the options); default ``$NEEDLESHAPE_ACCURACY_CACHE``, else no cache. ``False``: never cache.
     noise_pm : float, optional
         Override the family's interrogator noise (pm); 0 for noiseless readings.
     calibration_error : bool or {"jig", "jig-aligned", "exact"}
