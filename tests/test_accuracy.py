@@ -1,7 +1,9 @@
 """The accuracy harness: families on the five truth models, model B against closed forms, the table."""
 
 import math
+import shutil
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -163,6 +165,27 @@ def test_cache_round_trip(tmp_path, monkeypatch):
     monkeypatch.undo()
     acc.draw_cases("s-shape", "B", n=1, seed=1, cache_dir=tmp_path, noise_pm=0.0)
     assert len(list(tmp_path.glob("*.npz"))) == 3
+
+
+def test_the_cache_key_covers_every_module_of_the_simulator_package(tmp_path, monkeypatch):
+    # a copy of the package stands in for it: a change to any of its modules (not only __init__) changes the key
+    pkg = Path(sm.__file__).parent
+    copy = tmp_path / "simulate"
+    shutil.copytree(pkg, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(sm, "__file__", str(copy / "__init__.py"))
+    key = acc._source_hash.__wrapped__  # the key itself, not its per-process cache
+    base = key()
+    modules = sorted(p.name for p in copy.glob("*.py"))
+    assert "__init__.py" in modules and "kirchhoff_rod.py" in modules and len(modules) >= 10
+    for name in modules:
+        f = copy / name
+        text = f.read_bytes()
+        f.write_bytes(text + b"\n# changed\n")
+        assert key() != base, name
+        f.write_bytes(text)
+    assert key() == base
+    (copy / "new_model.py").write_text("x = 1\n")  # a new module counts too
+    assert key() != base
 
 
 # ------------------------------------------------------------------------------------------ model B
