@@ -31,7 +31,8 @@ Every public name is re-exported here: ``from needleshape import simulate as sm;
 
 from __future__ import annotations
 
-# private helpers the tests build closed forms with
+# names the old module had and callers still use: the FBG module, private helpers the tests build closed forms with
+from .. import fbg  # noqa: F401
 from ._geometry import _arc, _hat, _rot_z  # noqa: F401
 from .physical_tissue import (Insertion, Tissue, TissueField, TissueLayer, TISSUES, load_physical_tissue,
                               sample_insertion, tissue_preset)
