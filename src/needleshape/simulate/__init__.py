@@ -1,6 +1,6 @@
 """Simulated needle insertions: the truth models, the forward FBG model and ground truth.
 
-The simulator gives ground truth that none of needleshape's shape models assume, from six kinds of needle
+The simulator gives ground truth that none of needleshape's shape models assume, from five kinds of needle
 mechanics (``docs/accuracy.md``), one module each:
 
 :mod:`.kirchhoff_rod` (truth model A, :func:`solve_rod`)
