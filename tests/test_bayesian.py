@@ -250,7 +250,7 @@ def test_error_bar_covers_the_true_tip(truth):
     assert np.median(error) < 0.5
 
 
-@pytest.mark.parametrize("truth", ["A", "B", "C", "D"])
+@pytest.mark.parametrize("truth", ["A", "B", "C", "D", "E"])
 def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth):
     # the accuracy harness's truth models the default was tuned on, on cases of a seed used neither for tuning (100) nor
     # for docs/accuracy.md (0): the 95 % sphere holds the tip in most cases and is not uselessly wide
@@ -268,6 +268,37 @@ def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth):
             error.append(e)
     assert np.mean(inside) >= 12 / 15
     assert np.median(radius) <= 5.0 * np.median(error)
+
+
+def test_error_bar_widens_when_the_readings_strain_the_regime(monkeypatch):
+    # an arc read by three AAs that agree keeps the regime's own residual in the error bar; an AA that
+    # reads 30 % more than the others (a local feature the arc explains only with strain, e.g. a tissue
+    # event) makes the readings favour a larger residual, and the bar widens where no AA reads the shaft
+    n = example_needle()
+    arc = bz.Prior("arc", arc_per_mm=2.0, force_per_mm=0.0, load_per_mm=0.1, residual_per_mm=0.0, relative=True,
+                   error_bar_residual_per_mm=0.0)
+
+    def radii(y):
+        out = []
+        for amplitudes in ((), (0.03, 0.1, 0.3)):
+            monkeypatch.setattr(bz, "ERROR_BAR_AMPLITUDES", amplitudes)
+            out.append(bz.bayesian_shape(n, y, 100.0, prior=(arc,)).tip_radius95_mm)
+        return out
+
+    y = np.tile([2e-3, 0.0], (3, 1))
+    own, adaptive = radii(y)
+    assert own <= adaptive < 1.1 * own
+    y[1, 0] *= 1.3
+    own, adaptive = radii(y)
+    assert adaptive > 3.0 * own
+    # the shape is not the bar's: the same tip either way
+    monkeypatch.setattr(bz, "ERROR_BAR_AMPLITUDES", ())
+    tip = bz.bayesian_shape(n, y, 100.0, prior=(arc,)).tip_mm
+    monkeypatch.setattr(bz, "ERROR_BAR_AMPLITUDES", (0.3,))
+    assert np.array_equal(bz.bayesian_shape(n, y, 100.0, prior=(arc,)).tip_mm, tip)
+    monkeypatch.setattr(bz, "ERROR_BAR_AMPLITUDES", (float("nan"),))
+    with pytest.raises(EstimationError, match="ERROR_BAR_AMPLITUDES"):
+        bz.bayesian_shape(n, y, 100.0, prior=(arc,))
 
 
 def test_error_bar_counts_a_turned_uninstrumented_base():

@@ -52,11 +52,15 @@ Model
     tip through the shape's Jacobian (:func:`needleshape.rod.tip_jacobian`) and gives
     ``tip_radius95_mm`` (:func:`needleshape.confidence.sphere_radius`). When the needle was
     turned, the regimes that do not follow rotations add the base cut before the turn that no AA
-    reads: it may bend either way (``Prior.error_bar_turned_base``).
+    reads: it may bend either way (``Prior.error_bar_turned_base``). How large each regime's
+    model-form residual is in the error bar, the readings say: the bar averages over the regime's
+    own amplitude and larger ones (:data:`ERROR_BAR_AMPLITUDES`) by their evidence, so readings
+    that strain the regime's picture (a tissue event near an AA) widen the bar where no AA reads.
 
-The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_MODEL_SCALE`, :data:`ERROR_BAR_SPREAD`)
-were set on the accuracy harness's training cases (seed 100) of its truth models A-D; the tables of
-docs/accuracy.md are other cases (seed 0), and say which truth model was held out when.
+The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`ERROR_BAR_MODEL_SCALE`, :data:`ERROR_BAR_SPREAD`,
+:data:`ERROR_BAR_AMPLITUDES`) were set on the accuracy harness's training cases (seed 100) of its truth
+models A-E; the tables of docs/accuracy.md are other cases (seed 0), and say which truth model was
+held out when.
 """
 
 from __future__ import annotations
@@ -262,6 +266,13 @@ ERROR_BAR_SPREAD = 1.7
 #: Multiplies the model-form part of the tip's std (the regimes' residuals, their spread, the turned
 #: base); the readings' own error (noise and the stated calibration error) is taken as stated.
 ERROR_BAR_MODEL_SCALE = 1.5
+#: Amplitudes (relative to the largest reading) the error bar's residual may take instead of a regime's
+#: own ``error_bar_residual_per_mm``, when the readings favour them: per regime, the bar averages its
+#: covariance over the own amplitude and these, weighed by the readings' evidence under the error bar's
+#: model (equal prior odds). Readings that one regime's picture explains (an arc read by three AAs that
+#: agree) keep its own amplitude; readings it explains only with strain (a tissue event near an AA)
+#: widen the bar where no AA reads the shaft. Empty: the regimes' own amplitudes only.
+ERROR_BAR_AMPLITUDES: tuple[float, ...] = (0.03, 0.1, 0.3)
 
 
 # ------------------------------------------------------------------------------------------ basis
@@ -634,11 +645,12 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
                   log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi_ax, phi_nodes, h, n_steps, b,
-                  r0, axes, blind, turned_base_mm, model2, bar_phys):
+                  r0, axes, blind, turned_base_mm, model2, bar_phys, amplitudes):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture.
 
     The regimes' weights and means are the shape's; within each regime the covariance is that of
-    the error bar's model (residual amplitude ``res_bar2`` in place of ``res_floor2``). Regimes of
+    the error bar's model (residual amplitude ``res_bar2`` in place of ``res_floor2``), averaged over
+    that amplitude and ``amplitudes`` (relative to the largest reading) by the readings' evidence. Regimes of
     weight under 1e-6 are left out of the covariance (their share is below the round-off of the
     95 % radius's other terms).
     """
@@ -663,59 +675,114 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
     w_init = prof[0, 1, 0].copy()
     w, w0n, frames, pos = rod.solve_kernel(w_init, np.ones(1), prof, h, n_steps, b, r0)
     jac = rod.tip_jacobian_axes(h, frames, pos, phi_nodes, axes)
-    # tip covariance sum_k w_k [J Sigma_k J^T + spread d_k d_k^T], Sigma_k from the error bar's model
-    # (its own residual), for the regimes that carry weight
+    # tip covariance sum_k w_k sum_j p_kj [J Sigma_kj J^T + spread d_k d_k^T], Sigma_kj from the error bar's
+    # model with residual amplitude j (p_kj: the readings' evidence for it), for the regimes that carry weight
     ymax = 0.0
     for v in y.ravel():
         ymax = max(ymax, abs(v))
     meas = _measurement_cov(y, noise, inv_w, cal)
     m2 = meas.shape[0]
+    yv = np.empty((m2, 1))
+    for j in range(y.shape[0]):
+        for c in range(2):
+            yv[2 * j + c, 0] = y[j, c]
+    yref = max(ymax, RELATIVE_FLOOR_PER_MM)
+    n_v = amplitudes.size + 1
     cov = np.zeros((3, 3))
     s = np.empty((m2, m2))
-    jpa = np.empty((m2, 3))  # (J Sigma0 A^T)^T
-    jc = np.empty((3, p_n))
+    jpa_p = np.empty((m2, 3))  # (J Sigma0_phys A^T)^T and the residual's (J R A^T)^T
+    jpa_r = np.empty((m2, 3))
+    jpa = np.empty((m2, 3))
+    jc_p = np.empty((3, p_n))  # J Sigma0_phys and J R
+    jc_r = np.empty((3, p_n))
+    jcj_p = np.zeros((3, 3))  # J Sigma0_phys J^T and J R J^T
+    jcj_r = np.zeros((3, 3))
+    vs = np.empty(n_v)
+    logev = np.empty(n_v)
+    covs = np.empty((n_v, 3, 3))
     for k in range(k_n):
         if wts[k] < 1e-6:
             continue
-        vb = res_bar2[k] * phys[k] + res_rel2[k] * ymax * ymax
         pk = phys[k] * bar_phys[k]
-        for a in range(m2):
-            for c in range(m2):
-                s[a, c] = pk * apa_phys[k, a, c] + vb * apa_res_bar[k, a, c] + meas[a, c]
-        chol = _cholesky(s)
         for r in range(3):
             for a in range(m2):
-                acc = 0.0
+                acc_p = 0.0
+                acc_r = 0.0
                 for p in range(p_n):
-                    acc += jac[r, p] * (pk * pa_phys[k, p, a] + vb * pa_res_bar[k, p, a])
-                jpa[a, r] = acc
+                    acc_p += jac[r, p] * pa_phys[k, p, a]
+                    acc_r += jac[r, p] * pa_res_bar[k, p, a]
+                jpa_p[a, r] = pk * acc_p
+                jpa_r[a, r] = acc_r
             for q in range(p_n):
-                acc = 0.0
+                acc_p = 0.0
+                acc_r = 0.0
                 for p in range(p_n):
-                    acc += jac[r, p] * (pk * c_phys[k, p, q] + vb * c_res_bar[k, p, q])
-                jc[r, q] = acc
-        half = _chol_solve_lower(chol, jpa)
-        z = _chol_solve_upper(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
+                    acc_p += jac[r, p] * c_phys[k, p, q]
+                    acc_r += jac[r, p] * c_res_bar[k, p, q]
+                jc_p[r, q] = acc_p
+                jc_r[r, q] = acc_r
+        for r in range(3):
+            for t in range(3):
+                acc_p = 0.0
+                acc_r = 0.0
+                for q in range(p_n):
+                    acc_p += jc_p[r, q] * jac[t, q]
+                    acc_r += jc_r[r, q] * jac[t, q]
+                jcj_p[r, t] = pk * acc_p
+                jcj_r[r, t] = acc_r
         d = np.zeros(3)
         for r in range(3):
             for p in range(p_n):
                 d[r] += jac[r, p] * (means[k, p] - mean[p])
-        for r in range(3):
-            for t in range(3):
-                v = 0.0
-                for q in range(p_n):
-                    v += jc[r, q] * jac[t, q]
-                for a in range(m2):
-                    v -= half[a, r] * half[a, t]
-                # of which the readings' own error (noise, calibration) G M G^T; the rest, (I - G A) Sigma0
-                # (I - G A)^T, and the spread are the model-form part, which the error bar scales
-                vm = 0.0
-                for a in range(m2):
-                    acc = 0.0
-                    for c in range(m2):
-                        acc += meas[a, c] * z[c, t]
-                    vm += z[a, r] * acc
-                cov[r, t] += wts[k] * (vm + model2 * (v - vm + spread2 * d[r] * d[t]))
+        # the residual's amplitude in the error bar: the regime's own, or a larger one that the readings
+        # favour (their evidence under the error bar's model, equal prior odds): a regime whose readings
+        # disagree with its own picture is less sure of the shaft where no AA reads it
+        own = res_bar2[k] * phys[k] + res_rel2[k] * ymax * ymax
+        vs[0] = own
+        for j in range(amplitudes.size):
+            vs[j + 1] = max(own, (amplitudes[j] * yref) ** 2)
+        for j in range(n_v):
+            vb = vs[j]
+            for a in range(m2):
+                for c in range(m2):
+                    s[a, c] = pk * apa_phys[k, a, c] + vb * apa_res_bar[k, a, c] + meas[a, c]
+                for r in range(3):
+                    jpa[a, r] = jpa_p[a, r] + vb * jpa_r[a, r]
+            chol = _cholesky(s)
+            zy = _chol_solve_lower(chol, yv)
+            ev = 0.0
+            for a in range(m2):
+                ev -= 0.5 * zy[a, 0] * zy[a, 0] + math.log(chol[a, a])
+            logev[j] = ev
+            half = _chol_solve_lower(chol, jpa)
+            z = _chol_solve_upper(chol, half)  # S^-1 A Sigma0 J^T: the tip's gain on the readings
+            for r in range(3):
+                for t in range(3):
+                    v = jcj_p[r, t] + vb * jcj_r[r, t]
+                    for a in range(m2):
+                        v -= half[a, r] * half[a, t]
+                    # of which the readings' own error (noise, calibration) G M G^T; the rest, (I - G A) Sigma0
+                    # (I - G A)^T, and the spread are the model-form part, which the error bar scales
+                    vm = 0.0
+                    for a in range(m2):
+                        acc = 0.0
+                        for c in range(m2):
+                            acc += meas[a, c] * z[c, t]
+                        vm += z[a, r] * acc
+                    covs[j, r, t] = vm + model2 * (v - vm + spread2 * d[r] * d[t])
+        top = logev[0]
+        for j in range(1, n_v):
+            if logev[j] > top:
+                top = logev[j]
+        total = 0.0
+        for j in range(n_v):
+            logev[j] = math.exp(logev[j] - top)
+            total += logev[j]
+        for j in range(n_v):
+            pj = wts[k] * logev[j] / total
+            for r in range(3):
+                for t in range(3):
+                    cov[r, t] += pj * covs[j, r, t]
     # the turned, uninstrumented base, for the regimes that do not follow the rotations: a constant
     # curvature over [0, turned_base_mm] about either bending axis turns the rest of the shaft about r(s)
     n_base = min(int(turned_base_mm / h), pos.shape[0] - 1)
@@ -757,6 +824,15 @@ def _radius_args() -> tuple:
     return radius95_kernel_args()
 
 
+@lru_cache(maxsize=8)
+def _amplitudes(values: tuple) -> np.ndarray:
+    v = np.array(values, dtype=float).reshape(-1)
+    if not (np.isfinite(v).all() and (v >= 0).all()):
+        raise EstimationError(f"ERROR_BAR_AMPLITUDES must be finite numbers >= 0, got {values!r}")
+    v.flags.writeable = False
+    return v
+
+
 def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations) -> ShapeResult:
     g = setup.grid
     calv = _calibration_vector(cal)
@@ -768,7 +844,7 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                                                   ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
                                                   g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
                                                   setup.blind, setup.turned_base_mm, ERROR_BAR_MODEL_SCALE**2,
-                                                  setup.bar_phys)
+                                                  setup.bar_phys, _amplitudes(tuple(ERROR_BAR_AMPLITUDES)))
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
