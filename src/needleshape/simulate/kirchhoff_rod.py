@@ -40,7 +40,7 @@ from scipy.integrate import solve_bvp
 
 from ..errors import NeedleShapeError
 from ..rod import rot_x
-from ._geometry import _align, _arc, _curvature_at, _rot_z
+from ._geometry import _align, _arc, _curvature_at, _rot_z, _step
 from .physical_tissue import Insertion, Tissue, TissueField, _smooth_layers
 
 
@@ -135,11 +135,83 @@ class RestPath:
         return cls(np.asarray(sim.s_mm, float), np.asarray(sim.positions_mm, float), np.asarray(sim.frames)[:, :, 2])
 
 
+@dataclass(frozen=True)
+class CompliantEntry:
+    """An elastic hold of the needle's base at the insertion point, instead of a clamp (truth model F).
+
+    The guide holds the base with a linear rotational spring about the two bending axes and a linear lateral
+    spring; it holds the needle's roll and its axial position (the insertion stage pushes it). With the base's
+    internal force ``n(0)`` and moment ``m(0)`` in the nominal base frame ``G`` (``R(0)`` of the clamped rod),
+    ``G^T n(0) = (n_x, n_y, n_z)`` and ``G^T m(0) = (m_x, m_y, m_z)``, the base is
+
+        r(0) = G (n_x, n_y, 0) / k_delta,   R(0) = G exp([phi]x),   phi = (m_x, m_y, 0) / k_theta:
+
+    the guide's reaction ``-n(0)``, ``-m(0)`` balances the springs' (a rotation-vector spring, geometrically exact
+    for any angle). It tilts and shifts the base the way the shaft bends, so the base's angle is not the nominal
+    one. ``inf`` clamps that degree of freedom.
+
+    Attributes
+    ----------
+    rotational_nmm_per_rad : float
+        k_theta (N mm/rad, > 0).
+    lateral_n_per_mm : float
+        k_delta (N/mm, > 0).
+    """
+
+    rotational_nmm_per_rad: float = math.inf
+    lateral_n_per_mm: float = math.inf
+
+    def __post_init__(self) -> None:
+        for key in ("rotational_nmm_per_rad", "lateral_n_per_mm"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and not math.isnan(v) and v > 0):
+                raise NeedleShapeError(f"compliant entry: {key} must be a number > 0 (inf: clamped), got {v!r}")
+
+    def base(self, frame: np.ndarray, force_n: np.ndarray, moment_nmm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The base's position (3,) and frame (3, 3) under the base's internal force and moment (insertion frame).
+
+        ``frame`` is the nominal base frame G (the clamp's).
+        """
+        fb = frame.T @ force_n
+        mb = frame.T @ moment_nmm
+        shift = np.array([fb[0], fb[1], 0.0]) / self.lateral_n_per_mm
+        tilt = np.array([mb[0], mb[1], 0.0]) / self.rotational_nmm_per_rad
+        return frame @ shift, frame @ _step(tilt, 1.0)[0]  # exp([phi]x): the step of "curvature" phi over 1
+
+
+@dataclass(frozen=True)
+class AxialLoad:
+    """The axial forces of the insertion on the needle: friction along the inserted shaft, cutting at the tip.
+
+    The needle slides along its own axis through the tissue, so the friction on it is tangential, against the
+    insertion, ``-mu R e3`` per unit length, and the tissue the bevel cuts pushes the tip back along its axis,
+    ``-F_c R(L) e3``: follower loads that compress the shaft (``-n . R e3 = F_c + mu (L - s)`` on a straight
+    needle) and, on a bent one, add the moment of the compression about the deflected shaft (the P-delta effect).
+
+    Attributes
+    ----------
+    friction_n_per_mm : float
+        mu (N/mm, >= 0).
+    cutting_force_n : float
+        F_c (N, >= 0).
+    """
+
+    friction_n_per_mm: float = 0.0
+    cutting_force_n: float = 0.0
+
+    def __post_init__(self) -> None:
+        for key in ("friction_n_per_mm", "cutting_force_n"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) and v >= 0):
+                raise NeedleShapeError(f"axial load: {key} must be a finite number >= 0, got {v!r}")
+
+
 def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None = None,
               insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
               rotations=None, rest_path: RestPath | None = None, field: TissueField | None = None,
+              entry: CompliantEntry | None = None, axial: AxialLoad | None = None,
               ds_mm: float = 0.25, tol: float = 1e-6) -> RodSimulation:
-    """Solve the clamped Kirchhoff rod in tissue (a boundary-value problem).
+    """Solve the Kirchhoff rod in tissue, clamped or held by a compliant entry (a boundary-value problem).
 
     Parameters
     ----------
@@ -171,6 +243,11 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         Heterogeneous tissue: every load of the tissue at depth z (q, k and the bevel force at the tip's
         z) is multiplied by ``field.at(z)``. Default: homogeneous layers (truth model D,
         :func:`solve_incremental_rod`, passes one).
+    entry : CompliantEntry, optional
+        An elastic hold of the base instead of the clamp (truth model F): the base tilts and shifts under the
+        base's moment and force. The foundation still pulls towards the nominal guide's axis (or the rest path).
+    axial : AxialLoad, optional
+        Friction along the shaft and the cutting force at the tip, both along the needle (truth model F).
     ds_mm : float
         Spacing of the output grid (mm).
     tol : float
@@ -225,6 +302,12 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
     else:
         def d_of_s(s):
             return np.broadcast_to(d_body[:, None], (3, np.size(s)))
+    if entry is not None and not isinstance(entry, CompliantEntry):
+        raise NeedleShapeError(f"simulation: entry must be a CompliantEntry, got {type(entry).__name__}")
+    if axial is not None and not isinstance(axial, AxialLoad):
+        raise NeedleShapeError(f"simulation: axial must be an AxialLoad, got {type(axial).__name__}")
+    friction = 0.0 if axial is None else float(axial.friction_n_per_mm)
+    cutting = 0.0 if axial is None else float(axial.cutting_force_n)
     if rest_path is None:
         def lateral_of(p, s):
             return p - np.outer(t0, t0 @ p)
@@ -253,13 +336,21 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
             # needle would cut), so theta0 alone tilts the needle without loading it; or away from the
             # path already cut (rest_path)
             f -= load * blend(k_layer, z) * lateral_of(y[:3], s)
+            if friction:
+                f -= load * friction * dr  # against the insertion, along the sliding needle
             dm = -np.cross(dr, nf, axis=0)
             return np.concatenate([dr, drot.reshape(9, m), -f, dm])
 
         def bc(ya, yb):
             rot_l = yb[3:12].reshape(3, 3)
             f_tip = load * blend(f_layer, np.array([yb[2]]))[0] * (rot_l @ d_of_s(np.array([length]))[:, 0])
-            return np.concatenate([ya[:3], ya[3:12] - r0.ravel(), yb[12:15] - f_tip,
+            if cutting:
+                f_tip = f_tip - load * cutting * rot_l[:, 2]
+            if entry is None:
+                base_r, base_rot = np.zeros(3), r0
+            else:
+                base_r, base_rot = entry.base(r0, ya[12:15], ya[15:18])
+            return np.concatenate([ya[:3] - base_r, ya[3:12] - base_rot.ravel(), yb[12:15] - f_tip,
                                    yb[15:18] - load * (rot_l @ tip_m)])
 
         return fun, bc
