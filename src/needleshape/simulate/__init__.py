@@ -1,6 +1,6 @@
 """Simulated needle insertions: the truth models, the forward FBG model and ground truth.
 
-The simulator gives ground truth that none of needleshape's shape models assume, from five kinds of needle
+The simulator gives ground truth that none of needleshape's shape models assume, from six kinds of needle
 mechanics (``docs/accuracy.md``), one module each:
 
 :mod:`.kirchhoff_rod` (truth model A, :func:`solve_rod`)
@@ -20,6 +20,9 @@ mechanics (``docs/accuracy.md``), one module each:
 :mod:`.event_rod` (E, :func:`solve_event_rod`)
     localized tissue events (membranes, fascia, stiff inclusions, :class:`TissueEvent`) turn the cutting tip;
     the rod of A is held on that path by the tissue's foundation, with the bevel's moment at the tip.
+:mod:`.pushed_rod` (F, :func:`solve_pushed_rod`)
+    the rod of A held by a compliant entry (:class:`CompliantEntry`: the base tilts and shifts under its moment
+    and force) and compressed by friction along the shaft and the cutting force at the tip (:class:`AxialLoad`).
 
 and the pieces they share: :mod:`.physical_tissue` (layers of loads, :class:`Tissue`, :data:`TISSUES`, one
 trial's random draws, :class:`Insertion`), :mod:`.readings` (the forward FBG model: grating averages, the
@@ -36,11 +39,12 @@ from .. import fbg  # noqa: F401
 from ._geometry import _arc, _hat, _rot_z  # noqa: F401
 from .physical_tissue import (Insertion, Tissue, TissueField, TissueLayer, TISSUES, load_physical_tissue,
                               sample_insertion, tissue_preset)
-from .kirchhoff_rod import RestPath, RodSimulation, simulate_insertion, solve_rod
+from .kirchhoff_rod import AxialLoad, CompliantEntry, RestPath, RodSimulation, simulate_insertion, solve_rod
 from .path_following import PathSimulation, path_curvature, solve_path
 from .virtual_springs import SpringSimulation, arc_deflection, solve_springs, spring_beam, spring_force
 from .incremental_rod import IncrementalRodSimulation, solve_incremental_rod, winkler_modulus
 from .event_rod import EventRodSimulation, TissueEvent, event_cut_path, random_events, solve_event_rod
+from .pushed_rod import PushedRodSimulation, entry_arc, solve_pushed_rod
 from .readings import default_reference_wavelengths, fbg_samples, grating_curvatures, miscalibrate
 from .ground_truth import image_truth, truth_3d
 from .trials import Trial, simulate_trials, trial_row, write_trial
@@ -51,6 +55,7 @@ __all__ = [
     "SpringSimulation", "spring_beam", "solve_springs", "arc_deflection", "spring_force",
     "TissueField", "winkler_modulus", "IncrementalRodSimulation", "solve_incremental_rod",
     "TissueEvent", "random_events", "event_cut_path", "EventRodSimulation", "solve_event_rod",
+    "CompliantEntry", "AxialLoad", "PushedRodSimulation", "entry_arc", "solve_pushed_rod",
     "grating_curvatures", "fbg_samples",
     "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths", "Trial", "simulate_trials",
     "trial_row", "write_trial",
