@@ -1,4 +1,4 @@
-"""The accuracy harness: families on the five truth models, model B against closed forms, the table."""
+"""The accuracy harness: families on the six truth models, model B against closed forms, the table."""
 
 import math
 import shutil
@@ -24,7 +24,7 @@ def one_of_each():
 
 
 def test_every_family_draws_on_every_truth_model(one_of_each):
-    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D", "E"]  # D, then E appended last: the others keep their streams
+    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D", "E", "F"]  # D, E, then F appended last: the others keep their streams
     assert set(acc.families()) == set(acc.FAMILIES)
     for (f, t), c in one_of_each.items():
         fam = acc.FAMILIES[f]
@@ -54,19 +54,20 @@ def test_every_family_draws_on_every_truth_model(one_of_each):
 
 def test_each_truth_model_has_its_own_random_stream_and_a_and_b_kept_theirs():
     # A's and B's cases are drawn from the streams they had before model C existed, [seed, family, 0 | 1,
-    # index], C's from the one it had before D, D's from the one it had before E: the calibration drawn first from a case's stream is
+    # index], C's from the one it had before D, D's from the one it had before E, E's from the one it had before F: the calibration drawn first from a case's stream is
     # that stream's, and the streams differ
     fam_id = list(acc.FAMILIES).index("paper-90")
     physical = acc._physical_needle("paper")
     drawn = {t: acc.draw_case("paper-90", t, index=1, seed=4) for t in acc.TRUTH_MODELS}
-    for number, t in enumerate("ABCDE"):
+    for number, t in enumerate("ABCDEF"):
         expected = sm.miscalibrate(physical, np.random.default_rng([4, fam_id, number, 1]), acc.CALIBRATION)
         assert np.array_equal(drawn[t].needle.calibration, expected.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["A"].needle.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["B"].needle.calibration)
     assert not np.array_equal(drawn["D"].needle.calibration, drawn["C"].needle.calibration)
     assert not np.array_equal(drawn["E"].needle.calibration, drawn["D"].needle.calibration)
-    # drawing C, D and E in between changes nothing of A (no shared state)
+    assert not np.array_equal(drawn["F"].needle.calibration, drawn["E"].needle.calibration)
+    # drawing C-F in between changes nothing of A (no shared state)
     again = acc.draw_case("paper-90", "A", index=1, seed=4)
     assert np.array_equal(again.curvatures, drawn["A"].curvatures)
     assert np.array_equal(again.truth.positions_mm, drawn["A"].truth.positions_mm)
@@ -133,6 +134,50 @@ def test_model_e_is_model_bs_path_plus_the_events_of_its_stream(monkeypatch):
     drawn = [acc._solve_events(acc.FAMILIES["paper-90"], STIFF, 90.0, sm.TISSUES["soft"], sm.Insertion(),
                                None, np.random.default_rng(i)).events for i in range(8)]
     assert sum(len(d) > 0 for d in drawn) >= 6
+
+
+@pytest.mark.parametrize("family", ["paper-90", "path-following"])
+def test_model_f_is_model_a_with_the_entry_and_the_push_of_its_stream(family, monkeypatch):
+    # F's case is reproducible; with a clamped entry and no push it is model A's rod (A's tissue, or A's channel
+    # and bevel moment) for the case's own insertion; the entry and push drawn from its stream move the tip
+    real = acc.draw_case(family, "F", 3, seed=8)
+    assert np.array_equal(real.truth.positions_mm, acc.draw_case(family, "F", 3, seed=8).truth.positions_mm)
+    drawn = []
+    entry, axial = sm.CompliantEntry, sm.AxialLoad
+
+    def clamped(*a):
+        drawn.append(a)
+        return entry()
+
+    def unpushed(*a):
+        drawn.append(a)
+        return axial()
+
+    monkeypatch.setattr(sm, "CompliantEntry", clamped)
+    monkeypatch.setattr(sm, "AxialLoad", unpushed)
+    flat = acc.draw_case(family, "F", 3, seed=8)
+    monkeypatch.undo()
+    (k_theta, k_delta), (mu, cut) = drawn
+    assert acc.PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD[0] <= k_theta <= acc.PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD[1]
+    assert acc.PUSH_ENTRY_LATERAL_N_PER_MM[0] <= k_delta <= acc.PUSH_ENTRY_LATERAL_N_PER_MM[1]
+    assert acc.PUSH_FRICTION_N_PER_MM[0] <= mu <= acc.PUSH_FRICTION_N_PER_MM[1]
+    assert acc.PUSH_CUTTING_FORCE_N[0] <= cut <= acc.PUSH_CUTTING_FORCE_N[1]
+    assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
+    ins = sm.Insertion(theta0_rad=math.radians(flat.theta0_deg), bevel_angle_rad=math.radians(flat.truth.bevel_angle_deg),
+                       load_scale=flat.truth.load_scale)
+    fam = acc.FAMILIES[family]
+    gaps = []
+    for name in fam.tissues:  # the case drew one of the family's tissues
+        if fam.path_following:
+            tissue, kappa, _ = acc._channel(sm.TISSUES[name], ins, None, flat.depth_mm)
+            w = kappa * np.array([math.cos(ins.bevel_angle_rad), -math.sin(ins.bevel_angle_rad), 0.0])
+            a = sm.solve_rod(STIFF, flat.depth_mm, tissue, ins, rest_path=sm.RestPath.arc(rot_x(ins.theta0_rad), w,
+                             flat.depth_mm), tip_moment_body_nmm=STIFF[0] * w)
+        else:
+            a = sm.solve_rod(STIFF, flat.depth_mm, sm.TISSUES[name], ins)
+        gaps.append(np.abs(a.tip_mm - flat.truth.tip_mm).max())
+    assert min(gaps) < 1e-9
+    assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.05
 
 
 def test_cases_are_deterministic_and_extend(tmp_path):
@@ -323,13 +368,13 @@ def test_runner_writes_between_markers(tmp_path):
     assert acc.main(["--methods", "nope", "--quiet", "--n", "1"]) == 2
 
 
-def test_the_table_and_the_runner_take_five_truth_models(tmp_path):
+def test_the_table_and_the_runner_take_six_truth_models(tmp_path, monkeypatch):
     cases = [c for t in acc.TRUTH_MODELS for f in ("paper-90", "depth-sweep")
              for c in acc.draw_cases(f, t, n=1, seed=0, cache_dir=False)]
     ev = acc.evaluate({"exact": _fake(1.0, 0.0), "off": _fake(1.0, 0.5)}, cases)
     rows = [ln for ln in acc.accuracy_table(ev, default="exact").splitlines() if ln.startswith("| ")][2:]
-    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDE" for _ in range(3)]  # each with its mean
-    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 5
+    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDEF" for _ in range(3)]  # each with its mean
+    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 6
     assert ev.summary("off", truth="C").mean_tip_error_mm == pytest.approx(0.5)
     # the CLI draws model C alone
     out = tmp_path / "c.md"
@@ -352,6 +397,13 @@ def test_the_table_and_the_runner_take_five_truth_models(tmp_path):
                      "--cache", str(tmp_path / "c"), "--methods", "interpolation"]) == 0
     assert "| two-layers | E | 1 |" in _table(out.read_text())[2]
     assert len(list((tmp_path / "c").glob("*-E-*.npz"))) == 1
+    # and model F alone, held out: no estimator runs on it here, only the truth itself as a "method"
+    monkeypatch.setattr(acc, "available_methods", lambda: ({"truth": _fake(1.0, 0.0)}, None))
+    out = tmp_path / "f.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "s-shape", "--truth", "F", "--quiet",
+                     "--cache", str(tmp_path / "c")]) == 0
+    assert "| s-shape | F | 1 | **0.000** |" in _table(out.read_text())[2]
+    assert len(list((tmp_path / "c").glob("*-F-*.npz"))) == 1
 
 
 def _table(text):

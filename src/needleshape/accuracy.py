@@ -1,6 +1,6 @@
-"""Accuracy on held-out simulated insertions: families of insertions, five truth models, a table.
+"""Accuracy on held-out simulated insertions: families of insertions, six truth models, a table.
 
-Every accuracy claim of needleshape is checked here on five truth models that differ in kind
+Every accuracy claim of needleshape is checked here on six truth models that differ in kind
 (``docs/accuracy.md``):
 
 ``"A"``, the Kirchhoff rod (:func:`needleshape.simulate.solve_rod`)
@@ -23,6 +23,12 @@ Every accuracy claim of needleshape is checked here on five truth models that di
     millimetre or two, so the path it cut has localized turns; the Kirchhoff rod is held on that path by
     the tissue's foundation, the bevel's moment at the tip, and its curvature has localized features of
     either sign around each event; held out while the default method was tuned on A-D (one evaluation).
+``"F"``, a pushed rod on a compliant entry (:func:`needleshape.simulate.solve_pushed_rod`)
+    model A's rod and tissue, but the guide holds the base elastically (rotational and lateral springs, so the
+    base tilts and shifts the way the shaft bends and its angle is not the nominal theta0 the estimator is told)
+    and the insertion's friction along the shaft and cutting force at the tip compress it (follower loads, with
+    their moment about the bent shaft); the springs and forces are drawn per case and never told; held out while
+    the default method was tuned on A-E (one evaluation).
 
 A :class:`Case` carries what an estimator may use (the needle file with its calibration error,
 the decoded curvatures, the depth, theta0, rotations and tissue model where the family has them,
@@ -78,6 +84,8 @@ TRUTH_MODELS = {
          "or moment, tissue varying randomly along the depth)",
     "E": "rod on a cut path with tissue events (membranes, fascia, inclusions turn the tip at random depths; "
          "the tissue holds the rod on that path, the bevel's moment at the tip)",
+    "F": "pushed rod on a compliant entry (model A's rod and tissue; the guide's springs let the base tilt and shift, "
+         "friction along the shaft and the cutting force at the tip compress it)",
 }
 #: Environment variable naming the cache folder of drawn cases.
 CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
@@ -139,6 +147,15 @@ INCREMENTAL_TOL = 1e-5
 EVENT_RATE_PER_MM = 1.0 / 30.0
 EVENT_ANGLE_DEG = (0.5, 3.0)
 EVENT_LENGTH_MM = (1.0, 3.0)
+#: Model F's entry (simulate.CompliantEntry): rotational (N mm/rad) and lateral (N/mm) stiffness of the guide's hold,
+#: each drawn log-uniformly from its range per case. EI / k_theta is 0.6-6 mm for the paper's needle: the hold gives
+#: as a few mm of free needle between a guide and the skin would; the base tilts by 0.1-1 deg at 90 mm.
+PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD = (1.0e3, 1.0e4)
+PUSH_ENTRY_LATERAL_N_PER_MM = (5.0, 50.0)
+#: Model F's axial loads (simulate.AxialLoad), uniform per case: friction along the inserted shaft (N/mm) and the
+#: cutting force at the tip (N), together 0.2-0.9 N at 90 mm, as needles of this size meet in soft phantoms.
+PUSH_FRICTION_N_PER_MM = (1.0e-3, 5.0e-3)
+PUSH_CUTTING_FORCE_N = (0.1, 0.4)
 #: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
 #: (the paper's Table II); the lie-group adapter fits kappa_c, so they only start it.
 _NOMINAL_KAPPA_C = {"soft": 0.0017, "hard": 0.0027}
@@ -159,8 +176,8 @@ class Family:
     depth_mm : (float, float)
         Uniform range of the insertion depth.
     load_scale : float
-        Multiplies the tissue loads (A), the path curvature (B, E) and the bevel force (C) or the bevel force
-        and moment (D).
+        Multiplies the tissue loads (A, F), the path curvature (B, E) and the bevel force (C) or the bevel force
+        and moment (D); not F's axial loads or entry.
     noise_pm : float
         Interrogator noise per peak (pm).
     path_following : bool
@@ -169,7 +186,8 @@ class Family:
         springs (:data:`SPRING_CHANNEL_N_PER_MM2`) and the bevel force that cuts that curvature; in D the
         bevel's moment ``EI kappa_b`` at the tip (no force) in the tissue's own springs, so that the path it
         cuts has the curvature ``kappa_b`` times the tissue's variation where the tip cut it; in E the cut path
-        of curvature ``kappa_b`` (with its events) in C's stiff springs, and the bevel's moment at the tip.
+        of curvature ``kappa_b`` (with its events) in C's stiff springs, and the bevel's moment at the tip; in F
+        A's channel and bevel moment, the channel cut from the entry the bevel's moment tilts.
     rotation : bool
         A 180 deg needle rotation at 35-65 % of the depth (S-shape); the estimator is told it.
     two_layers : bool
@@ -194,7 +212,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("soft-hard", "the paper's soft-hard phantom (boundary at z = 45 mm), L = 90 mm, one-layer fit",
            tissues=("soft-hard",)),
     Family("depth-sweep", "soft or hard, L = 15-150 mm: 1-3 of the paper's AAs inside", depth_mm=(15.0, 150.0)),
-    Family("large-deflection", "3x load (A) / 3x curvature (B, E) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
+    Family("large-deflection", "3x load (A, F) / 3x curvature (B, E) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
            tissues=("hard",), depth_mm=(100.0, 120.0), load_scale=3.0),
     Family("noise-5pm", "the paper's setting with 5 pm interrogator noise", noise_pm=5.0),
     Family("four-aa", "the 3CH-4AA-0004 layout (AAs 100, 65, 30, 10 mm from the tip), L = 60-150 mm: 2-4 AAs inside",
@@ -232,7 +250,7 @@ class CaseTruth:
         Grating-averaged true curvature at each AA (what an exact, noiseless sensor reads), 1/mm.
     bevel_angle_deg : float
     load_scale : ndarray
-        Per-layer load (A), curvature (B, E), bevel force (C) or bevel force and moment (D) scale of the trial.
+        Per-layer load (A, F), curvature (B, E), bevel force (C) or bevel force and moment (D) scale of the trial.
     """
 
     tip_mm: np.ndarray
@@ -354,6 +372,8 @@ def _source_hash() -> str:
     h.update(repr((sorted(INCREMENTAL_TISSUE_MODULUS_N_PER_MM2.items()), INCREMENTAL_CHANNEL_MODULUS_N_PER_MM2,
                    INCREMENTAL_FIELD_STD, INCREMENTAL_FIELD_CORRELATION_MM, INCREMENTAL_STEP_MM, INCREMENTAL_TOL)).encode())
     h.update(repr((EVENT_RATE_PER_MM, EVENT_ANGLE_DEG, EVENT_LENGTH_MM)).encode())
+    h.update(repr((PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD, PUSH_ENTRY_LATERAL_N_PER_MM, PUSH_FRICTION_N_PER_MM,
+                   PUSH_CUTTING_FORCE_N)).encode())
     return h.hexdigest()[:12]
 
 
@@ -362,7 +382,7 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     """Draw one case (no cache); see :func:`draw_cases`."""
     fam = _check(family, truth)
     fam_id = list(FAMILIES).index(family)
-    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3, E 4
+    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3, E 4, F 5
     rng = np.random.default_rng([seed, fam_id, list(TRUTH_MODELS).index(truth), index])
     physical = _physical_needle(fam.needle)
     ref = physical.reference_wavelengths_nm
@@ -382,12 +402,7 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     bevel_dir = np.array([math.cos(phi), -math.sin(phi), 0.0])  # body curvature direction of the bevel (conventions)
     if truth == "A":
         if fam.path_following:
-            # the channel: the arc the bevel cut (up to the rotation, if any), holding the shaft; the
-            # bevel's moment keeps the tip curved
-            tissue_a = sm.Tissue(sim_t.name, tuple(replace(x, foundation_n_per_mm2=CHANNEL_FOUNDATION_N_PER_MM2)
-                                                   for x in sim_t.layers), bevel_angle_std_deg=sim_t.bevel_angle_std_deg)
-            kappa = BEVEL_CURVATURE_PER_MM * float(np.mean(ins.load_scale))
-            cut_to = float(rotations.depths_mm[0]) if rotations is not None else depth
+            tissue_a, kappa, cut_to = _channel(sim_t, ins, rotations, depth)
             rest = sm.RestPath.arc(rot_x(ins.theta0_rad), kappa * bevel_dir, cut_to)
             sim = sm.solve_rod(stiffness, depth, tissue_a, ins, rotations=rotations, rest_path=rest,
                                tip_moment_body_nmm=stiffness[0] * kappa * bevel_dir)
@@ -399,6 +414,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
         sim = _solve_incremental(fam, physical, depth, sim_t, ins, rotations, rng)
     elif truth == "E":
         sim = _solve_events(fam, stiffness, depth, sim_t, ins, rotations, rng)
+    elif truth == "F":
+        sim = _solve_pushed(fam, stiffness, depth, sim_t, ins, rotations, rng)
     else:
         if fam.path_following:
             curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
@@ -419,6 +436,18 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
                        math.degrees(phi), np.asarray(ins.load_scale, float))
     return Case(family, truth, int(index), int(seed), est_needle, depth, measured, sample,
                 math.degrees(ins.theta0_rad), rotations, model_t, noise, truth_)
+
+
+def _channel(sim_t: sm.Tissue, ins: sm.Insertion, rotations: tm.Rotations | None,
+             depth: float) -> tuple[sm.Tissue, float, float]:
+    """Model A's (and F's) path-following channel: the tissue with the channel's foundation, the bevel's curvature
+    (1/mm) and the length of the arc it cut (to the rotation, if any), which holds the shaft; the bevel's moment
+    keeps the tip curved."""
+    tissue = sm.Tissue(sim_t.name, tuple(replace(x, foundation_n_per_mm2=CHANNEL_FOUNDATION_N_PER_MM2)
+                                         for x in sim_t.layers), bevel_angle_std_deg=sim_t.bevel_angle_std_deg)
+    kappa = BEVEL_CURVATURE_PER_MM * float(np.mean(ins.load_scale))
+    cut_to = float(rotations.depths_mm[0]) if rotations is not None else depth
+    return tissue, kappa, cut_to
 
 
 def _solve_springs(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Tissue, ins: sm.Insertion,
@@ -475,6 +504,26 @@ def _solve_events(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Ti
         k = [SPRING_FOUNDATION_N_PER_MM2[layer.name] for layer in sim_t.layers]
         curv = [sm.path_curvature(layer, stiffness) for layer in sim_t.layers]
     return sm.solve_event_rod(stiffness, depth, k, curv, sim_t, ins, events=events, rotations=rotations)
+
+
+def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:
+    return float(math.exp(rng.uniform(math.log(low), math.log(high))))
+
+
+def _solve_pushed(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Tissue, ins: sm.Insertion,
+                  rotations: tm.Rotations | None, rng: np.random.Generator) -> sm.PushedRodSimulation:
+    """Model F for one case: model A's tissue (or, path-following, A's channel and bevel moment), with the guide's
+    springs and the axial loads drawn from ``rng`` (:data:`PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD`,
+    :data:`PUSH_ENTRY_LATERAL_N_PER_MM`, :data:`PUSH_FRICTION_N_PER_MM`, :data:`PUSH_CUTTING_FORCE_N`); the estimator
+    is told neither, and the nominal theta0."""
+    entry = sm.CompliantEntry(_log_uniform(rng, *PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD),
+                              _log_uniform(rng, *PUSH_ENTRY_LATERAL_N_PER_MM))
+    axial = sm.AxialLoad(float(rng.uniform(*PUSH_FRICTION_N_PER_MM)), float(rng.uniform(*PUSH_CUTTING_FORCE_N)))
+    if fam.path_following:
+        tissue, kappa, cut_to = _channel(sim_t, ins, rotations, depth)
+        return sm.solve_pushed_rod(stiffness, depth, tissue, ins, entry=entry, axial=axial, rotations=rotations,
+                                   channel_curvature_per_mm=kappa, channel_length_mm=cut_to)
+    return sm.solve_pushed_rod(stiffness, depth, sim_t, ins, entry=entry, axial=axial, rotations=rotations)
 
 
 # ------------------------------------------------------------------------------------------ cache
@@ -534,7 +583,7 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     ----------
     family : str
         A key of :data:`FAMILIES` (see :func:`families`).
-    truth : {"A", "B", "C", "D", "E"}
+    truth : {"A", "B", "C", "D", "E", "F"}
         The truth model (:data:`TRUTH_MODELS`).
     n : int
     seed : int
