@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import NeedleShapeError
 from ..rod import rot_x
 from ._geometry import _step
-from .kirchhoff_rod import RestPath, RodSimulation, solve_rod
+from .kirchhoff_rod import RestPath, RodSimulation, _check_stiffness, solve_rod
 from .physical_tissue import Insertion, Tissue, TissueLayer, _check_layers, _layer_scale, _smooth_layers
 
 
@@ -258,9 +258,7 @@ def solve_event_rod(stiffness: Sequence[float], depth_mm: float, foundation_n_pe
         On a non-positive depth or stiffness, wrong per-layer counts, negative or non-finite values,
         events that are not :class:`TissueEvent`, or a rod that does not converge.
     """
-    b = np.asarray(stiffness, dtype=float).reshape(-1)
-    if b.size != 3 or not np.all(np.isfinite(b)) or np.any(b <= 0):
-        raise NeedleShapeError(f"simulation: stiffness must be 3 positive finite numbers, got {b.tolist()}")
+    b = _check_stiffness(stiffness)
     ins = insertion or Insertion()
     n_layers = 1 if tissue is None else len(tissue.layers)
     k_found = _check_layers(foundation_n_per_mm2, n_layers, "foundation stiffness")

@@ -206,6 +206,14 @@ class AxialLoad:
                 raise NeedleShapeError(f"axial load: {key} must be a finite number >= 0, got {v!r}")
 
 
+def _check_stiffness(stiffness: Sequence[float]) -> np.ndarray:
+    """[EI, EI, GJ] as an array of shape (3,), or a clear error unless they are 3 positive finite numbers."""
+    b = np.asarray(stiffness, dtype=float).reshape(-1)
+    if b.size != 3 or not np.all(np.isfinite(b)) or np.any(b <= 0):
+        raise NeedleShapeError(f"simulation: stiffness must be 3 positive finite numbers, got {b.tolist()}")
+    return b
+
+
 def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None = None,
               insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
               rotations=None, rest_path: RestPath | None = None, field: TissueField | None = None,

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import NeedleShapeError
 from ..rod import rot_x
 from ._geometry import _rot_z, _step
-from .kirchhoff_rod import AxialLoad, CompliantEntry, RestPath, RodSimulation, solve_rod
+from .kirchhoff_rod import AxialLoad, CompliantEntry, RestPath, RodSimulation, _check_stiffness, solve_rod
 from .physical_tissue import Insertion, Tissue
 
 @dataclass(frozen=True, eq=False)
@@ -160,9 +160,7 @@ def solve_pushed_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue
     if not isinstance(entry, CompliantEntry) or not isinstance(axial, AxialLoad):
         raise NeedleShapeError(f"simulation: truth model F needs a CompliantEntry and an AxialLoad, got "
                                f"{type(entry).__name__} and {type(axial).__name__}")
-    b = np.asarray(stiffness, dtype=float).reshape(-1)
-    if b.size != 3 or not np.all(np.isfinite(b)) or np.any(b <= 0):
-        raise NeedleShapeError(f"simulation: stiffness must be 3 positive finite numbers, got {b.tolist()}")
+    b = _check_stiffness(stiffness)
     ins = insertion or Insertion()
     rest = None
     tip_m = np.zeros(3)
