@@ -414,7 +414,7 @@ def test_bad_requests_and_a_broken_cache_file(tmp_path):
     with pytest.raises(NeedleShapeError, match="unknown family"):
         acc.draw_cases("nope", "A", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="truth model"):
-        acc.draw_cases("paper-90", "F", n=1, cache_dir=False)
+        acc.draw_cases("paper-90", "G", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="at least one"):
         acc.draw_cases("paper-90", "A", n=0, cache_dir=False)
     first = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]
