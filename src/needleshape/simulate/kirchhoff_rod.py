@@ -186,7 +186,9 @@ class AxialLoad:
     The needle slides along its own axis through the tissue, so the friction on it is tangential, against the
     insertion, ``-mu R e3`` per unit length, and the tissue the bevel cuts pushes the tip back along its axis,
     ``-F_c R(L) e3``: follower loads that compress the shaft (``-n . R e3 = F_c + mu (L - s)`` on a straight
-    needle) and, on a bent one, add the moment of the compression about the deflected shaft (the P-delta effect).
+    needle) and, on a bent one, add the moment of the compression about the deflected shaft (the P-delta effect)
+    while their lateral components, turning with the needle, push back against the bend (for follower loads the
+    net is a slight straightening, unlike a dead load's amplification).
 
     Attributes
     ----------

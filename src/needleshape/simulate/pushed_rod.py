@@ -9,8 +9,9 @@ insertion differs in two ways that both act on the whole shaft:
   (:class:`~needleshape.simulate.kirchhoff_rod.CompliantEntry`): the base's angle is not the nominal theta0;
 * **the needle is pushed**: friction along the inserted shaft and the cutting force at the tip act along the
   needle, against the insertion (:class:`~needleshape.simulate.kirchhoff_rod.AxialLoad`), and compress it; on a
-  bent shaft the compression's moment about the deflected centreline (P-delta) adds to the bending, and
-  because the loads follow the needle's axis they also turn with it.
+  bent shaft the compression's moment about the deflected centreline (P-delta) adds to the bending, while the
+  loads' own lateral components (they follow the needle's axis) push back against it: for these follower loads
+  the net is a slight straightening and a changed moment along the shaft, where a dead load would amplify.
 
 The shaft is model A's geometrically exact Kirchhoff rod (:func:`~needleshape.simulate.kirchhoff_rod.solve_rod`,
 quasi-static and memoryless: one boundary-value problem at the final depth) in model A's tissue, with both.
