@@ -32,6 +32,7 @@ from ._geometry import _rot_z, _step
 from .kirchhoff_rod import AxialLoad, CompliantEntry, RestPath, RodSimulation, _check_stiffness, solve_rod
 from .physical_tissue import Insertion, Tissue
 
+
 @dataclass(frozen=True, eq=False)
 class PushedRodSimulation(RodSimulation):
     """A Kirchhoff rod held by a compliant entry and compressed by the insertion (truth model F).
@@ -155,8 +156,8 @@ def solve_pushed_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue
     ------
     NeedleShapeError
         On bad input (a missing or wrong entry or axial load, a negative or non-finite channel curvature or length,
-        those of :func:`~needleshape.simulate.kirchhoff_rod.solve_rod`) or if the rod does not converge (an axial
-        load near the shaft's buckling load).
+        those of :func:`~needleshape.simulate.kirchhoff_rod.solve_rod`) or if the rod does not converge even with
+        load continuation (loads too large).
     """
     if not isinstance(entry, CompliantEntry) or not isinstance(axial, AxialLoad):
         raise NeedleShapeError(f"simulation: truth model F needs a CompliantEntry and an AxialLoad, got "
