@@ -251,7 +251,7 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
           **_SHAPE),
     Prior("layered path", arc_per_mm=0.56, segment_arc_per_mm=0.3, force_per_mm=0.007, load_per_mm=0.18,
           needs_layers=True, error_bar_residual_per_mm=0.05, error_bar_turned_base=TURNED_BASE, **_SHAPE),
-    Prior("free", arc_per_mm=4.7, force_per_mm=4.7, load_per_mm=4.7, weight=0.47, perpendicular=0.25,
+    Prior("free", arc_per_mm=1.5, force_per_mm=1.5, load_per_mm=1.5, weight=0.47, perpendicular=0.25,
           residual_per_mm=0.53, residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0,
           error_bar_physical=0.3),
 )
