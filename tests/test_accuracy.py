@@ -445,3 +445,21 @@ def test_calibration_kinds_change_only_the_needle_file(tmp_path):
     assert len(list(tmp_path.iterdir())) == 2 and not np.allclose(a[0].curvatures, b[0].curvatures)
     with pytest.raises(NeedleShapeError, match="calibration must be one of"):
         acc.draw_case("paper-90", "A", 0, calibration_error="beam")
+
+
+def test_the_user_may_tell_the_methods_the_guides_stiffness(tmp_path, capsys):
+    # what a user would state about the set-up goes to the methods that take it, the same for every case
+    case = acc.draw_case("paper-90", "F", 0, seed=3)
+    rigid, _ = acc.available_methods()
+    told, _ = acc.available_methods({"entry_stiffness_nmm_per_rad": 2000.0})
+    a, b = rigid["bayesian"](case), told["bayesian"](case)
+    assert np.array_equal(a.tip_mm, b.tip_mm) and b.tip_radius95_mm > a.tip_radius95_mm
+    assert np.array_equal(rigid["interpolation"](case).positions_mm, told["interpolation"](case).positions_mm)
+    out = tmp_path / "t.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "paper-90", "--truth", "F", "--quiet",
+                     "--methods", "bayesian", "interpolation", "--entry-stiffness", "2000", "--cache", str(tmp_path / "c")]) == 0
+    text = out.read_text()
+    assert "--entry-stiffness 2000" in text and "rotational stiffness, 2000 N mm/rad" in text
+    for bad in ("0", "-5", "nan", "inf"):
+        assert acc.main(["--n", "1", "--quiet", "--entry-stiffness", bad, "--cache", str(tmp_path / "c")]) == 2
+        assert "--entry-stiffness must be" in capsys.readouterr().err

@@ -301,6 +301,33 @@ def test_error_bar_widens_when_the_readings_strain_the_regime(monkeypatch):
         bz.bayesian_shape(n, y, 100.0, prior=(arc,))
 
 
+def test_error_bar_counts_the_entrys_give():
+    # a guide of rotational stiffness k lets the base tilt by EI w(0) / k; on an arc of curvature kappa about e1,
+    # that turns the whole shaft about the base's e1 axis: the tip moves by tilt x (tip - base), one sd, rank one,
+    # so the 95 % sphere is 1.96 of it when nothing else is uncertain
+    n = example_needle()
+    L, kappa, k = 100.0, 2e-3, 500.0
+    y = np.tile([kappa, 0.0], (3, 1))
+    arc = bz.Prior("arc", arc_per_mm=2.0, force_per_mm=0.0, load_per_mm=0.0, residual_per_mm=0.0, relative=True,
+                   error_bar_residual_per_mm=0.0)
+    kw = dict(prior=(arc,), calibration_error=EXACT_CAL, noise_pm=0.01)
+    rigid = bz.bayesian_shape(n, y, L, **kw)
+    res = bz.bayesian_shape(n, y, L, entry_stiffness_nmm_per_rad=k, **kw)
+    tilt = res.frames[0] @ np.array([n.stiffness[0] * kappa / k, 0.0, 0.0])
+    expected = 1.959964 * np.linalg.norm(np.cross(tilt, res.tip_mm - res.positions_mm[0]))
+    assert rigid.tip_radius95_mm < 1e-3 * expected
+    assert res.tip_radius95_mm == pytest.approx(expected, rel=1e-3)
+    assert np.array_equal(res.tip_mm, rigid.tip_mm)  # the bar's, not the shape's
+    # twice as stiff, half the give; the stream counts it too
+    stiffer = bz.bayesian_shape(n, y, L, entry_stiffness_nmm_per_rad=2 * k, **kw)
+    assert stiffer.tip_radius95_mm == pytest.approx(expected / 2, rel=1e-3)
+    stream = bz.BayesianEstimator(n, entry_stiffness_nmm_per_rad=k, **kw)
+    assert stream.update(y, L).tip_radius95_mm == pytest.approx(res.tip_radius95_mm, rel=1e-12)
+    for bad in (0.0, -1.0, float("nan"), "stiff", True):
+        with pytest.raises(EstimationError, match="entry_stiffness_nmm_per_rad"):
+            bz.bayesian_shape(n, y, L, entry_stiffness_nmm_per_rad=bad)
+
+
 def test_error_bar_counts_a_turned_uninstrumented_base():
     # a regime that ignores the rotations says nothing about which way the shaft cut before the turn
     # bends where no AA reads it: a constant curvature of std f * max|y| about either axis over

@@ -645,7 +645,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
 @njit(cache=True)
 def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_phys, c_res, res_floor2, res_rel2,
                   log_w, rel, apa_res_bar, pa_res_bar, c_res_bar, res_bar2, spread2, phi_ax, phi_nodes, h, n_steps, b,
-                  r0, axes, blind, turned_base_mm, model2, bar_phys, amplitudes):
+                  r0, axes, blind, turned_base_mm, model2, bar_phys, amplitudes, entry_compliance):
     """Posterior mean profile -> rod -> shape, and the tip covariance of the mixture.
 
     The regimes' weights and means are the shape's; within each regime the covariance is that of
@@ -804,6 +804,20 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
             for r in range(3):
                 for t in range(3):
                     cov[r, t] += scale * g[r] * g[t]
+    # the entry's give: a guide of rotational stiffness k lets the base tilt by its moment over k,
+    # (EI_1 w_1(0), EI_2 w_2(0)) / k about the base's bending axes, which no curvature reading sees (a rigid
+    # turn of the whole shaft); counted as stated, one sd either way, not scaled
+    if entry_compliance > 0.0:
+        tilt = np.zeros(3)
+        for r in range(3):
+            tilt[r] = entry_compliance * (frames[0, r, 0] * b[0] * w[0, 0] + frames[0, r, 1] * b[1] * w[0, 1])
+        lx = pos[-1, 0] - pos[0, 0]
+        ly = pos[-1, 1] - pos[0, 1]
+        lz = pos[-1, 2] - pos[0, 2]
+        g = (tilt[1] * lz - tilt[2] * ly, tilt[2] * lx - tilt[0] * lz, tilt[0] * ly - tilt[1] * lx)
+        for r in range(3):
+            for t in range(3):
+                cov[r, t] += g[r] * g[t]
     return mean, w, frames, pos, cov
 
 
@@ -833,7 +847,8 @@ def _amplitudes(values: tuple) -> np.ndarray:
     return v
 
 
-def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations) -> ShapeResult:
+def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations,
+           entry_stiffness: float) -> ShapeResult:
     g = setup.grid
     calv = _calibration_vector(cal)
     try:
@@ -844,7 +859,8 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                                                   ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
                                                   g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
                                                   setup.blind, setup.turned_base_mm, ERROR_BAR_MODEL_SCALE**2,
-                                                  setup.bar_phys, _amplitudes(tuple(ERROR_BAR_AMPLITUDES)))
+                                                  setup.bar_phys, _amplitudes(tuple(ERROR_BAR_AMPLITUDES)),
+                                                  1.0 / entry_stiffness)
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
@@ -873,7 +889,7 @@ def _calibration_error(needle, calibration_error) -> CalibrationError:
     return own if own is not None else DEFAULT_CALIBRATION_ERROR
 
 
-def _check_options(noise_pm, grating_length_mm, prior, calibration_error):
+def _check_options(noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad):
     if not (isinstance(noise_pm, (int, float)) and math.isfinite(noise_pm) and noise_pm >= 0):
         raise EstimationError(f"noise_pm must be a finite number >= 0, got {noise_pm!r}")
     if not (isinstance(grating_length_mm, (int, float)) and math.isfinite(grating_length_mm) and grating_length_mm >= 0):
@@ -881,6 +897,9 @@ def _check_options(noise_pm, grating_length_mm, prior, calibration_error):
     prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
     if not prior or not all(isinstance(p, Prior) for p in prior):
         raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture)")
+    k = entry_stiffness_nmm_per_rad
+    if isinstance(k, bool) or not isinstance(k, (int, float)) or not k > 0 or math.isnan(k):
+        raise EstimationError(f"entry_stiffness_nmm_per_rad must be a number > 0 (inf: a rigid hold), got {k!r}")
     if calibration_error is not None and not isinstance(calibration_error, CalibrationError):
         raise EstimationError("calibration_error must be a needleshape.needle.CalibrationError or None, got "
                               f"{type(calibration_error).__name__}")
@@ -910,7 +929,8 @@ def _readings(needle, curvatures, depth_mm, weights, selected=None):
 def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
                    weights=None, tissue=None, rotations=None, noise_pm: float = NOISE_PM,
                    grating_length_mm: float = GRATING_LENGTH_MM, prior=DEFAULT_PRIOR,
-                   calibration_error: CalibrationError | None = None) -> ShapeResult:
+                   calibration_error: CalibrationError | None = None,
+                   entry_stiffness_nmm_per_rad: float = math.inf) -> ShapeResult:
     """Shape and error bar from the posterior of the curvature profile (module docstring).
 
     Parameters
@@ -939,6 +959,11 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     calibration_error : needleshape.needle.CalibrationError, optional
         How wrong the needle's calibration may be; default the needle file's ``calibration_error``
         (written by ``needleshape calibrate``), else :data:`DEFAULT_CALIBRATION_ERROR`.
+    entry_stiffness_nmm_per_rad : float
+        Rotational stiffness k (N mm/rad) with which the guide holds the needle at the entry point,
+        about the bending axes, as far as it is known (default inf: a rigid hold, the paper's clamp).
+        A hold that gives lets the base tilt by its moment over k, (EI w(0)) / k, which no curvature
+        reading sees; the error bar counts that tilt (one sd, either way), the shape does not.
 
     Returns
     -------
@@ -953,11 +978,12 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     EstimationError
         Wrong shapes, no usable AA, bad options.
     """
-    prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error)
+    prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad)
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
                         rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm)
-    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations)
+    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations,
+                  entry_stiffness_nmm_per_rad)
 
 
 class BayesianEstimator:
@@ -969,8 +995,9 @@ class BayesianEstimator:
     def __init__(self, needle, *, theta0_deg: float = 0.0, ds_mm: float = 0.5, weights=None, tissue=None,
                  rotations=None, noise_pm: float = NOISE_PM, grating_length_mm: float = GRATING_LENGTH_MM,
                  prior=DEFAULT_PRIOR, calibration_error: CalibrationError | None = None,
-                 cache_size: int = 64) -> None:
-        prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error)
+                 entry_stiffness_nmm_per_rad: float = math.inf, cache_size: int = 64) -> None:
+        prior = _check_options(noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad)
+        self._entry = float(entry_stiffness_nmm_per_rad)
         self.needle = needle
         self.rotations = rotations
         self.calibration_error = _calibration_error(needle, calibration_error)
@@ -1000,7 +1027,7 @@ class BayesianEstimator:
                 self._setups.popitem(last=False)
         else:
             self._setups.move_to_end(key)
-        return _shape(setup, self.needle, y, self.calibration_error, note, self.rotations)
+        return _shape(setup, self.needle, y, self.calibration_error, note, self.rotations, self._entry)
 
     def reset(self) -> None:
         """Nothing carries over between samples (the posterior is closed form); kept for the stream protocol."""
