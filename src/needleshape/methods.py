@@ -18,8 +18,9 @@ Methods
     by their evidence and conditioned on the grating-averaged readings with interrogator noise and
     calibration error; closed form. The only method with an error bar that counts calibration and
     model-form error (``tip_radius95_mm``). It is the default because it has the lowest mean tip
-    error of the four methods on every insertion family of docs/accuracy.md, on each of its truth
-    models, and its error bar holds there.
+    error of the four methods averaged over the insertion families of docs/accuracy.md on each of
+    its truth models (not in every family), and its error bar holds on the truths with a rigid hold
+    at the insertion point (a guide that gives: ``entry_stiffness_nmm_per_rad``).
 ``"lie-group"``
     The paper's model (:func:`needleshape.estimate.estimate_shape`): eq. (6) with the intrinsic
     curvature of eq. (2), fitted by Levenberg-Marquardt; the stream warm-starts each fit
