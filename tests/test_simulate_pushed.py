@@ -12,6 +12,8 @@ from needleshape.needle import example_needle
 from needleshape.rod import rot_x
 from needleshape.tissue import Rotations
 
+from _rod_checks import assert_rod_invariants
+
 STIFF = example_needle().stiffness
 EI = STIFF[0]
 CLAMPED = sm.CompliantEntry()  # inf, inf
@@ -167,13 +169,7 @@ def test_frames_chords_and_the_entry_conditions(rotations):
     f = sm.solve_pushed_rod(STIFF, 110.0, tissue, ins, entry=entry, axial=axial, rotations=rotations,
                             channel_curvature_per_mm=0.002 if rotations is not None else None,
                             channel_length_mm=45.0 if rotations is not None else None)
-    r = f.frames
-    np.testing.assert_allclose(np.einsum("kji,kjl->kil", r, r), np.broadcast_to(np.eye(3), r.shape), rtol=0, atol=1e-12)
-    assert np.allclose(np.linalg.det(r), 1.0, atol=1e-12)
-    chords = np.linalg.norm(np.diff(f.positions_mm, axis=0), axis=1)
-    np.testing.assert_allclose(chords, np.diff(f.s_mm), rtol=1e-6)  # inextensible: chords = arclength steps
-    tangent = np.gradient(f.positions_mm, f.s_mm, axis=0, edge_order=2)
-    np.testing.assert_allclose(tangent, r[:, :, 2], rtol=0, atol=5e-5)
+    assert_rod_invariants(f)  # frames in SO(3), chords = arclength steps, tangents the frames' third axis
     # the entry: r(0) = G (n_x, n_y, 0) / k_delta and G^T R(0) = exp([(m_x, m_y, 0) / k_theta]x), no roll
     alpha = 0.0 if rotations is None else math.pi
     g = rot_x(0.025) @ sm._rot_z(alpha)

@@ -26,11 +26,14 @@ boundary-value problem with :func:`scipy.integrate.solve_bvp` (collocation), con
 if Newton does not converge from the straight needle.
 
 The rod gains needle rotations during the insertion and a foundation towards a path already cut
-(:class:`RestPath`) for the accuracy families of :mod:`needleshape.accuracy`; truth models D and E reuse it.
+(:class:`RestPath`) for the accuracy families of :mod:`needleshape.accuracy`; truth models D and E reuse it,
+F with a compliant entry and axial loads (:class:`CompliantEntry`, :class:`AxialLoad`), G with a strain-stiffening,
+relaxing foundation (:class:`ViscoelasticFoundation`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -92,6 +95,11 @@ class RodSimulation:
         The needle is clamped in the guide before the insertion point, so it is straight there.
         """
         return _curvature_at(self.s_mm, self.curvature, s_mm)
+
+    def fields(self) -> dict:
+        """The solved rod's attributes by name (those of :class:`RodSimulation` only): what a truth model's
+        subclass is built from, ``Sub(**sim.fields(), extra=...)``."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(RodSimulation)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,6 +216,87 @@ class AxialLoad:
                 raise NeedleShapeError(f"axial load: {key} must be a finite number >= 0, got {v!r}")
 
 
+@dataclass(frozen=True)
+class ViscoelasticFoundation:
+    """A strain-stiffening tissue that relaxes after it is cut: Fung's quasi-linear viscoelastic foundation (model G).
+
+    Soft tissue's stress grows faster than linearly with its strain and relaxes at constant strain; Fung's
+    quasi-linear viscoelasticity writes the response as a reduced relaxation function of time times a nonlinear
+    elastic response of the strain. As a Winkler foundation of nominal modulus k (the layer's, N/mm^2) acting on the
+    shaft's lateral displacement v from where the tissue holds it, the force per unit length at arclength s is
+
+        f = -k g(a) (1 + |v|^2 / d0^2) v,   g(a) = r + (1 - r) exp(-a / ell),   a = L - s:
+
+    the elastic response stiffens so that the force is twice the linear one at ``|v| = d0``, and the tissue around s,
+    cut when the tip passed it, has relaxed for the time the tip took to go on from s to the depth L, which at a
+    steady insertion speed v_i is ``a / v_i``; ``ell = v_i tau`` is the relaxation time tau times that speed, so
+    only the ratio matters. g is 1 at the tip (fresh tissue) and falls to the relaxed fraction r far behind it.
+
+    The modulus is the relaxation function at the tissue's age applied to its current displacement: exact for a
+    displacement imposed when the tissue was cut and held since, and a lower bound of the stiffness where the
+    displacement grew later (the hereditary integral weighs the later, fresher increments more); so the shape stays
+    one boundary-value problem at the final depth.
+
+    Attributes
+    ----------
+    stiffening_mm : float
+        d0 (mm, > 0; ``inf``: linear).
+    relaxed_fraction : float
+        r, the long-time modulus over the instantaneous one (0 < r <= 1; 1: no relaxation).
+    relaxation_length_mm : float
+        ell (mm, > 0; ``inf``: no relaxation during the insertion).
+    """
+
+    stiffening_mm: float = math.inf
+    relaxed_fraction: float = 1.0
+    relaxation_length_mm: float = math.inf
+
+    def __post_init__(self) -> None:
+        checks = (("stiffening_mm", lambda v: v > 0, "> 0 (inf: linear)"),
+                  ("relaxed_fraction", lambda v: 0 < v <= 1, "in (0, 1] (1: no relaxation)"),
+                  ("relaxation_length_mm", lambda v: v > 0, "> 0 (inf: no relaxation)"))
+        for key, ok, what in checks:
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and not math.isnan(v) and ok(v)):
+                raise NeedleShapeError(f"viscoelastic foundation: {key} must be a number {what}, got {v!r}")
+
+    def relaxation(self, s_mm: np.ndarray, depth_mm: float) -> np.ndarray:
+        """g(L - s): the relaxed modulus over the instantaneous one at arclengths ``s_mm`` (same shape)."""
+        age = depth_mm - np.asarray(s_mm, float)
+        return self.relaxed_fraction + (1.0 - self.relaxed_fraction) * np.exp(-age / self.relaxation_length_mm)
+
+    def stiffening(self, displacement_mm: np.ndarray) -> np.ndarray:
+        """1 + (|v| / d0)^2 for displacements' lengths ``|v|`` (mm, any shape)."""
+        return 1.0 + (np.asarray(displacement_mm, float) / self.stiffening_mm) ** 2
+
+    def factor(self, s_mm: np.ndarray, displacement_mm: np.ndarray, depth_mm: float) -> np.ndarray:
+        """The secant modulus over the nominal k: ``g(L - s) (1 + |v|^2 / d0^2)`` (shape of ``s_mm``)."""
+        return self.relaxation(s_mm, depth_mm) * self.stiffening(displacement_mm)
+
+
+def _bevel_channel(stiffness: np.ndarray, insertion: Insertion, curvature_per_mm: float | None,
+                   length_mm: float | None, depth_mm: float, arc=None) -> tuple[RestPath | None, np.ndarray]:
+    """The path-following channel of models F and G: the rest path the bevel cut and the bevel's moment at the tip
+    (body frame, N mm, shape (3,)); ``(None, 0)`` without a channel (``curvature_per_mm`` None).
+
+    The bevel's body curvature is ``w = kappa (cos phi, -sin phi, 0)`` (towards the bevel side, turned by the bevel
+    angle), cut over ``length_mm`` (default the depth) as ``arc(w, length)`` (default the arc from the nominal guide,
+    ``RestPath.arc(Rot_x(theta0), w, length)``); the moment is ``EI w``. A clear error unless the curvature is finite
+    and >= 0 and the length finite and > 0.
+    """
+    if curvature_per_mm is None:
+        return None, np.zeros(3)
+    kappa = float(curvature_per_mm)
+    cut_to = float(depth_mm) if length_mm is None else float(length_mm)
+    if not (math.isfinite(kappa) and kappa >= 0 and math.isfinite(cut_to) and cut_to > 0):
+        raise NeedleShapeError(f"simulation: the channel needs a finite curvature >= 0 and a length > 0, got "
+                               f"{curvature_per_mm!r}, {length_mm!r}")
+    phi = insertion.bevel_angle_rad
+    w = kappa * np.array([math.cos(phi), -math.sin(phi), 0.0])
+    rest = RestPath.arc(rot_x(insertion.theta0_rad), w, cut_to) if arc is None else arc(w, cut_to)
+    return rest, stiffness[0] * w
+
+
 def _check_stiffness(stiffness: Sequence[float]) -> np.ndarray:
     """[EI, EI, GJ] as an array of shape (3,), or a clear error unless they are 3 positive finite numbers."""
     b = np.asarray(stiffness, dtype=float).reshape(-1)
@@ -220,6 +309,7 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
               insertion: Insertion | None = None, *, tip_moment_body_nmm: Sequence[float] = (0.0, 0.0, 0.0),
               rotations=None, rest_path: RestPath | None = None, field: TissueField | None = None,
               entry: CompliantEntry | None = None, axial: AxialLoad | None = None,
+              foundation: ViscoelasticFoundation | None = None,
               ds_mm: float = 0.25, tol: float = 1e-6) -> RodSimulation:
     """Solve the Kirchhoff rod in tissue, clamped or held by a compliant entry (a boundary-value problem).
 
@@ -258,6 +348,10 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         base's moment and force. The foundation still pulls towards the nominal guide's axis (or the rest path).
     axial : AxialLoad, optional
         Friction along the shaft and the cutting force at the tip, both along the needle (truth model F).
+    foundation : ViscoelasticFoundation, optional
+        A nonlinear, relaxing foundation (truth model G): the layer's k at arclength s times
+        ``foundation.factor(s, |v|, L)`` of the lateral displacement v (strain stiffening, and the relaxation of
+        the tissue cut long ago). Default: the linear foundation k, as always.
     ds_mm : float
         Spacing of the output grid (mm).
     tol : float
@@ -316,6 +410,8 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
         raise NeedleShapeError(f"simulation: entry must be a CompliantEntry, got {type(entry).__name__}")
     if axial is not None and not isinstance(axial, AxialLoad):
         raise NeedleShapeError(f"simulation: axial must be an AxialLoad, got {type(axial).__name__}")
+    if foundation is not None and not isinstance(foundation, ViscoelasticFoundation):
+        raise NeedleShapeError(f"simulation: foundation must be a ViscoelasticFoundation, got {type(foundation).__name__}")
     friction = 0.0 if axial is None else float(axial.friction_n_per_mm)
     cutting = 0.0 if axial is None else float(axial.cutting_force_n)
     if rest_path is None:
@@ -345,7 +441,11 @@ def solve_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue | None
             # the foundation resists displacement away from the guide's axis t0 (the path a straight
             # needle would cut), so theta0 alone tilts the needle without loading it; or away from the
             # path already cut (rest_path)
-            f -= load * blend(k_layer, z) * lateral_of(y[:3], s)
+            lateral = lateral_of(y[:3], s)
+            k_s = blend(k_layer, z)
+            if foundation is not None:  # strain stiffening and relaxation with the tissue's age (model G)
+                k_s = k_s * foundation.factor(s, np.linalg.norm(lateral, axis=0), length)
+            f -= load * k_s * lateral
             if friction:
                 f -= load * friction * dr  # against the insertion, along the sliding needle
             dm = -np.cross(dr, nf, axis=0)

@@ -19,7 +19,6 @@ quasi-static and memoryless: one boundary-value problem at the final depth) in m
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,7 +28,8 @@ from scipy.spatial.transform import Rotation
 from ..errors import NeedleShapeError
 from ..rod import rot_x
 from ._geometry import _rot_z, _step
-from .kirchhoff_rod import AxialLoad, CompliantEntry, RestPath, RodSimulation, _check_stiffness, solve_rod
+from .kirchhoff_rod import (AxialLoad, CompliantEntry, RestPath, RodSimulation,
+                            _bevel_channel, _check_stiffness, solve_rod)
 from .physical_tissue import Insertion, Tissue
 
 
@@ -164,18 +164,8 @@ def solve_pushed_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue
                                f"{type(entry).__name__} and {type(axial).__name__}")
     b = _check_stiffness(stiffness)
     ins = insertion or Insertion()
-    rest = None
-    tip_m = np.zeros(3)
-    if channel_curvature_per_mm is not None:
-        kappa = float(channel_curvature_per_mm)
-        cut_to = float(depth_mm) if channel_length_mm is None else float(channel_length_mm)
-        if not (math.isfinite(kappa) and kappa >= 0 and math.isfinite(cut_to) and cut_to > 0):
-            raise NeedleShapeError(f"simulation: the channel needs a finite curvature >= 0 and a length > 0, got "
-                                   f"{channel_curvature_per_mm!r}, {channel_length_mm!r}")
-        phi = ins.bevel_angle_rad
-        w = kappa * np.array([math.cos(phi), -math.sin(phi), 0.0])  # towards the bevel side (conventions)
-        rest = entry_arc(b, w, cut_to, entry, ins.theta0_rad)
-        tip_m = b[0] * w
+    rest, tip_m = _bevel_channel(b, ins, channel_curvature_per_mm, channel_length_mm, depth_mm,
+                                 lambda w, cut_to: entry_arc(b, w, cut_to, entry, ins.theta0_rad))
     sim = solve_rod(b, depth_mm, tissue, ins, tip_moment_body_nmm=tip_m, rotations=rotations, rest_path=rest,
                     entry=entry, axial=axial, ds_mm=ds_mm, tol=tol)
     # the base's tilt, read back from the solved frame: G^T R(0) = exp([tilt]x)
@@ -183,7 +173,4 @@ def solve_pushed_rod(stiffness: Sequence[float], depth_mm: float, tissue: Tissue
     g = rot_x(ins.theta0_rad) @ _rot_z(float(rotations.angle_at(float(depth_mm))) if has_rot else 0.0)
     tilt = Rotation.from_matrix(g.T @ sim.frames[0]).as_rotvec()
     compression = -np.einsum("ki,ki->k", sim.force_n, sim.frames[:, :, 2])
-    return PushedRodSimulation(depth_mm=sim.depth_mm, s_mm=sim.s_mm, positions_mm=sim.positions_mm, frames=sim.frames,
-                               curvature=sim.curvature, force_n=sim.force_n, moment_nmm=sim.moment_nmm,
-                               theta0_rad=sim.theta0_rad, tissue=sim.tissue, nodes=sim.nodes, entry=entry,
-                               axial=axial, base_tilt_rad=tilt, compression_n=compression)
+    return PushedRodSimulation(**sim.fields(), entry=entry, axial=axial, base_tilt_rad=tilt, compression_n=compression)
