@@ -1,6 +1,6 @@
 """Simulated needle insertions: the truth models, the forward FBG model and ground truth.
 
-The simulator gives ground truth that none of needleshape's shape models assume, from six kinds of needle
+The simulator gives ground truth that none of needleshape's shape models assume, from seven kinds of needle
 mechanics (``docs/accuracy.md``), one module each:
 
 :mod:`.kirchhoff_rod` (truth model A, :func:`solve_rod`)
@@ -23,6 +23,9 @@ mechanics (``docs/accuracy.md``), one module each:
 :mod:`.pushed_rod` (F, :func:`solve_pushed_rod`)
     the rod of A held by a compliant entry (:class:`CompliantEntry`: the base tilts and shifts under its moment
     and force) and compressed by friction along the shaft and the cutting force at the tip (:class:`AxialLoad`).
+:mod:`.viscoelastic_rod` (G, :func:`solve_viscoelastic_rod`)
+    the rod of A in tissue that stiffens with its deformation and relaxes after the tip has cut it (Fung's
+    quasi-linear viscoelasticity as a foundation, :class:`ViscoelasticFoundation`): stiff near the tip, soft behind.
 
 and the pieces they share: :mod:`.physical_tissue` (layers of loads, :class:`Tissue`, :data:`TISSUES`, one
 trial's random draws, :class:`Insertion`), :mod:`.readings` (the forward FBG model: grating averages, the
@@ -39,12 +42,14 @@ from .. import fbg  # noqa: F401
 from ._geometry import _arc, _hat, _rot_z  # noqa: F401
 from .physical_tissue import (Insertion, Tissue, TissueField, TissueLayer, TISSUES, load_physical_tissue,
                               sample_insertion, tissue_preset)
-from .kirchhoff_rod import AxialLoad, CompliantEntry, RestPath, RodSimulation, simulate_insertion, solve_rod
+from .kirchhoff_rod import (AxialLoad, CompliantEntry, RestPath, RodSimulation, ViscoelasticFoundation,
+                            simulate_insertion, solve_rod)
 from .path_following import PathSimulation, path_curvature, solve_path
 from .virtual_springs import SpringSimulation, arc_deflection, solve_springs, spring_beam, spring_force
 from .incremental_rod import IncrementalRodSimulation, solve_incremental_rod, winkler_modulus
 from .event_rod import EventRodSimulation, TissueEvent, event_cut_path, random_events, solve_event_rod
 from .pushed_rod import PushedRodSimulation, entry_arc, solve_pushed_rod
+from .viscoelastic_rod import ViscoelasticRodSimulation, solve_viscoelastic_rod
 from .readings import default_reference_wavelengths, fbg_samples, grating_curvatures, miscalibrate
 from .ground_truth import image_truth, truth_3d
 from .trials import Trial, simulate_trials, trial_row, write_trial
@@ -56,6 +61,7 @@ __all__ = [
     "TissueField", "winkler_modulus", "IncrementalRodSimulation", "solve_incremental_rod",
     "TissueEvent", "random_events", "event_cut_path", "EventRodSimulation", "solve_event_rod",
     "CompliantEntry", "AxialLoad", "PushedRodSimulation", "entry_arc", "solve_pushed_rod",
+    "ViscoelasticFoundation", "ViscoelasticRodSimulation", "solve_viscoelastic_rod",
     "grating_curvatures", "fbg_samples",
     "miscalibrate", "image_truth", "truth_3d", "default_reference_wavelengths", "Trial", "simulate_trials",
     "trial_row", "write_trial",
