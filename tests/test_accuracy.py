@@ -1,4 +1,4 @@
-"""The accuracy harness: families on the six truth models, model B against closed forms, the table."""
+"""The accuracy harness: families on the seven truth models, model B against closed forms, the table."""
 
 import math
 import shutil
@@ -24,7 +24,7 @@ def one_of_each():
 
 
 def test_every_family_draws_on_every_truth_model(one_of_each):
-    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D", "E", "F"]  # D, E, then F appended last: the others keep their streams
+    assert list(acc.TRUTH_MODELS) == ["A", "B", "C", "D", "E", "F", "G"]  # D, E, F, then G appended last: the others keep their streams
     assert set(acc.families()) == set(acc.FAMILIES)
     for (f, t), c in one_of_each.items():
         fam = acc.FAMILIES[f]
@@ -54,12 +54,12 @@ def test_every_family_draws_on_every_truth_model(one_of_each):
 
 def test_each_truth_model_has_its_own_random_stream_and_a_and_b_kept_theirs():
     # A's and B's cases are drawn from the streams they had before model C existed, [seed, family, 0 | 1,
-    # index], C's from the one it had before D, D's from the one it had before E, E's from the one it had before F: the calibration drawn first from a case's stream is
+    # index], C's from the one it had before D, D's from the one it had before E, E's from the one it had before F, F's from the one it had before G: the calibration drawn first from a case's stream is
     # that stream's, and the streams differ
     fam_id = list(acc.FAMILIES).index("paper-90")
     physical = acc._physical_needle("paper")
     drawn = {t: acc.draw_case("paper-90", t, index=1, seed=4) for t in acc.TRUTH_MODELS}
-    for number, t in enumerate("ABCDEF"):
+    for number, t in enumerate("ABCDEFG"):
         expected = sm.miscalibrate(physical, np.random.default_rng([4, fam_id, number, 1]), acc.CALIBRATION)
         assert np.array_equal(drawn[t].needle.calibration, expected.calibration)
     assert not np.array_equal(drawn["C"].needle.calibration, drawn["A"].needle.calibration)
@@ -67,7 +67,8 @@ def test_each_truth_model_has_its_own_random_stream_and_a_and_b_kept_theirs():
     assert not np.array_equal(drawn["D"].needle.calibration, drawn["C"].needle.calibration)
     assert not np.array_equal(drawn["E"].needle.calibration, drawn["D"].needle.calibration)
     assert not np.array_equal(drawn["F"].needle.calibration, drawn["E"].needle.calibration)
-    # drawing C-F in between changes nothing of A (no shared state)
+    assert not np.array_equal(drawn["G"].needle.calibration, drawn["F"].needle.calibration)
+    # drawing C-G in between changes nothing of A (no shared state)
     again = acc.draw_case("paper-90", "A", index=1, seed=4)
     assert np.array_equal(again.curvatures, drawn["A"].curvatures)
     assert np.array_equal(again.truth.positions_mm, drawn["A"].truth.positions_mm)
@@ -163,21 +164,57 @@ def test_model_f_is_model_a_with_the_entry_and_the_push_of_its_stream(family, mo
     assert acc.PUSH_FRICTION_N_PER_MM[0] <= mu <= acc.PUSH_FRICTION_N_PER_MM[1]
     assert acc.PUSH_CUTTING_FORCE_N[0] <= cut <= acc.PUSH_CUTTING_FORCE_N[1]
     assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
-    ins = sm.Insertion(theta0_rad=math.radians(flat.theta0_deg), bevel_angle_rad=math.radians(flat.truth.bevel_angle_deg),
-                       load_scale=flat.truth.load_scale)
+    assert _gap_to_model_a(family, flat) < 1e-9
+    assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.05
+
+
+def _gap_to_model_a(family: str, case) -> float:
+    """How far (mm) the tip of a case of F or G drawn without its own mechanisms is from model A's rod for the case's
+    own insertion (A's tissue, or A's channel and bevel moment; the smallest over the family's tissues, one of which
+    the case drew)."""
+    ins = sm.Insertion(theta0_rad=math.radians(case.theta0_deg), bevel_angle_rad=math.radians(case.truth.bevel_angle_deg),
+                       load_scale=case.truth.load_scale)
     fam = acc.FAMILIES[family]
     gaps = []
-    for name in fam.tissues:  # the case drew one of the family's tissues
+    for name in fam.tissues:
         if fam.path_following:
-            tissue, kappa, _ = acc._channel(sm.TISSUES[name], ins, None, flat.depth_mm)
+            tissue, kappa, _ = acc._channel(sm.TISSUES[name], ins, None, case.depth_mm)
             w = kappa * np.array([math.cos(ins.bevel_angle_rad), -math.sin(ins.bevel_angle_rad), 0.0])
-            a = sm.solve_rod(STIFF, flat.depth_mm, tissue, ins, rest_path=sm.RestPath.arc(rot_x(ins.theta0_rad), w,
-                             flat.depth_mm), tip_moment_body_nmm=STIFF[0] * w)
+            a = sm.solve_rod(STIFF, case.depth_mm, tissue, ins, rest_path=sm.RestPath.arc(rot_x(ins.theta0_rad), w,
+                             case.depth_mm), tip_moment_body_nmm=STIFF[0] * w)
         else:
-            a = sm.solve_rod(STIFF, flat.depth_mm, sm.TISSUES[name], ins)
-        gaps.append(np.abs(a.tip_mm - flat.truth.tip_mm).max())
-    assert min(gaps) < 1e-9
-    assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.05
+            a = sm.solve_rod(STIFF, case.depth_mm, sm.TISSUES[name], ins)
+        gaps.append(np.abs(a.tip_mm - case.truth.tip_mm).max())
+    return min(gaps)
+
+
+@pytest.mark.parametrize("family", ["paper-90", "path-following"])
+def test_model_g_is_model_a_with_the_tissue_of_its_stream(family, monkeypatch):
+    # G's case is reproducible; with a linear elastic foundation it is model A's rod (A's tissue, or A's channel and
+    # bevel moment) for the case's own insertion; the stiffening and relaxation drawn from its stream move the tip
+    real = acc.draw_case(family, "G", 3, seed=8)
+    assert np.array_equal(real.truth.positions_mm, acc.draw_case(family, "G", 3, seed=8).truth.positions_mm)
+    drawn = []
+    foundation = sm.ViscoelasticFoundation
+
+    def linear(*a):
+        drawn.append(a)
+        return foundation()
+
+    monkeypatch.setattr(sm, "ViscoelasticFoundation", linear)
+    flat = acc.draw_case(family, "G", 3, seed=8)
+    monkeypatch.undo()
+    ((d0, r, ell),) = drawn
+    assert acc.VISCO_STIFFENING_MM[0] <= d0 <= acc.VISCO_STIFFENING_MM[1]
+    assert acc.VISCO_RELAXED_FRACTION[0] <= r <= acc.VISCO_RELAXED_FRACTION[1]
+    assert acc.VISCO_RELAXATION_LENGTH_MM[0] <= ell <= acc.VISCO_RELAXATION_LENGTH_MM[1]
+    assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
+    assert _gap_to_model_a(family, flat) < 1e-9
+    # they move the tip and change the curvature profile (this case's stiffening and relaxation partly cancel at the
+    # tip: 0.02 mm, 1.2-1.4 % of the largest curvature)
+    assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.01
+    change = np.abs(real.truth.curvature - flat.truth.curvature).max() / np.abs(flat.truth.curvature).max()
+    assert change > 0.005
 
 
 def test_cases_are_deterministic_and_extend(tmp_path):
@@ -368,13 +405,13 @@ def test_runner_writes_between_markers(tmp_path):
     assert acc.main(["--methods", "nope", "--quiet", "--n", "1"]) == 2
 
 
-def test_the_table_and_the_runner_take_six_truth_models(tmp_path, monkeypatch):
+def test_the_table_and_the_runner_take_seven_truth_models(tmp_path, monkeypatch):
     cases = [c for t in acc.TRUTH_MODELS for f in ("paper-90", "depth-sweep")
              for c in acc.draw_cases(f, t, n=1, seed=0, cache_dir=False)]
     ev = acc.evaluate({"exact": _fake(1.0, 0.0), "off": _fake(1.0, 0.5)}, cases)
     rows = [ln for ln in acc.accuracy_table(ev, default="exact").splitlines() if ln.startswith("| ")][2:]
-    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDEF" for _ in range(3)]  # each with its mean
-    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 6
+    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDEFG" for _ in range(3)]  # each with its mean
+    assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 7
     assert ev.summary("off", truth="C").mean_tip_error_mm == pytest.approx(0.5)
     # the CLI draws model C alone
     out = tmp_path / "c.md"
@@ -404,6 +441,12 @@ def test_the_table_and_the_runner_take_six_truth_models(tmp_path, monkeypatch):
                      "--cache", str(tmp_path / "c")]) == 0
     assert "| s-shape | F | 1 | **0.000** |" in _table(out.read_text())[2]
     assert len(list((tmp_path / "c").glob("*-F-*.npz"))) == 1
+    # and model G alone, held out too (the truth itself as the "method"; a rotation family)
+    out = tmp_path / "g.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "s-shape", "--truth", "G", "--quiet",
+                     "--cache", str(tmp_path / "c")]) == 0
+    assert "| s-shape | G | 1 | **0.000** |" in _table(out.read_text())[2]
+    assert len(list((tmp_path / "c").glob("*-G-*.npz"))) == 1
 
 
 def _table(text):
@@ -414,7 +457,7 @@ def test_bad_requests_and_a_broken_cache_file(tmp_path):
     with pytest.raises(NeedleShapeError, match="unknown family"):
         acc.draw_cases("nope", "A", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="truth model"):
-        acc.draw_cases("paper-90", "G", n=1, cache_dir=False)
+        acc.draw_cases("paper-90", "H", n=1, cache_dir=False)
     with pytest.raises(NeedleShapeError, match="at least one"):
         acc.draw_cases("paper-90", "A", n=0, cache_dir=False)
     first = acc.draw_cases("paper-90", "B", n=1, seed=2, cache_dir=tmp_path)[0]

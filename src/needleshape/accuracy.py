@@ -1,6 +1,6 @@
-"""Accuracy on held-out simulated insertions: families of insertions, six truth models, a table.
+"""Accuracy on held-out simulated insertions: families of insertions, seven truth models, a table.
 
-Every accuracy claim of needleshape is checked here on six truth models that differ in kind
+Every accuracy claim of needleshape is checked here on seven truth models that differ in kind
 (``docs/accuracy.md``):
 
 ``"A"``, the Kirchhoff rod (:func:`needleshape.simulate.solve_rod`)
@@ -29,6 +29,12 @@ Every accuracy claim of needleshape is checked here on six truth models that dif
     and the insertion's friction along the shaft and cutting force at the tip compress it (follower loads, with
     their moment about the bent shaft); the springs and forces are drawn per case and never told; held out while
     the default method was tuned on A-E (one evaluation).
+``"G"``, a rod in strain-stiffening, relaxing tissue (:func:`needleshape.simulate.solve_viscoelastic_rod`)
+    model A's rod and tissue, but the foundation is Fung's quasi-linear viscoelastic tissue: its force grows faster
+    than linearly with the shaft's displacement, and the tissue cut early has relaxed, so the springs are stiff near
+    the tip and soft behind it (history dependence in homogeneous tissue); the stiffening onset, relaxed fraction
+    and relaxation length are drawn per case and never told; held out while the default method was tuned on A-F
+    (one evaluation).
 
 A :class:`Case` carries what an estimator may use (the needle file with its calibration error,
 the decoded curvatures, the depth, theta0, rotations and tissue model where the family has them,
@@ -86,6 +92,8 @@ TRUTH_MODELS = {
          "the tissue holds the rod on that path, the bevel's moment at the tip)",
     "F": "pushed rod on a compliant entry (model A's rod and tissue; the guide's springs let the base tilt and shift, "
          "friction along the shaft and the cutting force at the tip compress it)",
+    "G": "rod in strain-stiffening, relaxing tissue (model A's rod and loads; the foundation's force grows with the "
+         "cube of the displacement and the tissue cut early has relaxed: stiff at the tip, soft behind)",
 }
 #: Environment variable naming the cache folder of drawn cases.
 CACHE_ENV = "NEEDLESHAPE_ACCURACY_CACHE"
@@ -156,6 +164,13 @@ PUSH_ENTRY_LATERAL_N_PER_MM = (5.0, 50.0)
 #: cutting force at the tip (N), together 0.2-0.9 N at 90 mm, as needles of this size meet in soft phantoms.
 PUSH_FRICTION_N_PER_MM = (1.0e-3, 5.0e-3)
 PUSH_CUTTING_FORCE_N = (0.1, 0.4)
+#: Model G's tissue (simulate.ViscoelasticFoundation), drawn per case: the displacement d0 (mm, log-uniform) at which
+#: the strain-stiffening foundation pulls twice as hard as the linear one (strains of 10-30 % over the tens of mm the
+#: tissue's deformation spans), the relaxed fraction r of the modulus (uniform; liver, agar and gelatin relax to
+#: 0.3-0.8 of it) and the relaxation length ell = insertion speed x relaxation time (mm, log-uniform: 2-20 s at 5 mm/s).
+VISCO_STIFFENING_MM = (5.0, 20.0)
+VISCO_RELAXED_FRACTION = (0.3, 0.8)
+VISCO_RELAXATION_LENGTH_MM = (10.0, 100.0)
 #: Nominal kappa_c (1/mm) at 90 mm that the estimator's tissue model gets in the two-layer family
 #: (the paper's Table II); the lie-group adapter fits kappa_c, so they only start it.
 _NOMINAL_KAPPA_C = {"soft": 0.0017, "hard": 0.0027}
@@ -176,7 +191,7 @@ class Family:
     depth_mm : (float, float)
         Uniform range of the insertion depth.
     load_scale : float
-        Multiplies the tissue loads (A, F), the path curvature (B, E) and the bevel force (C) or the bevel force
+        Multiplies the tissue loads (A, F, G), the path curvature (B, E) and the bevel force (C) or the bevel force
         and moment (D); not F's axial loads or entry.
     noise_pm : float
         Interrogator noise per peak (pm).
@@ -187,7 +202,8 @@ class Family:
         bevel's moment ``EI kappa_b`` at the tip (no force) in the tissue's own springs, so that the path it
         cuts has the curvature ``kappa_b`` times the tissue's variation where the tip cut it; in E the cut path
         of curvature ``kappa_b`` (with its events) in C's stiff springs, and the bevel's moment at the tip; in F
-        A's channel and bevel moment, the channel cut from the entry the bevel's moment tilts.
+        A's channel and bevel moment, the channel cut from the entry the bevel's moment tilts; in G A's channel
+        and bevel moment in the stiffening, relaxing tissue.
     rotation : bool
         A 180 deg needle rotation at 35-65 % of the depth (S-shape); the estimator is told it.
     two_layers : bool
@@ -212,7 +228,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("soft-hard", "the paper's soft-hard phantom (boundary at z = 45 mm), L = 90 mm, one-layer fit",
            tissues=("soft-hard",)),
     Family("depth-sweep", "soft or hard, L = 15-150 mm: 1-3 of the paper's AAs inside", depth_mm=(15.0, 150.0)),
-    Family("large-deflection", "3x load (A, F) / 3x curvature (B, E) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
+    Family("large-deflection", "3x load (A, F, G) / 3x curvature (B, E) / 3x bevel force (C, D) in hard tissue, L = 100-120 mm: tip deflection > 10 mm",
            tissues=("hard",), depth_mm=(100.0, 120.0), load_scale=3.0),
     Family("noise-5pm", "the paper's setting with 5 pm interrogator noise", noise_pm=5.0),
     Family("four-aa", "the 3CH-4AA-0004 layout (AAs 100, 65, 30, 10 mm from the tip), L = 60-150 mm: 2-4 AAs inside",
@@ -250,7 +266,7 @@ class CaseTruth:
         Grating-averaged true curvature at each AA (what an exact, noiseless sensor reads), 1/mm.
     bevel_angle_deg : float
     load_scale : ndarray
-        Per-layer load (A, F), curvature (B, E), bevel force (C) or bevel force and moment (D) scale of the trial.
+        Per-layer load (A, F, G), curvature (B, E), bevel force (C) or bevel force and moment (D) scale of the trial.
     """
 
     tip_mm: np.ndarray
@@ -374,6 +390,7 @@ def _source_hash() -> str:
     h.update(repr((EVENT_RATE_PER_MM, EVENT_ANGLE_DEG, EVENT_LENGTH_MM)).encode())
     h.update(repr((PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD, PUSH_ENTRY_LATERAL_N_PER_MM, PUSH_FRICTION_N_PER_MM,
                    PUSH_CUTTING_FORCE_N)).encode())
+    h.update(repr((VISCO_STIFFENING_MM, VISCO_RELAXED_FRACTION, VISCO_RELAXATION_LENGTH_MM)).encode())
     return h.hexdigest()[:12]
 
 
@@ -382,7 +399,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
     """Draw one case (no cache); see :func:`draw_cases`."""
     fam = _check(family, truth)
     fam_id = list(FAMILIES).index(family)
-    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3, E 4, F 5
+    # the truth model's number: A 0, B 1 (as before C existed, so their cases stay as they were), C 2, D 3, E 4, F 5,
+    # G 6
     rng = np.random.default_rng([seed, fam_id, list(TRUTH_MODELS).index(truth), index])
     physical = _physical_needle(fam.needle)
     ref = physical.reference_wavelengths_nm
@@ -416,6 +434,8 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
         sim = _solve_events(fam, stiffness, depth, sim_t, ins, rotations, rng)
     elif truth == "F":
         sim = _solve_pushed(fam, stiffness, depth, sim_t, ins, rotations, rng)
+    elif truth == "G":
+        sim = _solve_viscoelastic(fam, stiffness, depth, sim_t, ins, rotations, rng)
     else:
         if fam.path_following:
             curv = [BEVEL_CURVATURE_PER_MM] * len(sim_t.layers)
@@ -440,7 +460,7 @@ def draw_case(family: str, truth: str = "A", index: int = 0, seed: int = 0, *, n
 
 def _channel(sim_t: sm.Tissue, ins: sm.Insertion, rotations: tm.Rotations | None,
              depth: float) -> tuple[sm.Tissue, float, float]:
-    """Model A's (and F's) path-following channel: the tissue with the channel's foundation, the bevel's curvature
+    """Model A's (and F's, G's) path-following channel: the tissue with the channel's foundation, the bevel's curvature
     (1/mm) and the length of the arc it cut (to the rotation, if any), which holds the shaft; the bevel's moment
     keeps the tip curved."""
     tissue = sm.Tissue(sim_t.name, tuple(replace(x, foundation_n_per_mm2=CHANNEL_FOUNDATION_N_PER_MM2)
@@ -526,6 +546,21 @@ def _solve_pushed(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Ti
     return sm.solve_pushed_rod(stiffness, depth, sim_t, ins, entry=entry, axial=axial, rotations=rotations)
 
 
+def _solve_viscoelastic(fam: Family, stiffness: np.ndarray, depth: float, sim_t: sm.Tissue, ins: sm.Insertion,
+                        rotations: tm.Rotations | None, rng: np.random.Generator) -> sm.ViscoelasticRodSimulation:
+    """Model G for one case: model A's tissue (or, path-following, A's channel and bevel moment), its foundation
+    strain-stiffening and relaxing with the tissue's age as drawn from ``rng`` (:data:`VISCO_STIFFENING_MM`,
+    :data:`VISCO_RELAXED_FRACTION`, :data:`VISCO_RELAXATION_LENGTH_MM`); the estimator is told none of them."""
+    foundation = sm.ViscoelasticFoundation(_log_uniform(rng, *VISCO_STIFFENING_MM),
+                                           float(rng.uniform(*VISCO_RELAXED_FRACTION)),
+                                           _log_uniform(rng, *VISCO_RELAXATION_LENGTH_MM))
+    if fam.path_following:
+        tissue, kappa, cut_to = _channel(sim_t, ins, rotations, depth)
+        return sm.solve_viscoelastic_rod(stiffness, depth, tissue, ins, foundation=foundation, rotations=rotations,
+                                         channel_curvature_per_mm=kappa, channel_length_mm=cut_to)
+    return sm.solve_viscoelastic_rod(stiffness, depth, sim_t, ins, foundation=foundation, rotations=rotations)
+
+
 # ------------------------------------------------------------------------------------------ cache
 def _cache_dir(cache_dir) -> Path | None:
     if cache_dir is False:
@@ -583,7 +618,7 @@ def draw_cases(family: str, truth: str = "A", n: int = 20, seed: int = 0, *, cac
     ----------
     family : str
         A key of :data:`FAMILIES` (see :func:`families`).
-    truth : {"A", "B", "C", "D", "E", "F"}
+    truth : {"A", "B", "C", "D", "E", "F", "G"}
         The truth model (:data:`TRUTH_MODELS`).
     n : int
     seed : int
