@@ -1,8 +1,8 @@
 """Truth model G: the rod in strain-stiffening tissue that relaxes after the tip has cut it.
 
-Truth models A-F hold the needle with a linear foundation whose stiffness at a depth is the same whenever the tissue
-there was cut. Soft tissue and its phantoms are neither linear nor elastic, and two of their properties act on every
-insertion:
+The elastic truth models A and C-F hold the needle with linear springs whose stiffness at a depth does not depend on
+when the tissue there was cut (B is kinematic). Soft tissue and its phantoms are neither linear nor elastic, and two
+of their properties act on every insertion:
 
 * **strain stiffening**: the tissue's force grows faster than linearly with its deformation (the exponential
   stress-strain laws of soft tissue), so the foundation is stiffer where the shaft is displaced more and the
