@@ -30,6 +30,16 @@ def _orders(gaps, ratio: float = 2.0) -> np.ndarray:
     return np.log(gaps[:-1] / gaps[1:]) / math.log(ratio)
 
 
+# ------------------------------------------------------------------------------------------ the law
+def test_the_law_doubles_the_force_at_d0_and_relaxes_from_the_tip():
+    law = sm.ViscoelasticFoundation(4.0, 0.3, 20.0)
+    np.testing.assert_allclose(law.stiffening(np.array([0.0, 4.0, 8.0])), [1.0, 2.0, 5.0], rtol=1e-15)
+    # the tissue's age is the arclength behind the tip: fresh at the tip, relaxed to r far behind it
+    s = np.array([100.0, 80.0, -1e4])
+    np.testing.assert_allclose(law.relaxation(s, 100.0), [1.0, 0.3 + 0.7 / math.e, 0.3], rtol=1e-15)
+    np.testing.assert_allclose(law.factor(s, np.full(3, 4.0), 100.0), 2.0 * law.relaxation(s, 100.0), rtol=1e-15)
+
+
 # ------------------------------------------------------------------------------------------ limits
 @pytest.mark.parametrize("channel", [False, True])
 def test_a_linear_elastic_foundation_is_model_a(channel):
