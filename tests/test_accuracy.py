@@ -141,31 +141,32 @@ def test_model_e_is_model_bs_path_plus_the_events_of_its_stream(monkeypatch):
 def test_model_f_is_model_a_with_the_entry_and_the_push_of_its_stream(family, monkeypatch):
     # F's case is reproducible; with a clamped entry and no push it is model A's rod (A's tissue, or A's channel
     # and bevel moment) for the case's own insertion; the entry and push drawn from its stream move the tip
-    real = acc.draw_case(family, "F", 3, seed=8)
-    assert np.array_equal(real.truth.positions_mm, acc.draw_case(family, "F", 3, seed=8).truth.positions_mm)
+    real, flat, (entry, axial) = _drawn_with_and_without(monkeypatch, family, "F", "CompliantEntry", "AxialLoad")
+    ranges = (acc.PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD, acc.PUSH_ENTRY_LATERAL_N_PER_MM, acc.PUSH_FRICTION_N_PER_MM,
+              acc.PUSH_CUTTING_FORCE_N)
+    assert all(lo <= x <= hi for x, (lo, hi) in zip(entry + axial, ranges, strict=True))
+    assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.05
+
+
+def _drawn_with_and_without(monkeypatch, family: str, truth: str, *options: str):
+    """Case 3 of seed 8 of a truth model that adds options to model A: the case (drawn twice, the same), the case
+    drawn with each named option class of the simulator replaced by its default, which must be model A's rod for
+    the case's own insertion (the options drawn last: depth and theta0 the same), and the arguments the draw gave
+    those classes, in order."""
+    real = acc.draw_case(family, truth, 3, seed=8)
+    assert np.array_equal(real.truth.positions_mm, acc.draw_case(family, truth, 3, seed=8).truth.positions_mm)
     drawn = []
-    entry, axial = sm.CompliantEntry, sm.AxialLoad
+    for name in options:
+        def default(*a, cls=getattr(sm, name)):
+            drawn.append(a)
+            return cls()
 
-    def clamped(*a):
-        drawn.append(a)
-        return entry()
-
-    def unpushed(*a):
-        drawn.append(a)
-        return axial()
-
-    monkeypatch.setattr(sm, "CompliantEntry", clamped)
-    monkeypatch.setattr(sm, "AxialLoad", unpushed)
-    flat = acc.draw_case(family, "F", 3, seed=8)
+        monkeypatch.setattr(sm, name, default)
+    flat = acc.draw_case(family, truth, 3, seed=8)
     monkeypatch.undo()
-    (k_theta, k_delta), (mu, cut) = drawn
-    assert acc.PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD[0] <= k_theta <= acc.PUSH_ENTRY_ROTATIONAL_NMM_PER_RAD[1]
-    assert acc.PUSH_ENTRY_LATERAL_N_PER_MM[0] <= k_delta <= acc.PUSH_ENTRY_LATERAL_N_PER_MM[1]
-    assert acc.PUSH_FRICTION_N_PER_MM[0] <= mu <= acc.PUSH_FRICTION_N_PER_MM[1]
-    assert acc.PUSH_CUTTING_FORCE_N[0] <= cut <= acc.PUSH_CUTTING_FORCE_N[1]
     assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
     assert _gap_to_model_a(family, flat) < 1e-9
-    assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.05
+    return real, flat, drawn
 
 
 def _gap_to_model_a(family: str, case) -> float:
@@ -192,24 +193,9 @@ def _gap_to_model_a(family: str, case) -> float:
 def test_model_g_is_model_a_with_the_tissue_of_its_stream(family, monkeypatch):
     # G's case is reproducible; with a linear elastic foundation it is model A's rod (A's tissue, or A's channel and
     # bevel moment) for the case's own insertion; the stiffening and relaxation drawn from its stream move the tip
-    real = acc.draw_case(family, "G", 3, seed=8)
-    assert np.array_equal(real.truth.positions_mm, acc.draw_case(family, "G", 3, seed=8).truth.positions_mm)
-    drawn = []
-    foundation = sm.ViscoelasticFoundation
-
-    def linear(*a):
-        drawn.append(a)
-        return foundation()
-
-    monkeypatch.setattr(sm, "ViscoelasticFoundation", linear)
-    flat = acc.draw_case(family, "G", 3, seed=8)
-    monkeypatch.undo()
-    ((d0, r, ell),) = drawn
-    assert acc.VISCO_STIFFENING_MM[0] <= d0 <= acc.VISCO_STIFFENING_MM[1]
-    assert acc.VISCO_RELAXED_FRACTION[0] <= r <= acc.VISCO_RELAXED_FRACTION[1]
-    assert acc.VISCO_RELAXATION_LENGTH_MM[0] <= ell <= acc.VISCO_RELAXATION_LENGTH_MM[1]
-    assert flat.depth_mm == real.depth_mm and flat.theta0_deg == real.theta0_deg
-    assert _gap_to_model_a(family, flat) < 1e-9
+    real, flat, (law,) = _drawn_with_and_without(monkeypatch, family, "G", "ViscoelasticFoundation")
+    ranges = (acc.VISCO_STIFFENING_MM, acc.VISCO_RELAXED_FRACTION, acc.VISCO_RELAXATION_LENGTH_MM)
+    assert all(lo <= x <= hi for x, (lo, hi) in zip(law, ranges, strict=True))
     # they move the tip and change the curvature profile (this case's stiffening and relaxation partly cancel at the
     # tip: 0.02 mm, 1.2-1.4 % of the largest curvature)
     assert np.linalg.norm(real.truth.tip_mm - flat.truth.tip_mm) > 0.01

@@ -77,9 +77,9 @@ def solve_viscoelastic_rod(stiffness: Sequence[float], depth_mm: float, tissue: 
     Parameters
     ----------
     stiffness : sequence of 3 floats
-        [EI, EI, GJ] (N mm^2).
+        The needle's [EI, EI, GJ] (N mm^2).
     depth_mm : float
-        Insertion depth L (mm).
+        The inserted length L (mm), from the insertion point to the tip.
     tissue : Tissue, optional
         Model A's loads per layer (the foundation's k is the instantaneous, small-strain modulus); None: no tissue.
     insertion : Insertion, optional
