@@ -147,6 +147,16 @@ def run(rate_hz: float, duration_s: float, record: bool, subscriber: bool, rss_e
         task = asyncio.create_task(session.run(warmup_s + duration_s + 0.5))
         sampler = asyncio.create_task(sample_rss()) if rss_every_s else None
         await asyncio.sleep(0.3)
+        # the server binds its port (0: any free one) when the session starts it, after the first run's
+        # compile on a cold cache: a subscriber that connected before would dial port 0
+        deadline = time.perf_counter() + 120.0
+        while subscriber and server.port == 0:
+            if task.done():
+                await task  # the session's own error, if it failed
+                raise SystemExit("bench_live: the session ended before its shape server started")
+            if time.perf_counter() > deadline:
+                raise SystemExit("bench_live: the shape server did not start within 120 s")
+            await asyncio.sleep(0.05)
         if subscriber:
             sub_conn, c2 = ctx.Pipe()
             sub = ctx.Process(target=_subscriber, args=(f"ws://127.0.0.1:{server.port}/shapes", duration_s + warmup_s, c2),
