@@ -250,18 +250,22 @@ def test_error_bar_covers_the_true_tip(truth):
     assert np.median(error) < 0.5
 
 
-@pytest.mark.parametrize("truth", ["A", "B", "C", "D", "E"])
-def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth):
-    # the accuracy harness's truth models the default was tuned on, on cases of a seed used neither for tuning (100) nor
-    # for docs/accuracy.md (0): the 95 % sphere holds the tip in most cases and is not uselessly wide
+@pytest.mark.parametrize("truth, entry", [("A", None), ("B", None), ("C", None), ("D", None), ("E", None),
+                                          ("F", 3000.0), ("G", None)])
+def test_error_bar_covers_the_true_tip_on_the_harness_truths(truth, entry):
+    # the accuracy harness's truth models, on cases of a seed used neither for tuning (100) nor for docs/accuracy.md (0):
+    # the 95 % sphere holds the tip in most cases and is not uselessly wide; F's guide gives, and the bar holds when
+    # told its stiffness (the middle of F's range; untold, it holds in 10 of these 15)
     from needleshape import accuracy as acc
+
+    told = {} if entry is None else {"entry_stiffness_nmm_per_rad": entry}
 
     inside, radius, error = [], [], []
     for fam in ("paper-90", "depth-sweep", "two-layers"):
         for i in range(5):
             case = acc.draw_case(fam, truth, i, seed=7)
             res = bz.bayesian_shape(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg,
-                                    tissue=case.tissue, rotations=case.rotations, noise_pm=case.noise_pm)
+                                    tissue=case.tissue, rotations=case.rotations, noise_pm=case.noise_pm, **told)
             e = np.linalg.norm(res.tip_mm - case.truth.tip_mm)
             inside.append(e <= res.tip_radius95_mm)
             radius.append(res.tip_radius95_mm)
