@@ -151,6 +151,10 @@ def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
     (["--ds", "nan"], "--ds"),
     (["--depth", "-1"], "--depth"),
     (["-o", "/nonexistent-folder/shape.csv"], "output folder"),
+    (["--entry-stiffness", "0"], "--entry-stiffness"),
+    (["--entry-stiffness", "inf"], "--entry-stiffness"),
+    (["--entry-stiffness", "stiff"], "--entry-stiffness"),
+    (["--entry-stiffness", "3000", "--method", "lie-group"], "--entry-stiffness widens the bayesian"),
 ])
 def test_bad_options_fail_before_any_work(capsys, extra, message):
     needle, rec, ref = default_example()
@@ -158,3 +162,17 @@ def test_bad_options_fail_before_any_work(capsys, extra, message):
     code, out, err = run(args, capsys)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and message in err
+
+
+def test_the_guides_stiffness_widens_the_error_bar_not_the_shape(tmp_path, capsys):
+    # a guide that gives lets the base tilt by its moment over k: tip_radius95_mm counts it, the shape stays
+    needle, rec, ref = default_example()
+    base = ["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90"]
+    out = {}
+    for name, extra in (("rigid", []), ("gives", ["--entry-stiffness", "2000"])):
+        shape, pj = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
+        code, _, err = run([*base, "-o", str(shape), "--params-json", str(pj), *extra], capsys)
+        assert code == 0, err
+        out[name] = (shape.read_text(), json.loads(pj.read_text())["tip_radius95_mm"])
+    assert out["gives"][0] == out["rigid"][0]
+    assert out["gives"][1] > 1.5 * out["rigid"][1]

@@ -58,6 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sigma", type=real(0.0, 1.0, lo_open=True), metavar="1/MM",
                    help="lie-group: curvature noise for the noise-only figure noise_uncertainty in --params-json "
                         "(1/mm; default: from the residuals)")
+    p.add_argument("--entry-stiffness", type=real(0.0, 1e12, lo_open=True), metavar="NMM_PER_RAD",
+                   help="bayesian: the guide's rotational stiffness at the insertion point, as far as it is known "
+                        "(N mm/rad); tip_radius95_mm then counts the base's tilt that a guide which gives allows "
+                        "(the shape is unchanged; default: a rigid hold)")
     from .tissue import add_model_options
 
     add_model_options(p)  # --tissue, --rotations, --fit-kappa-c
@@ -94,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
         shape_format(args.output)  # an unknown extension, or .h5 without h5py: before any work
     if args.truth is not None and args.plot is None:
         raise NeedleShapeError("--truth is drawn in the --plot figure; give --plot FIGURE.png too")
+    if args.entry_stiffness is not None and args.method != "bayesian":
+        raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method {args.method} has none")
     if args.plot is not None:
         _plot_ready(args.plot)
     needle = Needle.from_file(args.needle)
@@ -131,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
 
             # the average of n samples has 1/sqrt(n) of one sample's interrogator noise
             kw["noise_pm"] = NOISE_PM if args.each else NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1))
+            if args.entry_stiffness is not None:
+                kw["entry_stiffness_nmm_per_rad"] = args.entry_stiffness
         if args.method == "lie-group" and previous is not None:
             n_params = kw["intrinsic"].n_params if kw.get("intrinsic") is not None else 1
             if previous.eta.size == 3 + n_params:
