@@ -41,13 +41,22 @@ from _cli import run
      "--stale-after"),
     (["live", "--interrogator", "hyperion://127.0.0.1", "--needle", "n.json", "--depth", "90",
       "--reference-samples", "1e20"], "--reference-samples"),
+    (["sense", "f.txt", "--needle", "n.json", "--entry-stiffness", "-5"], "--entry-stiffness"),
+    (["live", "--interrogator", "hyperion://127.0.0.1", "--needle", "n.json", "--depth", "90", "--entry-stiffness", "0"],
+     "--entry-stiffness"),
+    (["live", "--interrogator", "hyperion://127.0.0.1", "--needle", "n.json", "--depth", "90", "--entry-stiffness",
+      "inf"], "--entry-stiffness"),
+    (["bag", "sense", "in", "--needle", "n.json", "-o", "out", "--entry-stiffness", "nan"], "--entry-stiffness"),
+    (["bag", "sense", "in", "--needle", "n.json", "-o", "out", "--entry-stiffness", "3000", "--method", "lie-group"],
+     "--entry-stiffness widens the bayesian"),
 ])
 def test_out_of_range_arguments_are_one_line_naming_the_option(tmp_path, capsys, monkeypatch, argv, option):
     monkeypatch.chdir(tmp_path)
     code, out, err = run(argv, capsys)
     assert code == 2, err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    assert err.startswith(f"needleshape {argv[0]}: error:") and option in err
+    prog = " ".join(argv[:2]) if argv[0] == "bag" else argv[0]  # bag's subcommands name themselves
+    assert err.startswith(f"needleshape {prog}: error:") and option in err
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 

@@ -83,6 +83,26 @@ def test_reference_capture_then_shape_matches_the_rod(needle, source):
     assert shape.tip_mm[1] < -1.0  # eq. 2 bends the needle towards -y
 
 
+def test_the_guides_stiffness_widens_the_live_error_bar_and_is_recorded(needle, source):
+    # a guide that gives: the bayesian bar counts the base's tilt, the shape is the same; the setting is in the
+    # pipeline's config, so a recording replays with it; another method has no bar to widen
+    wl = source.clean_wavelengths(0.0)
+    rigid = ShapePipeline(needle, reference_nm=source.reference_nm)
+    gives = ShapePipeline(needle, reference_nm=source.reference_nm, entry_stiffness_nmm_per_rad=2000.0)
+    a = rigid.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    b = gives.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    assert np.array_equal(a.tip_mm, b.tip_mm) and b.result.tip_radius95_mm > 1.5 * a.result.tip_radius95_mm
+    again = ShapePipeline.from_config(needle, gives.config())
+    assert again.entry_stiffness_nmm_per_rad == 2000.0 and rigid.config()["entry_stiffness_nmm_per_rad"] is None
+    c = again.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    assert c.result.tip_radius95_mm == b.result.tip_radius95_mm
+    with pytest.raises(NeedleShapeError, match="lie-group has none"):
+        ShapePipeline(needle, reference_nm=source.reference_nm, method="lie-group", entry_stiffness_nmm_per_rad=2000.0)
+    for bad in (0.0, -1.0, float("inf"), float("nan"), "stiff", True):
+        with pytest.raises(NeedleShapeError, match="entry_stiffness_nmm_per_rad"):
+            ShapePipeline(needle, reference_nm=source.reference_nm, entry_stiffness_nmm_per_rad=bad)
+
+
 def test_lost_peak_leaves_its_aa_out_and_is_flagged(needle, source):
     pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
     wl = source.clean_wavelengths(0.0)
@@ -883,6 +903,7 @@ def test_live_cli_bounds_its_options(tmp_path, capsys):
         ("--status-every", "nan"): "--status-every",
         ("--depth-resolution", "nan"): "--depth-resolution",
         ("--allow-origin", "evil"): "not an origin",
+        ("--entry-stiffness", "3000", "--method", "lie-group"): "--entry-stiffness widens the bayesian",
     }
     for extra, expected in cases.items():
         args = list(base) + list(extra)

@@ -197,3 +197,11 @@ class LoadAction(argparse.Action):
         except (OSError, ValueError):
             is_file = False
         setattr(namespace, f"{self.dest}_file", text if is_file else None)
+
+
+def add_entry_stiffness(p) -> None:
+    """``--entry-stiffness NMM_PER_RAD`` (the bayesian method's error bar; ``args.entry_stiffness``, None: a rigid hold)."""
+    p.add_argument("--entry-stiffness", type=real(0.0, 1e12, lo_open=True), metavar="NMM_PER_RAD",
+                   help="bayesian: the guide's rotational stiffness at the insertion point, as far as it is known "
+                        "(N mm/rad); tip_radius95_mm then counts the base's tilt that a guide which gives allows "
+                        "(the shape is unchanged; default: a rigid hold)")

@@ -24,7 +24,7 @@ _LAB = (("raw", "peak wavelengths"), ("processed", "wavelength shifts"), ("stage
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ._args import integer, real
+    from ._args import add_entry_stiffness, integer, real
 
     p = sub.add_parser("bag", help="ROS 2 bags: summary, reprocessing to shapes (rosbag2 sqlite3 and MCAP)",
                        description="Read the lab's ROS 2 recordings (rosbag2 folders, .db3 or .mcap) and reprocess "
@@ -71,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from .tissue import add_model_options
 
     add_model_options(s)  # --tissue, --rotations, --fit-kappa-c
+    add_entry_stiffness(s)
     every = s.add_mutually_exclusive_group()
     every.add_argument("--every", type=integer(1, 10_000_000), default=1, metavar="N",
                        help="shape for every N-th sample (default 1: all)")
@@ -167,6 +168,8 @@ def run_sense(args) -> int:
         raise DepthError(f"--depth: the insertion depth must be > 0 mm, got {args.depth}")
     if args.every < 1:
         raise NeedleShapeError(f"--every {args.every}: must be >= 1")
+    if args.entry_stiffness is not None and args.method != "bayesian":
+        raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method {args.method} has none")
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
         raise NeedleShapeError(f"--rate {args.rate}: must be > 0 Hz")
     if args.reference_samples < 1:
@@ -189,7 +192,8 @@ def run_sense(args) -> int:
                            processed=args.processed, depth_mm=args.depth, depth_axis=args.depth_axis,
                            depth_resolution_mm=args.depth_resolution, reference_nm=reference,
                            reference_source=args.reference or "reference", reference_samples=args.reference_samples,
-                           frame_id=args.frame_id, topics=topics, storage=args.storage)
+                           frame_id=args.frame_id, topics=topics, storage=args.storage,
+                           entry_stiffness_nmm_per_rad=args.entry_stiffness)
     bar = None if args.quiet else _Bar(sys.stderr)
     from ..ros.reprocess import depth_csv, depth_markdown, errors_csv, sense_bag
 

@@ -17,7 +17,7 @@ from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
 from ..shape_files import shape_csv, shape_format, write_shapes
 from . import EXIT_NOT_CONVERGED
-from ._args import real
+from ._args import add_entry_stiffness, real
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,10 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sigma", type=real(0.0, 1.0, lo_open=True), metavar="1/MM",
                    help="lie-group: curvature noise for the noise-only figure noise_uncertainty in --params-json "
                         "(1/mm; default: from the residuals)")
-    p.add_argument("--entry-stiffness", type=real(0.0, 1e12, lo_open=True), metavar="NMM_PER_RAD",
-                   help="bayesian: the guide's rotational stiffness at the insertion point, as far as it is known "
-                        "(N mm/rad); tip_radius95_mm then counts the base's tilt that a guide which gives allows "
-                        "(the shape is unchanged; default: a rigid hold)")
+    add_entry_stiffness(p)
     from .tissue import add_model_options
 
     add_model_options(p)  # --tissue, --rotations, --fit-kappa-c

@@ -177,13 +177,18 @@ class ShapePipeline:
         a jump is taken as real.
     max_peaks_per_channel : int, optional
         A channel reporting more peaks is left out of the sample (default 2 x n_aa + 4).
+    entry_stiffness_nmm_per_rad : float, optional
+        The guide's rotational stiffness at the insertion point, as far as it is known (bayesian
+        method only; None: a rigid hold): the error bar counts the base's tilt
+        (:func:`needleshape.bayesian.bayesian_shape`).
     """
 
     def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
                  ds_mm: float = 0.5, theta0_deg: float = 0.0, kappa_c=None, tissue=None, rotations=None,
                  fit_kappa_c: bool = False, depth_resolution_mm: float = 0.0,
                  method: str = methods.DEFAULT_METHOD, max_jump_nm: float | None = MAX_JUMP_NM,
-                 confirm_samples: int = 3, max_peaks_per_channel: int | None = None) -> None:
+                 confirm_samples: int = 3, max_peaks_per_channel: int | None = None,
+                 entry_stiffness_nmm_per_rad: float | None = None) -> None:
         if isinstance(reference_samples, bool) or not 1 <= reference_samples <= MAX_REFERENCE_SAMPLES \
                 or int(reference_samples) != reference_samples:
             raise NeedleShapeError(f"reference_samples must be an integer in 1..{MAX_REFERENCE_SAMPLES}, "
@@ -208,6 +213,13 @@ class ShapePipeline:
         if method not in methods.METHODS:
             raise NeedleShapeError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
         self.method = method
+        k = entry_stiffness_nmm_per_rad
+        if k is not None:
+            if isinstance(k, bool) or not isinstance(k, (int, float)) or not (math.isfinite(k) and k > 0):
+                raise NeedleShapeError(f"entry_stiffness_nmm_per_rad must be a finite number > 0 (N mm/rad) or None, got {k!r}")
+            if method != "bayesian":
+                raise NeedleShapeError(f"the guide's stiffness widens the bayesian method's error bar; {method} has none")
+        self.entry_stiffness_nmm_per_rad = None if k is None else float(k)
         if method not in methods.TAKES_TISSUE and (tissue is not None or (rotations is not None and len(rotations))):
             raise NeedleShapeError(f"a tissue and rotations apply to the {' and '.join(methods.TAKES_TISSUE)} "
                                    f"methods only, not {method}")
@@ -252,6 +264,8 @@ class ShapePipeline:
             options.update(kappa_c=kappa_c, intrinsic_for_depth=intrinsic_for_depth)
         elif self.method == "bayesian":
             options.update(tissue=self.tissue, rotations=self.rotations)
+            if self.entry_stiffness_nmm_per_rad is not None:
+                options.update(entry_stiffness_nmm_per_rad=self.entry_stiffness_nmm_per_rad)
         self.estimator = methods.estimator(self.method, self.needle, **options)
         if previous is not None and hasattr(self.estimator, "previous"):
             self.estimator.previous = previous
@@ -351,6 +365,7 @@ class ShapePipeline:
                 "method": self.method,
                 "max_jump_nm": self.max_jump_nm, "confirm_samples": self.confirm_samples,
                 "max_peaks_per_channel": self.max_peaks_per_channel,
+                "entry_stiffness_nmm_per_rad": self.entry_stiffness_nmm_per_rad,
                 "initial_reference_nm": None if self.reference_nm is None else self.reference_nm.tolist()}
 
     @classmethod
@@ -371,7 +386,8 @@ class ShapePipeline:
                    method=config.get("method", "lie-group"),
                    # recordings made before the plausibility checks replay without them
                    max_jump_nm=config.get("max_jump_nm"), confirm_samples=config.get("confirm_samples", 3),
-                   max_peaks_per_channel=config.get("max_peaks_per_channel"))
+                   max_peaks_per_channel=config.get("max_peaks_per_channel"),
+                   entry_stiffness_nmm_per_rad=config.get("entry_stiffness_nmm_per_rad"))
 
     def warm_up(self, depth_mm: float) -> None:
         """Run one throw-away fit so that compiled code is ready before the stream starts."""

@@ -74,6 +74,9 @@ class SenseOptions:
     topics : Topics
     storage : {"sqlite3", "mcap"}, optional
         Output storage; default the input's.
+    entry_stiffness_nmm_per_rad : float, optional
+        The guide's rotational stiffness (bayesian method's error bar; None: a rigid hold), as
+        ``sense --entry-stiffness``.
     """
 
     method: str
@@ -94,6 +97,7 @@ class SenseOptions:
     frame_id: str = "needle"
     topics: Topics = field(default_factory=Topics)
     storage: str | None = None
+    entry_stiffness_nmm_per_rad: float | None = None
 
 
 @dataclass(frozen=True)
@@ -167,6 +171,11 @@ class _Shaper:
             opts["intrinsic_for_depth"] = intrinsic_for_depth
             if tissue is not None and not options.fit_kappa_c:
                 opts["kappa_c"] = tissue.kappa_c
+        if options.entry_stiffness_nmm_per_rad is not None:
+            if options.method != "bayesian":
+                raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method "
+                                       f"{options.method} has none")
+            opts["entry_stiffness_nmm_per_rad"] = options.entry_stiffness_nmm_per_rad
         try:
             self.stream = methods.estimator(options.method, needle, **opts)
         except NeedleShapeError as exc:
