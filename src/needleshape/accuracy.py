@@ -22,7 +22,8 @@ Every accuracy claim of needleshape is checked here on seven truth models that d
     membranes, fascia and stiff inclusions at random depths turn the cutting tip by a few degrees over a
     millimetre or two, so the path it cut has localized turns; the Kirchhoff rod is held on that path by
     the tissue's foundation, the bevel's moment at the tip, and its curvature has localized features of
-    either sign around each event; held out while the default method was tuned on A-D (one evaluation).
+    either sign around each event; held out while the default method was tuned on A-D (one evaluation), then
+    tuned on with A-D.
 ``"F"``, a pushed rod on a compliant entry (:func:`needleshape.simulate.solve_pushed_rod`)
     model A's rod and tissue, but the guide holds the base elastically (rotational and lateral springs, so the
     base tilts and shifts the way the shaft bends and its angle is not the nominal theta0 the estimator is told)

@@ -215,7 +215,7 @@ class Prior:
 _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0, relative=True)
 #: The default prior: a mixture of regimes, each a physical picture of the shaft, weighed per sample
 #: by prior weight x evidence. Scales are relative to the largest curvature read. Set on the accuracy
-#: harness's training cases (seed 100) of its truth models A-D (docs/accuracy.md):
+#: harness's training cases (seed 100) of its truth models A-E (docs/accuracy.md):
 #:
 #: - loaded: a shaft clamped in the guide and loaded by the tissue, eq. 2's (1 - s/L)^2 per segment;
 #: - arc: the shaft on one arc (constant in the FBGs' frame, a curvature of each layer's own);
