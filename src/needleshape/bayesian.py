@@ -554,6 +554,24 @@ def _chol_solve_upper(chol, b):
 
 
 @njit(cache=True)
+def _weights(log_w):
+    """Normalized weights exp(log_w) / sum exp(log_w), shifted by the largest for range."""
+    n = log_w.size
+    top = log_w[0]  # a loop: log_w.max() costs ~1.3 s of compilation
+    for k in range(1, n):
+        if log_w[k] > top:
+            top = log_w[k]
+    w = np.empty(n)
+    total = 0.0
+    for k in range(n):
+        w[k] = math.exp(log_w[k] - top)
+        total += w[k]
+    for k in range(n):
+        w[k] /= total
+    return w
+
+
+@njit(cache=True)
 def _measurement_cov(y, noise, inv_w, cal):
     """Noise + calibration covariance of the 2m readings (AA-major), at the readings y (m, 2).
 
@@ -628,18 +646,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
             for c in range(m2):
                 chols[k, a, c] = chol[a, c]
         logev[k] = log_w[k] - 0.5 * zz - ld
-    top = logev[0]  # a loop: logev.max() costs ~1.3 s of compilation
-    for k in range(1, k_n):
-        if logev[k] > top:
-            top = logev[k]
-    w = np.empty(k_n)
-    total = 0.0
-    for k in range(k_n):
-        w[k] = math.exp(logev[k] - top)
-        total += w[k]
-    for k in range(k_n):
-        w[k] /= total
-    return means, chols, w, var, phys
+    return means, chols, _weights(logev), var, phys
 
 
 @njit(cache=True)
@@ -770,16 +777,9 @@ def _shape_kernel(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, c_ph
                             acc += meas[a, c] * z[c, t]
                         vm += z[a, r] * acc
                     covs[j, r, t] = vm + model2 * (v - vm + spread2 * d[r] * d[t])
-        top = logev[0]
-        for j in range(1, n_v):
-            if logev[j] > top:
-                top = logev[j]
-        total = 0.0
+        pv = _weights(logev)
         for j in range(n_v):
-            logev[j] = math.exp(logev[j] - top)
-            total += logev[j]
-        for j in range(n_v):
-            pj = wts[k] * logev[j] / total
+            pj = wts[k] * pv[j]
             for r in range(3):
                 for t in range(3):
                     cov[r, t] += pj * covs[j, r, t]
