@@ -205,3 +205,9 @@ def add_entry_stiffness(p) -> None:
                    help="bayesian: the guide's rotational stiffness at the insertion point, as far as it is known "
                         "(N mm/rad); tip_radius95_mm then counts the base's tilt that a guide which gives allows "
                         "(the shape is unchanged; default: a rigid hold)")
+
+
+def check_entry_stiffness(args) -> None:
+    """Refuse ``--entry-stiffness`` with a method whose result has no error bar for it to widen."""
+    if getattr(args, "entry_stiffness", None) is not None and args.method != "bayesian":
+        raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method {args.method} has none")

@@ -158,6 +158,7 @@ class _Bar:
 def run_sense(args) -> int:
     from .. import fbg
     from .._io import check_outputs
+    from ._args import check_entry_stiffness
     from ..needle import Needle
     from ..ros.bag import check_output_bag
     from ..ros.reprocess import SenseOptions
@@ -168,8 +169,7 @@ def run_sense(args) -> int:
         raise DepthError(f"--depth: the insertion depth must be > 0 mm, got {args.depth}")
     if args.every < 1:
         raise NeedleShapeError(f"--every {args.every}: must be >= 1")
-    if args.entry_stiffness is not None and args.method != "bayesian":
-        raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method {args.method} has none")
+    check_entry_stiffness(args)
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
         raise NeedleShapeError(f"--rate {args.rate}: must be > 0 Hz")
     if args.reference_samples < 1:

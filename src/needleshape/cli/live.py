@@ -94,9 +94,7 @@ def register(subparsers) -> None:
                            "kappa_c fixed at its values (default: one layer, kappa_c fitted)")
     live.add_argument("--fit-kappa-c", action="store_true",
                       help="with --tissue: fit the reached layers' kappa_c too (default: fixed)")
-    from ._args import add_entry_stiffness
-
-    add_entry_stiffness(live)
+    _args.add_entry_stiffness(live)
     live.add_argument("--rotations", default=None, metavar="DEPTH:DEG[,...]|FILE",
                       help="rotations of the needle about its axis at given depths (mm:deg; default: none)")
     live.add_argument("--depth-resolution", type=float, default=0.0, metavar="MM",
@@ -274,8 +272,7 @@ def _live(args) -> int:
     parse_url(args.interrogator)
     _finite_in(args.stale_after, 0, MAX_SILENCE_S, "--stale-after", "s")
     _finite_in(args.theta0, -3600, 3600, "--theta0", "degrees", open_lo=False)
-    if args.entry_stiffness is not None and args.method != "bayesian":
-        raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method {args.method} has none")
+    _args.check_entry_stiffness(args)
     _finite_in(args.depth_resolution, 0, 10, "--depth-resolution", "mm", open_lo=False)
     _finite_in(args.status_every, 0, 3600, "--status-every", "s", open_lo=False)
     if args.duration is not None:

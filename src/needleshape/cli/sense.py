@@ -17,7 +17,7 @@ from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
 from ..shape_files import shape_csv, shape_format, write_shapes
 from . import EXIT_NOT_CONVERGED
-from ._args import add_entry_stiffness, real
+from ._args import add_entry_stiffness, check_entry_stiffness, real
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -95,8 +95,7 @@ def run(args: argparse.Namespace) -> int:
         shape_format(args.output)  # an unknown extension, or .h5 without h5py: before any work
     if args.truth is not None and args.plot is None:
         raise NeedleShapeError("--truth is drawn in the --plot figure; give --plot FIGURE.png too")
-    if args.entry_stiffness is not None and args.method != "bayesian":
-        raise NeedleShapeError(f"--entry-stiffness widens the bayesian method's error bar; --method {args.method} has none")
+    check_entry_stiffness(args)
     if args.plot is not None:
         _plot_ready(args.plot)
     needle = Needle.from_file(args.needle)
