@@ -283,8 +283,11 @@ ERROR_BAR_RESIDUAL_LENGTH_MM = 30.0
 #: Multiplies the spread between the regimes' tips in the error bar (1: the mixture's own covariance).
 ERROR_BAR_SPREAD = 1.7
 #: Multiplies the model-form part of the tip's std (the regimes' residuals, their spread, the turned
-#: base); the readings' own error (noise and the stated calibration error) is taken as stated.
-ERROR_BAR_MODEL_SCALE = 1.65
+#: base); the readings' own error (noise and the stated calibration error) is taken as stated. Set on the
+#: training seeds (100 and 1) of truths A-J for a pooled coverage of 95-98 % with the radius under 4x the
+#: error: 1.65 held 98.5-99.6 % on six of the ten truths (a 95 % sphere that held 99 % is too wide) and
+#: 4.3x on E; a larger scale hardly moves the truths that miss (G's large deflections, F's giving guide).
+ERROR_BAR_MODEL_SCALE = 1.3
 #: Amplitudes (relative to the largest reading) the error bar's residual may take instead of a regime's
 #: own ``error_bar_residual_per_mm``, when the readings favour them: per regime, the bar averages its
 #: covariance over the own amplitude and these, weighed by the readings' evidence under the error bar's
