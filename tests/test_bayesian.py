@@ -183,6 +183,52 @@ def test_evidence_temperature_is_a_power_of_the_evidence(monkeypatch, temperatur
     assert bz.EVIDENCE_TEMPERATURE == temperature
 
 
+def test_default_prior_follows_the_needles_layout(monkeypatch):
+    # three AAs: DEFAULT_PRIOR at EVIDENCE_TEMPERATURE; four: DEFAULT_PRIOR_4AA at EVIDENCE_TEMPERATURE_4AA, the same
+    # regimes at other odds; a prior given explicitly is weighed at EVIDENCE_TEMPERATURE whatever the needle
+    from needleshape.accuracy import _needle_4aa
+
+    three, four = example_needle(), _needle_4aa()
+    assert bz.default_prior(three) == (bz.DEFAULT_PRIOR, bz.EVIDENCE_TEMPERATURE)
+    assert bz.default_prior(four) == (bz.DEFAULT_PRIOR_4AA, bz.EVIDENCE_TEMPERATURE_4AA)
+    assert [p.name for p in bz.DEFAULT_PRIOR_4AA] == [p.name for p in bz.DEFAULT_PRIOR]
+    assert [p.weight for p in bz.DEFAULT_PRIOR_4AA] != [p.weight for p in bz.DEFAULT_PRIOR]
+    y = np.array([[0.0012, 0.0001], [0.0009, 0.0], [0.0005, -0.0001], [0.0002, 0.0]])
+    default = bz.bayesian_shape(four, y, 120.0)
+    stream = bz.BayesianEstimator(four).update(y, 120.0)
+    assert np.array_equal(default.positions_mm, stream.positions_mm)
+    assert default.tip_radius95_mm == stream.tip_radius95_mm
+    as_3aa = bz.bayesian_shape(four, y, 120.0, prior=bz.DEFAULT_PRIOR)
+    assert np.linalg.norm(as_3aa.tip_mm - default.tip_mm) > 1e-3  # the odds matter on these readings
+    monkeypatch.setattr(bz, "EVIDENCE_TEMPERATURE", bz.EVIDENCE_TEMPERATURE_4AA)
+    explicit = bz.bayesian_shape(four, y, 120.0, prior=bz.DEFAULT_PRIOR_4AA)
+    assert np.array_equal(explicit.positions_mm, default.positions_mm)
+
+
+def test_four_aa_odds_follow_a_held_tip_and_keep_the_loaded_shaft():
+    # the harness's 4-AA needle on cases of a seed used neither for tuning (100, 1) nor for docs/accuracy.md (0):
+    # with the 3-AA odds the loaded shaft wins where the tissue holds the shaft and the tip is free (truths D, J:
+    # the evidence favours a free tip by ~4.5 nats, the odds outweigh it); the 4-AA odds follow the evidence there
+    # and keep the loaded shaft where it is right (A)
+    from needleshape import accuracy as acc
+
+    def mean_errors(truth):
+        e_default, e_3aa = [], []
+        for i in range(8):
+            c = acc.draw_case("four-aa", truth, i, seed=7)
+            kw = dict(theta0_deg=c.theta0_deg, tissue=c.tissue, rotations=c.rotations, noise_pm=c.noise_pm)
+            for prior, out in ((None, e_default), (bz.DEFAULT_PRIOR, e_3aa)):
+                res = bz.bayesian_shape(c.needle, c.curvatures, c.depth_mm, prior=prior, **kw)
+                out.append(np.linalg.norm(res.tip_mm - c.truth.tip_mm))
+        return np.mean(e_default), np.mean(e_3aa)
+
+    for truth in ("D", "J"):
+        default, three = mean_errors(truth)
+        assert default < 0.9 * three, truth
+    default, three = mean_errors("A")
+    assert default < 1.1 * three
+
+
 def test_tip_jacobian_matches_finite_differences():
     n = example_needle()
     L = 100.0

@@ -31,7 +31,8 @@ Model
     times the in-plane one.
 
     The prior is a mixture of regimes, each a physical picture of the shaft, weighed per sample by
-    prior weight x evidence^(1/T) (:data:`DEFAULT_PRIOR`, :data:`EVIDENCE_TEMPERATURE`): a clamped shaft
+    prior weight x evidence^(1/T) (:func:`default_prior`: :data:`DEFAULT_PRIOR` at :data:`EVIDENCE_TEMPERATURE`,
+    and for a needle of four or more AAs the same regimes at other odds): a clamped shaft
     under a tissue load (eq. 2), on an arc or not, a shaft on its arc, a shaft on the path its bevel cut
     across rotations, a free tip on a shaft the tissue holds (over three lengths: firm to soft tissue),
     a path whose curvature changes at each layer boundary, and flexible profiles for what none of them
@@ -59,8 +60,9 @@ Model
 
 The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`EVIDENCE_TEMPERATURE`, :data:`ERROR_BAR_MODEL_SCALE`,
 :data:`ERROR_BAR_SPREAD`, :data:`ERROR_BAR_AMPLITUDES`) were set on the accuracy harness's training cases
-(seed 100 of truth models A-E; the regimes' weights and the temperature on seeds 100 and 1 of A-I); the
-tables of docs/accuracy.md are other cases (seed 0), and say which truth model was held out when.
+(seed 100 of truth models A-E; the regimes' weights and the temperature on seeds 100 and 1 of A-I; the
+4-AA odds and the error bar's scale on seeds 100 and 1 of A-J); the tables of docs/accuracy.md are other
+cases (seed 0), and say which truth model was held out when.
 """
 
 from __future__ import annotations
@@ -80,8 +82,8 @@ from .errors import EstimationError
 from .estimate import ShapeResult, _new_result, select_aas
 from .needle import CalibrationError
 
-__all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM",
-           "NOISE_PM", "bayesian_shape", "BayesianEstimator"]
+__all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_PRIOR_4AA", "DEFAULT_CALIBRATION_ERROR",
+           "GRATING_LENGTH_MM", "NOISE_PM", "default_prior", "bayesian_shape", "BayesianEstimator"]
 
 #: ``ShapeResult.message`` of a shape with nothing to report (a closed form always "converges").
 MESSAGE = "closed form"
@@ -274,6 +276,34 @@ DEFAULT_PRIOR: tuple[Prior, ...] = (
 #: tell them apart less than the stated calibration error and residuals make them look (those are set for
 #: the error bar, so they are on the broad side). Set with the weights (docs/accuracy.md); 1: plain Bayes.
 EVIDENCE_TEMPERATURE = 0.423
+#: The default regimes' odds for a needle of four or more AAs (the lab's 3CH-4AA-0004: AAs 10-100 mm from the
+#: tip). The odds pay back what the readings cannot tell apart, so they depend on where the AAs read the
+#: shaft: three AAs in 11-70 mm leave a loaded shaft and a free tip explaining the same readings, and the
+#: 3-AA odds favour the loaded one by 10^4; four AAs over 90 mm of shaft tell them apart (the evidence
+#: differs by ~4.5 nats either way on the harness's rod truths and its held-tip truths), so the odds are
+#: milder and the evidence plain (T = 1). Set on the training cases (seeds 100 and 1) of the 4-AA family of
+#: truths A-J; each truth left out in turn kept its 4-AA row within 1.08x of the best older method
+#: (docs/accuracy.md). Regimes the family never uses (rotations, layers) keep the 3-AA odds.
+_WEIGHTS_4AA = {"loaded": 1.0, "loaded arc": 1.07, "arc": 0.251, "exact arc": 4.57, "free tip": 0.0253,
+                "free tip, 45 mm": 1.38e-3, "free tip, soft tissue": 0.159, "exact free tip, soft tissue": 3.94e-6,
+                "free": 348.0, "free, small residual": 96.2}
+DEFAULT_PRIOR_4AA: tuple[Prior, ...] = tuple(replace(p, weight=_WEIGHTS_4AA.get(p.name, p.weight))
+                                             for p in DEFAULT_PRIOR)
+#: T of :data:`DEFAULT_PRIOR_4AA` (1: plain Bayes).
+EVIDENCE_TEMPERATURE_4AA = 1.0
+
+
+def default_prior(needle) -> tuple[tuple[Prior, ...], float]:
+    """The default mixture for ``needle`` and its evidence temperature T.
+
+    :data:`DEFAULT_PRIOR` at :data:`EVIDENCE_TEMPERATURE`, or for a needle of four or more AAs
+    :data:`DEFAULT_PRIOR_4AA` at :data:`EVIDENCE_TEMPERATURE_4AA` (the odds depend on where the AAs read the
+    shaft: see there). A prior given explicitly to :func:`bayesian_shape` is weighed at
+    :data:`EVIDENCE_TEMPERATURE`.
+    """
+    if needle.n_aa >= 4:
+        return DEFAULT_PRIOR_4AA, EVIDENCE_TEMPERATURE_4AA
+    return DEFAULT_PRIOR, EVIDENCE_TEMPERATURE
 #: The measurement model's calibration error when neither the caller nor the needle file states one:
 #: the stated figures of a groove jig like the paper's (:class:`needleshape.needle.CalibrationError`).
 DEFAULT_CALIBRATION_ERROR = CalibrationError()
@@ -444,6 +474,7 @@ class _Setup:
     turned_base_mm: float  # the turned, uninstrumented base is [0, turned_base_mm] (0: none)
     blind: np.ndarray  # (K,): error_bar_turned_base^2 per regime
     bar_phys: np.ndarray  # (K,): error_bar_physical^2 per regime
+    inv_t: float  # 1 / T, the evidence's temperature
     fixed: dict = field(default_factory=dict)  # the ShapeResult fields every sample of this set-up shares
 
 
@@ -467,7 +498,7 @@ def _noise_maps(needle) -> np.ndarray:
 
 def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np.ndarray, *, ds_mm: float,
                 theta0_deg: float, tissue, rotations, prior: tuple, noise_pm: float,
-                grating_length_mm: float) -> _Setup:
+                grating_length_mm: float, temperature: float) -> _Setup:
     if not (math.isfinite(ds_mm) and ds_mm > 0):
         raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
     rotated = rotations is not None and len(rotations) > 0
@@ -511,7 +542,7 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                   np.ascontiguousarray(needle.stiffness, dtype=float), rod.rot_x(math.radians(theta0_deg)),
                   math.radians(theta0_deg), _turned_base(rotations, aa_s, half),
                   np.array([p.error_bar_turned_base**2 for p in prior]),
-                  np.array([p.error_bar_physical**2 for p in prior]))
+                  np.array([p.error_bar_physical**2 for p in prior]), 1.0 / float(temperature))
 
 
 def _turned_base(rotations, aa_s: np.ndarray, half_grating_mm: float) -> float:
@@ -670,7 +701,7 @@ def _posterior(y, noise, inv_w, cal, apa_phys, apa_res, pa_phys, pa_res, res_flo
             ld += math.log(chol[a, a])
             for c in range(m2):
                 chols[k, a, c] = chol[a, c]
-        logev[k] = log_w[k] + inv_t * (-0.5 * zz - ld)  # the evidence tempered: EVIDENCE_TEMPERATURE
+        logev[k] = log_w[k] + inv_t * (-0.5 * zz - ld)  # the evidence tempered (1 / T)
     return means, chols, _weights(logev), var, phys, meas
 
 
@@ -919,7 +950,7 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
                                                   g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
                                                   setup.blind, setup.turned_base_mm, ERROR_BAR_MODEL_SCALE**2,
                                                   setup.bar_phys, _amplitudes(tuple(ERROR_BAR_AMPLITUDES)),
-                                                  1.0 / k_entry, compliance_sd, 1.0 / EVIDENCE_TEMPERATURE)
+                                                  1.0 / k_entry, compliance_sd, setup.inv_t)
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
@@ -950,15 +981,19 @@ def _calibration_error(needle, calibration_error) -> CalibrationError:
     return own if own is not None else DEFAULT_CALIBRATION_ERROR
 
 
-def _check_options(noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
+def _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
                    entry_stiffness_sd_nmm_per_rad):
     if not (isinstance(noise_pm, (int, float)) and math.isfinite(noise_pm) and noise_pm >= 0):
         raise EstimationError(f"noise_pm must be a finite number >= 0, got {noise_pm!r}")
     if not (isinstance(grating_length_mm, (int, float)) and math.isfinite(grating_length_mm) and grating_length_mm >= 0):
         raise EstimationError(f"grating_length_mm must be a finite number >= 0, got {grating_length_mm!r}")
-    prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
+    if prior is None:
+        prior, temperature = default_prior(needle)
+    else:
+        prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
+        temperature = EVIDENCE_TEMPERATURE
     if not prior or not all(isinstance(p, Prior) for p in prior):
-        raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture)")
+        raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture), or None")
     k = entry_stiffness_nmm_per_rad
     if isinstance(k, bool) or not isinstance(k, (int, float)) or not k > 0 or math.isnan(k):
         raise EstimationError(f"entry_stiffness_nmm_per_rad must be a number > 0 (inf: a rigid hold), got {k!r}")
@@ -972,7 +1007,7 @@ def _check_options(noise_pm, grating_length_mm, prior, calibration_error, entry_
     if calibration_error is not None and not isinstance(calibration_error, CalibrationError):
         raise EstimationError("calibration_error must be a needleshape.needle.CalibrationError or None, got "
                               f"{type(calibration_error).__name__}")
-    return prior, (float(k), float(k) if sd is None else float(sd))
+    return prior, temperature, (float(k), float(k) if sd is None else float(sd))
 
 
 def _readings(needle, curvatures, depth_mm, weights, selected=None):
@@ -997,7 +1032,7 @@ def _readings(needle, curvatures, depth_mm, weights, selected=None):
 
 def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
                    weights=None, tissue=None, rotations=None, noise_pm: float = NOISE_PM,
-                   grating_length_mm: float = GRATING_LENGTH_MM, prior=DEFAULT_PRIOR,
+                   grating_length_mm: float = GRATING_LENGTH_MM, prior=None,
                    calibration_error: CalibrationError | None = None,
                    entry_stiffness_nmm_per_rad: float = math.inf,
                    entry_stiffness_sd_nmm_per_rad: float | None = None) -> ShapeResult:
@@ -1025,7 +1060,9 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
         Interrogator noise per peak (pm) of the reading (an average of n samples: noise / sqrt(n)).
     grating_length_mm : float
         Length over which each AA averages the curvature (0: a point).
-    prior : Prior
+    prior : Prior or sequence of Prior, optional
+        The regimes (one, or a mixture weighed at :data:`EVIDENCE_TEMPERATURE`); default the needle's
+        :func:`default_prior`.
     calibration_error : needleshape.needle.CalibrationError, optional
         How wrong the needle's calibration may be; default the needle file's ``calibration_error``
         (written by ``needleshape calibrate``), else :data:`DEFAULT_CALIBRATION_ERROR`.
@@ -1054,11 +1091,12 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     EstimationError
         Wrong shapes, no usable AA, bad options.
     """
-    prior, entry = _check_options(noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
-                                  entry_stiffness_sd_nmm_per_rad)
+    prior, temperature, entry = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
+                                               entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad)
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
-                        rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm)
+                        rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm,
+                        temperature=temperature)
     return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations, entry)
 
 
@@ -1070,17 +1108,17 @@ class BayesianEstimator:
 
     def __init__(self, needle, *, theta0_deg: float = 0.0, ds_mm: float = 0.5, weights=None, tissue=None,
                  rotations=None, noise_pm: float = NOISE_PM, grating_length_mm: float = GRATING_LENGTH_MM,
-                 prior=DEFAULT_PRIOR, calibration_error: CalibrationError | None = None,
+                 prior=None, calibration_error: CalibrationError | None = None,
                  entry_stiffness_nmm_per_rad: float = math.inf, entry_stiffness_sd_nmm_per_rad: float | None = None,
                  cache_size: int = 64) -> None:
-        prior, self._entry = _check_options(noise_pm, grating_length_mm, prior, calibration_error,
-                                            entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad)
+        prior, temperature, self._entry = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
+                                                         entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad)
         self.needle = needle
         self.rotations = rotations
         self.calibration_error = _calibration_error(needle, calibration_error)
         self._weights = weights
         self._kw = dict(ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue, rotations=rotations, prior=prior,
-                        noise_pm=noise_pm, grating_length_mm=grating_length_mm)
+                        noise_pm=noise_pm, grating_length_mm=grating_length_mm, temperature=temperature)
         self._setups: OrderedDict[tuple, _Setup] = OrderedDict()
         self._selected: dict = {}  # depth -> select_aas(...)
         self._cache_size = int(cache_size)
