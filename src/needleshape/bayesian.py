@@ -236,7 +236,8 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #:
 #: The regimes' scales, residuals and error-bar terms were set on the accuracy harness's training cases
 #: (seed 100) of truth models A-E; the weights and the temperature on its training cases (seeds 100 and 1)
-#: of truth models A-I, as prior odds on the tempered evidence (docs/accuracy.md, "What was tuned on what").
+#: of truth models A-J but the 4-AA family (:data:`DEFAULT_PRIOR_4AA`), as prior odds on the tempered evidence
+#: (docs/accuracy.md, "What was tuned on what").
 #: A weight is not how common a picture is: a broad regime pays a large Occam factor in its evidence,
 #: which tempering sharpens, and its weight pays it back where the broad picture extrapolates best.
 #: ``error_bar_residual_per_mm`` is each regime's model-form error in the error bar.
@@ -253,29 +254,29 @@ _FREE = dict(arc_per_mm=1.5, force_per_mm=1.5, load_per_mm=1.5, perpendicular=0.
              residual_length_mm=53.0, relative=True, error_bar_residual_per_mm=0.0, error_bar_physical=0.3)
 DEFAULT_PRIOR: tuple[Prior, ...] = (
     Prior("loaded", weight=1.0, **_LOADED),
-    Prior("loaded arc", weight=25.2, **{**_LOADED, "arc_per_mm": 0.56}),
-    Prior("arc", weight=0.631, **_ARC),
-    Prior("exact arc", weight=11.9, **{**_ARC, "force_per_mm": 0.002, "load_per_mm": 0.02, "residual_per_mm": 0.02}),
+    Prior("loaded arc", weight=0.148, **{**_LOADED, "arc_per_mm": 0.56}),
+    Prior("arc", weight=0.175, **_ARC),
+    Prior("exact arc", weight=0.11, **{**_ARC, "force_per_mm": 0.002, "load_per_mm": 0.02, "residual_per_mm": 0.02}),
     Prior("cut path", arc_per_mm=0.0, cut_arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.03,
-          load_per_mm=0.18, weight=1.42e-4, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
+          load_per_mm=0.18, weight=0.0896, needs_rotations=True, error_bar_residual_per_mm=0.0, **_SHAPE),
     Prior("cut path, free tip", arc_per_mm=0.0, cut_arc_per_mm=0.375, free_tip=True, free_tip_per_mm=0.019,
-          force_per_mm=0.133, load_per_mm=0.18, weight=0.0411, needs_rotations=True, error_bar_residual_per_mm=0.18,
+          force_per_mm=0.133, load_per_mm=0.18, weight=2.13e-3, needs_rotations=True, error_bar_residual_per_mm=0.18,
           **_SHAPE),
-    Prior("free tip", weight=0.0412, **_FREE_TIP),
-    Prior("free tip, 45 mm", weight=1.09e-3, free_tip_length_mm=45.0, **_FREE_TIP),
-    Prior("free tip, soft tissue", weight=1.95e-3, free_tip_length_mm=60.0, **_FREE_TIP),
-    Prior("exact free tip, soft tissue", weight=4.01e-6, free_tip_length_mm=60.0,
+    Prior("free tip", weight=2.12e-3, **_FREE_TIP),
+    Prior("free tip, 45 mm", weight=1.47e-4, free_tip_length_mm=45.0, **_FREE_TIP),
+    Prior("free tip, soft tissue", weight=4.57e-5, free_tip_length_mm=60.0, **_FREE_TIP),
+    Prior("exact free tip, soft tissue", weight=1.1e-5, free_tip_length_mm=60.0,
           **{**_FREE_TIP, "load_per_mm": 0.02, "residual_per_mm": 0.02}),
     Prior("layered path", arc_per_mm=0.56, segment_arc_per_mm=0.3, force_per_mm=0.007, load_per_mm=0.18,
-          weight=0.307, needs_layers=True, error_bar_residual_per_mm=0.05, error_bar_turned_base=TURNED_BASE, **_SHAPE),
-    Prior("free", weight=1871.0, **_FREE),
-    Prior("free, small residual", weight=20.6, **{**_FREE, "residual_per_mm": 0.25}),
+          weight=1.52e-3, needs_layers=True, error_bar_residual_per_mm=0.05, error_bar_turned_base=TURNED_BASE, **_SHAPE),
+    Prior("free", weight=6.65, **_FREE),
+    Prior("free, small residual", weight=0.257, **{**_FREE, "residual_per_mm": 0.25}),
 )
 #: Temperature T of the regimes' evidence: a regime's weight is its prior weight times its evidence to the
 #: power 1/T (a tempered, "power" likelihood). T < 1 sharpens the choice between regimes: the readings
 #: tell them apart less than the stated calibration error and residuals make them look (those are set for
 #: the error bar, so they are on the broad side). Set with the weights (docs/accuracy.md); 1: plain Bayes.
-EVIDENCE_TEMPERATURE = 0.423
+EVIDENCE_TEMPERATURE = 0.513
 #: The default regimes' odds for a needle of four or more AAs (the lab's 3CH-4AA-0004: AAs 10-100 mm from the
 #: tip). The odds pay back what the readings cannot tell apart, so they depend on where the AAs read the
 #: shaft: three AAs in 11-70 mm leave a loaded shaft and a free tip explaining the same readings, and the
