@@ -1,0 +1,62 @@
+"""benchmarks/tune_odds.py: the offline mixture the default's odds are tuned on is the kernel's, and it runs."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from needleshape import accuracy as acc
+from needleshape import bayesian as bz
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "tune_odds.py"
+
+
+@pytest.fixture(scope="module")
+def tune():
+    spec = importlib.util.spec_from_file_location("tune_odds", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def cached(tune, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune") / "s7.npz"
+    tune.main(["cache", "--seed", "7", "--n", "2", "--truths", "AB", "--families", "paper-90", "two-layers",
+               "four-aa", "-o", str(out)])
+    return out
+
+
+def test_offline_mixture_is_the_kernels_tip(tune, cached):
+    # the tuning scores odds by the evidence-weighted mean of the regimes' own tips; that must be the default's
+    # tip (the mixture's mean profile integrated once), else the tuned odds optimise something else
+    names = [p.name for p in bz.DEFAULT_PRIOR]
+    cases = tune.Cases([str(cached)], names, lambda t, f, n_aa: n_aa < 4)
+    assert len(cases) == 8 and np.isinf(cases.ev).any()  # two-layers uses the layered regime, paper-90 does not
+    offline = cases.errors(np.log([p.weight for p in bz.DEFAULT_PRIOR]), bz.EVIDENCE_TEMPERATURE)
+    kernel = []
+    for truth in "AB":
+        for fam in ("paper-90", "two-layers"):
+            for c in acc.draw_cases(fam, truth, 2, 7):
+                r = bz.bayesian_shape(c.needle, c.curvatures, c.depth_mm, theta0_deg=c.theta0_deg, tissue=c.tissue,
+                                      rotations=c.rotations, noise_pm=c.noise_pm)
+                kernel.append(np.linalg.norm(r.tip_mm - c.truth.tip_mm))
+    assert np.allclose(np.sort(offline), np.sort(kernel), atol=2e-3)
+    assert offline.mean() == pytest.approx(np.mean(kernel), abs=1e-3)
+
+
+def test_fit_and_loto_run_and_keep_unused_odds(tune, cached, capsys):
+    tune.main(["fit", str(cached), "--truths", "AB", "--layout", "4"])
+    out = capsys.readouterr().out
+    fitted = json.loads(out.strip().splitlines()[-1])
+    four = {p.name: p.weight for p in bz.DEFAULT_PRIOR_4AA}
+    for name in ("cut path", "cut path, free tip", "layered path"):  # no 4-AA case is turned or layered
+        assert fitted["weights"][name] == pytest.approx(four[name] / four["loaded"], rel=1e-2)
+    tune.main(["loto", str(cached), "--test", str(cached), "--truths", "AB"])
+    assert "A left out" in capsys.readouterr().out
+
+
+def test_cache_does_not_overwrite(tune, cached):
+    with pytest.raises(SystemExit):
+        tune.main(["cache", "--seed", "7", "--n", "1", "-o", str(cached)])
