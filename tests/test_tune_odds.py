@@ -1,4 +1,4 @@
-"""benchmarks/tune_odds.py: the offline mixture the default's odds are tuned on is the kernel's, and it runs."""
+"""tools/tune_odds.py: the offline mixture the default's odds are tuned on is the kernel's, and it runs."""
 import importlib.util
 import json
 from pathlib import Path
@@ -9,7 +9,7 @@ import pytest
 from needleshape import accuracy as acc
 from needleshape import bayesian as bz
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "tune_odds.py"
+_PATH = Path(__file__).resolve().parents[1] / "tools" / "tune_odds.py"
 
 
 @pytest.fixture(scope="module")

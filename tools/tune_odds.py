@@ -7,14 +7,14 @@ are cached, odds and T can be fitted in seconds instead of re-running the kernel
 "What was tuned on what"); the regimes' scales and the error bar still need the kernel.
 
     # per case: every default regime's tip and log evidence, the older methods' tips, the truth (minutes)
-    python benchmarks/tune_odds.py cache --seed 100 --cache ~/.cache/needleshape/accuracy -o s100.npz
-    python benchmarks/tune_odds.py cache --seed 1 -o s1.npz
-    python benchmarks/tune_odds.py cache --seed 0 -o s0.npz
+    python tools/tune_odds.py cache --seed 100 --cache ~/.cache/needleshape/accuracy -o s100.npz
+    python tools/tune_odds.py cache --seed 1 -o s1.npz
+    python tools/tune_odds.py cache --seed 0 -o s0.npz
     # fit the 3-AA odds on seeds 100 and 1 and score them on seed 0 (the 4-AA family has its own odds)
-    python benchmarks/tune_odds.py fit s100.npz s1.npz --test s0.npz
-    python benchmarks/tune_odds.py fit s100.npz s1.npz --test s0.npz --layout 4
+    python tools/tune_odds.py fit s100.npz s1.npz --test s0.npz
+    python tools/tune_odds.py fit s100.npz s1.npz --test s0.npz --layout 4
     # each truth left out of the fit in turn, scored on its seed-0 cases: what an unseen tissue may expect
-    python benchmarks/tune_odds.py loto s100.npz s1.npz --test s0.npz
+    python tools/tune_odds.py loto s100.npz s1.npz --test s0.npz
 
 The objective is the issue's targets made smooth: a soft maximum (power 8) of each row's ratio to the best
 older method over 1.1 and of each truth's average ratio over 0.85, plus 0.3 x the mean log ratio and a small
