@@ -474,6 +474,21 @@ def stereo_scene() -> StereoScene:
     return StereoScene(lefts, rights, raws, clicks, rotation, translation, truth, plane_pose)
 
 
+@pytest.mark.parametrize("rotation", [[[1e200, 0, 0], [0, 1, 0], [0, 0, 1]], [[float("nan")] * 3] * 3,
+                                      [[2.0, 0, 0], [0, 0.5, 0], [0, 0, 1]]])
+def test_stereo_file_with_a_rotation_that_is_none_is_refused_quietly(camera, stereo_scene, rotation):
+    # huge entries must not overflow the orthogonality check (a RuntimeWarning), NaN must not pass it
+    import warnings
+
+    d = imaging.stereo_calibrate(stereo_scene.lefts, stereo_scene.rights, BOARD, SQUARE_MM, left=camera,
+                                 right=camera).to_dict()
+    d["rotation"] = rotation
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InputFileError, match="rotation must be a 3x3 rotation matrix"):
+            imaging.StereoCalibration.from_dict(d, "pair.json")
+
+
 def test_stereo_triangulates_the_needle(camera, stereo_scene):
     sc = stereo_scene
     lefts, rights, raws, clicks = sc.lefts, sc.rights, sc.raws, sc.clicks

@@ -81,7 +81,9 @@ class StereoCalibration:
                 raise ValueError(f"not a {STEREO_FORMAT} file (format = {shorten(repr(d.get('format')), 60)})")
             rot = np.asarray(d["rotation"], dtype=float)
             t = np.asarray(d["translation_mm"], dtype=float).ravel()
-            if rot.shape != (3, 3) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6):
+            # entries of a rotation are in [-1, 1]: check that first, so huge numbers do not overflow the product
+            if (rot.shape != (3, 3) or not np.all(np.abs(rot) <= 1.0 + 1e-6)
+                    or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6)):
                 raise ValueError("rotation must be a 3x3 rotation matrix")
             if t.shape != (3,) or not np.all(np.isfinite(t)):
                 raise ValueError("translation_mm must hold 3 finite numbers")
