@@ -38,21 +38,6 @@ from needleshape import bayesian as bz
 OLDER = ("lie-group", "interpolation", "constant-curvature")
 
 
-def regime_log_evidence(case: acc.Case, prior: tuple) -> tuple[list[str], np.ndarray]:
-    """Names and log evidence (up to a common constant, T = 1) of the regimes ``prior`` uses on ``case``."""
-    idx, s, w, y, _ = bz._readings(case.needle, case.curvatures, case.depth_mm, None)
-    setup = bz._make_setup(case.needle, case.depth_mm, idx, s, w, ds_mm=0.5, theta0_deg=case.theta0_deg,
-                           tissue=case.tissue, rotations=case.rotations, prior=prior, noise_pm=case.noise_pm,
-                           grating_length_mm=bz.GRATING_LENGTH_MM, temperature=1.0)
-    cal = bz._calibration_vector(bz._calibration_error(case.needle, None))
-    post = bz._posterior(y, setup.noise_cov, setup.inv_w, cal, setup.apa_phys, setup.apa_res, setup.pa_phys,
-                         setup.pa_res, setup.res_floor2, setup.res_rel2, np.zeros_like(setup.log_w), setup.rel, 1.0)
-    rotated = case.rotations is not None and len(case.rotations) > 0
-    layered = bz._segment_edges(case.depth_mm, case.tissue, None, case.theta0_deg).size > 2
-    used = [p.name for p in prior if (rotated or not p.needs_rotations) and (layered or not p.needs_layers)]
-    return used, np.log(np.maximum(post[2], 1e-300))
-
-
 def cache(args) -> None:
     names = [p.name for p in bz.DEFAULT_PRIOR]
     rows = []
@@ -62,7 +47,7 @@ def cache(args) -> None:
             for case in acc.draw_cases(family, truth, args.n, args.seed, cache_dir=args.cache):
                 kw = dict(theta0_deg=case.theta0_deg, tissue=case.tissue, rotations=case.rotations,
                           noise_pm=case.noise_pm)
-                used, ev = regime_log_evidence(case, bz.DEFAULT_PRIOR)
+                used, ev = bz._regime_log_evidence(case.needle, case.curvatures, case.depth_mm, **kw)
                 e = np.full(len(names), -np.inf)
                 tips = np.zeros((len(names), 3))
                 for p in bz.DEFAULT_PRIOR:

@@ -305,6 +305,8 @@ def default_prior(needle) -> tuple[tuple[Prior, ...], float]:
     if needle.n_aa >= 4:
         return DEFAULT_PRIOR_4AA, EVIDENCE_TEMPERATURE_4AA
     return DEFAULT_PRIOR, EVIDENCE_TEMPERATURE
+
+
 #: The measurement model's calibration error when neither the caller nor the needle file states one:
 #: the stated figures of a groove jig like the paper's (:class:`needleshape.needle.CalibrationError`).
 DEFAULT_CALIBRATION_ERROR = CalibrationError()
@@ -502,10 +504,8 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                 grating_length_mm: float, temperature: float) -> _Setup:
     if not (math.isfinite(ds_mm) and ds_mm > 0):
         raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
-    rotated = rotations is not None and len(rotations) > 0
     edges = _segment_edges(depth_mm, tissue, rotations, theta0_deg)
-    layered = _segment_edges(depth_mm, tissue, None, theta0_deg).size > 2
-    prior = tuple(p for p in prior if (rotated or not p.needs_rotations) and (layered or not p.needs_layers))
+    prior = _regimes_used(prior, depth_mm, tissue, rotations, theta0_deg)
     if not prior:
         raise EstimationError("prior: every regime needs rotations or layers, and the shaft has neither")
     basis = _Basis(float(depth_mm), edges, rotations, max(p.n_residual for p in prior),
@@ -544,6 +544,31 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                   math.radians(theta0_deg), _turned_base(rotations, aa_s, half),
                   np.array([p.error_bar_turned_base**2 for p in prior]),
                   np.array([p.error_bar_physical**2 for p in prior]), 1.0 / float(temperature))
+
+
+def _regimes_used(prior: tuple, depth_mm: float, tissue, rotations, theta0_deg: float) -> tuple:
+    """The regimes of ``prior`` this insertion uses: those that need rotations or layers only when it has them."""
+    rotated = rotations is not None and len(rotations) > 0
+    layered = _segment_edges(depth_mm, tissue, None, theta0_deg).size > 2
+    return tuple(p for p in prior if (rotated or not p.needs_rotations) and (layered or not p.needs_layers))
+
+
+def _regime_log_evidence(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, tissue=None,
+                         rotations=None, noise_pm: float = NOISE_PM, prior=DEFAULT_PRIOR) -> tuple[list[str], np.ndarray]:
+    """Names and log evidence (T = 1, up to a common constant) of the regimes of ``prior`` the readings use.
+
+    For tuning the odds offline (tools/tune_odds.py): the default's tip is the mean of the regimes' own tips
+    weighed by odds x evidence^(1/T).
+    """
+    idx, s, w, y, _ = _readings(needle, curvatures, depth_mm, None)
+    setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=0.5, theta0_deg=theta0_deg, tissue=tissue,
+                        rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=GRATING_LENGTH_MM,
+                        temperature=1.0)
+    post = _posterior(y, setup.noise_cov, setup.inv_w, _calibration_vector(_calibration_error(needle, None)),
+                      setup.apa_phys, setup.apa_res, setup.pa_phys, setup.pa_res, setup.res_floor2, setup.res_rel2,
+                      np.zeros_like(setup.log_w), setup.rel, 1.0)
+    names = [p.name for p in _regimes_used(prior, depth_mm, tissue, rotations, theta0_deg)]
+    return names, np.log(np.maximum(post[2], 1e-300))
 
 
 def _turned_base(rotations, aa_s: np.ndarray, half_grating_mm: float) -> float:
