@@ -58,5 +58,24 @@ def test_fit_and_loto_run_and_keep_unused_odds(tune, cached, capsys):
 
 
 def test_cache_does_not_overwrite(tune, cached):
+    before = cached.read_bytes()
     with pytest.raises(SystemExit):
         tune.main(["cache", "--seed", "7", "--n", "1", "-o", str(cached)])
+    assert cached.read_bytes() == before
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["cache", "--seed", "7", "--n", "1", "-o", "{tmp}/s7"], "must be a .npz file"),  # np.savez would write s7.npz
+    (["cache", "--seed", "7", "--n", "1", "--truths", "AX", "-o", "{tmp}/s.npz"], "unknown truth model or family: X"),
+    (["cache", "--seed", "7", "--n", "1", "--families", "paper-90", "nine", "-o", "{tmp}/s.npz"],
+     "unknown truth model or family: nine"),
+    (["cache", "--seed", "7", "--n", "1", "-o", "{tmp}/missing/s.npz"], "s.npz"),
+    (["fit", "{tmp}/none.npz"], "none.npz"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tune, tmp_path, capsys, argv, says):
+    with pytest.raises(SystemExit) as exc:
+        tune.main([a.format(tmp=tmp_path) for a in argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert says in err[-1] and "Traceback" not in "\n".join(err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

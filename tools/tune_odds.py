@@ -24,6 +24,7 @@ ridge on the log odds (the 4-AA fit: the rows only, with a pull to the current o
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 import time
@@ -34,6 +35,8 @@ from scipy.optimize import minimize
 
 from needleshape import accuracy as acc
 from needleshape import bayesian as bz
+from needleshape._io import atomic_write_bytes, check_outputs
+from needleshape.errors import NeedleShapeError
 
 OLDER = ("lie-group", "interpolation", "constant-curvature")
 
@@ -59,9 +62,11 @@ def cache(args) -> None:
                 rows.append((truth, family, case.index, case.needle.n_aa, e, tips, older, case.truth.tip_mm))
             print(f"{truth} {family}: {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
     t, f, i, n_aa, e, tips, older, tr = zip(*rows)
-    np.savez_compressed(args.output, names=np.array(names), truth=np.array(t), family=np.array(f), index=np.array(i),
+    buf = io.BytesIO()  # written whole or not at all (savez to a path would also append .npz to other names)
+    np.savez_compressed(buf, names=np.array(names), truth=np.array(t), family=np.array(f), index=np.array(i),
                         n_aa=np.array(n_aa), log_evidence=np.array(e), tips=np.array(tips), older=np.array(older),
                         true_tip=np.array(tr), seed=args.seed)
+    atomic_write_bytes(args.output, buf.getvalue())
     print(f"wrote {args.output}: {len(rows)} cases", file=sys.stderr)
 
 
@@ -199,9 +204,21 @@ def main(argv=None) -> None:
             p.add_argument("--layout", type=int, choices=(3, 4), default=3,
                            help="3: DEFAULT_PRIOR on every family but the 4-AA needle's; 4: DEFAULT_PRIOR_4AA on it")
     args = ap.parse_args(argv)
-    if getattr(args, "output", None) and Path(args.output).exists():
-        ap.error(f"{args.output} exists: not overwritten")
-    {"cache": cache, "fit": fit, "loto": loto}[args.command](args)
+    try:
+        if args.command == "cache":  # the output, before minutes of work
+            if Path(args.output).suffix != ".npz":
+                ap.error(f"{args.output}: the output must be a .npz file")
+            if Path(args.output).exists():
+                ap.error(f"{args.output} exists: not overwritten")
+            check_outputs([args.cache], [args.output])
+        unknown = [t for t in args.truths if t not in acc.TRUTH_MODELS]
+        unknown += [f for f in getattr(args, "families", ()) if f not in acc.FAMILIES]
+        if unknown:
+            ap.error(f"unknown truth model or family: {', '.join(unknown)} (truths {''.join(acc.TRUTH_MODELS)}, "
+                     f"families {', '.join(acc.FAMILIES)})")
+        {"cache": cache, "fit": fit, "loto": loto}[args.command](args)
+    except (NeedleShapeError, OSError, KeyError, ValueError) as exc:  # a bad truth, family, file: one line
+        ap.exit(2, f"tune_odds.py {args.command}: {exc}\n")
 
 
 if __name__ == "__main__":
