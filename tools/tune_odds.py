@@ -86,9 +86,15 @@ class Cases:
         self.rows = np.concatenate([[index[(p, t, f)] for t, f in zip(ts, fs)] for p, ts, fs, *_ in parts]).astype(int)
         self.ev = np.concatenate([x[3] for x in parts])
         self.tips = np.concatenate([x[4] for x in parts])
-        true_tip = np.concatenate([x[6] for x in parts])
-        self.true_tip = true_tip
-        self.older_err = np.linalg.norm(np.concatenate([x[5] for x in parts]) - true_tip[:, None, :], axis=2)
+        self.true_tip = np.concatenate([x[6] for x in parts])
+        self.older_err = np.linalg.norm(np.concatenate([x[5] for x in parts]) - self.true_tip[:, None, :], axis=2)
+        # fixed per file: rows per (file, truth), and each row's older methods' means (the objective runs thousands of times)
+        self.truth_rows = {key: [j for j, k in enumerate(self.row_keys) if k[:2] == key]
+                           for key in sorted({k[:2] for k in self.row_keys})}
+        n = len(self.row_keys)
+        self._count = np.bincount(self.rows, minlength=n)
+        self._older_mean = np.stack([np.bincount(self.rows, self.older_err[:, m], n) / self._count
+                                     for m in range(len(OLDER))], axis=1)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -102,16 +108,10 @@ class Cases:
 
     def table(self, log_odds, temperature):
         """Per row (file, truth, family): ratio to the best older method; per (file, truth): the average's."""
-        e = self.errors(log_odds, temperature)
-        n = len(self.row_keys)
-        cnt = np.bincount(self.rows, minlength=n)
-        mean = np.bincount(self.rows, e, n) / cnt
-        older = np.stack([np.bincount(self.rows, self.older_err[:, m], n) / cnt for m in range(len(OLDER))], axis=1)
+        mean = np.bincount(self.rows, self.errors(log_odds, temperature), len(self.row_keys)) / self._count
+        older = self._older_mean
         ratio = mean / older.min(axis=1)
-        averages = {}
-        for key in sorted({k[:2] for k in self.row_keys}):
-            js = [j for j, k in enumerate(self.row_keys) if k[:2] == key]
-            averages[key] = mean[js].mean() / older[js].mean(axis=0).min()
+        averages = {key: mean[js].mean() / older[js].mean(axis=0).min() for key, js in self.truth_rows.items()}
         return ratio, averages
 
 
