@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from needleshape import accuracy as acc
 from needleshape import bayesian as bz
@@ -79,3 +81,13 @@ def test_bad_input_is_one_line_and_writes_nothing(tune, tmp_path, capsys, argv, 
     err = capsys.readouterr().err.strip().splitlines()
     assert says in err[-1] and "Traceback" not in "\n".join(err)
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.one_of(st.binary(max_size=400), st.sampled_from([b"PK\x03\x04" + b"\0" * 40, b"\x93NUMPY"])))
+def test_fuzz_a_cached_file_is_refused_in_one_line(tune, tmp_path_factory, data):
+    path = tmp_path_factory.mktemp("fz") / "s.npz"
+    path.write_bytes(data)
+    with pytest.raises(SystemExit) as exc:
+        tune.main(["fit", str(path)])
+    assert exc.value.code == 2

@@ -28,6 +28,7 @@ import io
 import json
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -217,7 +218,7 @@ def main(argv=None) -> None:
             ap.error(f"unknown truth model or family: {', '.join(unknown)} (truths {''.join(acc.TRUTH_MODELS)}, "
                      f"families {', '.join(acc.FAMILIES)})")
         {"cache": cache, "fit": fit, "loto": loto}[args.command](args)
-    except (NeedleShapeError, OSError, KeyError, ValueError) as exc:  # a bad truth, family, file: one line
+    except (NeedleShapeError, OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as exc:  # a bad truth, family, file: one line
         ap.exit(2, f"tune_odds.py {args.command}: {exc}\n")
 
 
