@@ -57,6 +57,9 @@ Model
     model-form residual is in the error bar, the readings say: the bar averages over the regime's
     own amplitude and larger ones (:data:`ERROR_BAR_AMPLITUDES`) by their evidence, so readings
     that strain the regime's picture (a tissue event near an AA) widen the bar where no AA reads.
+    theta0 (the guide's misalignment) is taken as given; how well it is known (``theta0_sd_deg``, e.g. the
+    spread of theta0 fitted to imaged calibration insertions) adds the rigid turn about the insertion
+    frame's x axis it allows.
 
 The hyperparameters (:data:`DEFAULT_PRIOR`, :data:`EVIDENCE_TEMPERATURE`, :data:`ERROR_BAR_MODEL_SCALE`,
 :data:`ERROR_BAR_SPREAD`, :data:`ERROR_BAR_AMPLITUDES`) were set on the accuracy harness's training cases
@@ -328,6 +331,8 @@ ERROR_BAR_MODEL_SCALE = 1.3
 #: agree) keep its own amplitude; readings it explains only with strain (a tissue event near an AA)
 #: widen the bar where no AA reads the shaft. Empty: the regimes' own amplitudes only.
 ERROR_BAR_AMPLITUDES: tuple[float, ...] = (0.03, 0.1, 0.3)
+#: The largest ``theta0_sd_deg`` taken (deg): beyond it the first-order turn of the error bar is no bound.
+THETA0_SD_MAX_DEG = 20.0
 
 
 # ------------------------------------------------------------------------------------------ basis
@@ -960,8 +965,24 @@ def _amplitudes(values: tuple) -> np.ndarray:
     return v
 
 
+def _theta0_covariance(pos: np.ndarray, setup: _Setup, rotations, sd_rad: float) -> np.ndarray:
+    """The tip's covariance (mm^2, the kernel's frame) from an uncertain theta0 of sd ``sd_rad``.
+
+    R(0) = Rot_x(theta0) multiplies the whole solution from the left, so in the insertion frame the shape is
+    Rot_x(theta0) q with q free of theta0, and the tip moves by e_x x r_tip per radian (exact to first order;
+    a guide's give tilts the shape by a fraction of a degree more, second order). The kernel's frame is the
+    insertion frame turned back by G = Rot_x(theta0) Rot_z(a) Rot_x(theta0)^T (a: the rotations' angle at the
+    tip, :func:`needleshape.tissue.insertion_frame_rotation`), where that axis is G^T e_x = Rot_x(theta0)
+    (cos a, -sin a, 0).
+    """
+    a = 0.0 if rotations is None or len(rotations) == 0 else float(rotations.angle_at(setup.depth_mm))
+    axis = rod.rot_x(setup.theta0_rad) @ np.array([math.cos(a), -math.sin(a), 0.0])
+    g = np.cross(axis, pos[-1] - pos[0])
+    return sd_rad**2 * np.outer(g, g)
+
+
 def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations,
-           entry: tuple[float, float]) -> ShapeResult:
+           entry: tuple[float, float], theta0_sd_rad: float = 0.0) -> ShapeResult:
     g = setup.grid
     calv = _calibration_vector(cal)
     k_entry, k_sd = entry
@@ -980,6 +1001,8 @@ def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: st
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
+    if theta0_sd_rad > 0.0:
+        cov = cov + _theta0_covariance(pos, setup, rotations, theta0_sd_rad)
     radius = float(radius_kernel(cov, *_radius_args()))  # of a rigid turn's covariance R cov R^T too
     if math.isfinite(k_entry):  # the guide gives: the whole shaft turns about the insertion point by m(0) / k
         pos, frames = tilt_shape(pos, frames, base_moment(frames, w, setup.stiffness) / k_entry)
@@ -1008,7 +1031,7 @@ def _calibration_error(needle, calibration_error) -> CalibrationError:
 
 
 def _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
-                   entry_stiffness_sd_nmm_per_rad):
+                   entry_stiffness_sd_nmm_per_rad, theta0_sd_deg):
     if not (isinstance(noise_pm, (int, float)) and math.isfinite(noise_pm) and noise_pm >= 0):
         raise EstimationError(f"noise_pm must be a finite number >= 0, got {noise_pm!r}")
     if not (isinstance(grating_length_mm, (int, float)) and math.isfinite(grating_length_mm) and grating_length_mm >= 0):
@@ -1033,7 +1056,10 @@ def _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error
     if calibration_error is not None and not isinstance(calibration_error, CalibrationError):
         raise EstimationError("calibration_error must be a needleshape.needle.CalibrationError or None, got "
                               f"{type(calibration_error).__name__}")
-    return prior, temperature, (float(k), float(k) if sd is None else float(sd))
+    t = theta0_sd_deg
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 <= t <= THETA0_SD_MAX_DEG):
+        raise EstimationError(f"theta0_sd_deg must be a number in [0, {THETA0_SD_MAX_DEG:g}] (deg), got {t!r}")
+    return prior, temperature, (float(k), float(k) if sd is None else float(sd)), math.radians(t)
 
 
 def _readings(needle, curvatures, depth_mm, weights, selected=None):
@@ -1061,7 +1087,7 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
                    grating_length_mm: float = GRATING_LENGTH_MM, prior=None,
                    calibration_error: CalibrationError | None = None,
                    entry_stiffness_nmm_per_rad: float = math.inf,
-                   entry_stiffness_sd_nmm_per_rad: float | None = None) -> ShapeResult:
+                   entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float = 0.0) -> ShapeResult:
     """Shape and error bar from the posterior of the curvature profile (module docstring).
 
     Parameters
@@ -1103,6 +1129,12 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
         Standard deviation of k (N mm/rad), e.g. the calibration's. The error bar counts the tilt's
         sd, sd / k times the tilt (first order in 1/k). Default: k itself, a stiffness known only in
         its size (the tilt's sd is the tilt).
+    theta0_sd_deg : float
+        Standard deviation of ``theta0_deg`` (deg, at most :data:`THETA0_SD_MAX_DEG`): how well the guide's
+        misalignment is known, e.g. the spread of theta0 fitted to imaged calibration insertions
+        (``needleshape calibrate theta0``). The error bar counts the rigid turn about the insertion frame's x
+        axis that it allows (about L x sd at the tip); the shape is unchanged. Default 0: theta0 known exactly,
+        as in the paper's protocol (theta0 fitted to the trial's own image) and the accuracy harness.
 
     Returns
     -------
@@ -1117,13 +1149,14 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     EstimationError
         Wrong shapes, no usable AA, bad options.
     """
-    prior, temperature, entry = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
-                                               entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad)
+    prior, temperature, entry, theta0_sd = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
+                                                          entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad,
+                                                          theta0_sd_deg)
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
                         rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm,
                         temperature=temperature)
-    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations, entry)
+    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations, entry, theta0_sd)
 
 
 class BayesianEstimator:
@@ -1136,9 +1169,10 @@ class BayesianEstimator:
                  rotations=None, noise_pm: float = NOISE_PM, grating_length_mm: float = GRATING_LENGTH_MM,
                  prior=None, calibration_error: CalibrationError | None = None,
                  entry_stiffness_nmm_per_rad: float = math.inf, entry_stiffness_sd_nmm_per_rad: float | None = None,
-                 cache_size: int = 64) -> None:
-        prior, temperature, self._entry = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
-                                                         entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad)
+                 theta0_sd_deg: float = 0.0, cache_size: int = 64) -> None:
+        prior, temperature, self._entry, self._theta0_sd = _check_options(
+            needle, noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
+            entry_stiffness_sd_nmm_per_rad, theta0_sd_deg)
         self.needle = needle
         self.rotations = rotations
         self.calibration_error = _calibration_error(needle, calibration_error)
@@ -1168,7 +1202,8 @@ class BayesianEstimator:
                 self._setups.popitem(last=False)
         else:
             self._setups.move_to_end(key)
-        return _shape(setup, self.needle, y, self.calibration_error, note, self.rotations, self._entry)
+        return _shape(setup, self.needle, y, self.calibration_error, note, self.rotations, self._entry,
+                      self._theta0_sd)
 
     def reset(self) -> None:
         """Nothing carries over between samples (the posterior is closed form); kept for the stream protocol."""
