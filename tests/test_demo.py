@@ -174,6 +174,47 @@ def test_leave_one_out_theta0_uses_no_trial_own_truth():
     assert np.all(np.abs(loo_a[1:] - loo_b[1:]) > 0.3)
 
 
+def test_leave_one_out_theta0_sd_by_hand():
+    # the others' sample sd, times sqrt(1 + 1/m) (a new trial about the mean of m), times t_{0.975, m-1} / z_{0.975}
+    sd = demo.leave_one_out_theta0_sd([0.0, 1.0, 2.0, 3.0])
+    widen = np.sqrt(1 + 1 / 3) * 4.302652729911275 / 1.959963984540054  # m = 3: t with 2 dof
+    np.testing.assert_allclose(sd, [1.0 * widen, np.std([0, 2, 3], ddof=1) * widen, np.std([0, 1, 3], ddof=1) * widen,
+                                    1.0 * widen], rtol=1e-9)
+    assert np.isnan(demo.leave_one_out_theta0_sd([1.0, 2.0])).all()  # one other trial: no spread to go by
+    with pytest.raises(NeedleShapeError):
+        demo.leave_one_out_theta0_sd([1.0, float("nan"), 2.0])
+
+
+def test_the_default_error_bar_counts_the_other_trials_theta0_spread(deep_run):
+    # the primary shapes' 95 % sphere counts how far theta0 from the other trials may be off (their spread), and
+    # the error-bar table says how often it held against the exact 3D tip
+    from needleshape.bayesian import bayesian_shape
+    from needleshape.needle import Needle
+
+    res, _, _ = deep_run
+    rows = [r for r in res.results if r.method == "default (bayesian)"]
+    assert rows
+    for r in rows:
+        needle = Needle.from_file(res.out_dir / "data" / f"needle_{r.calibration}.json")
+        group = res.select(r.scenario, r.calibration, r.method)
+        own = next(i for i, x in enumerate(group) if x is r)
+        assert r.theta0_loo_sd_deg == pytest.approx(demo.leave_one_out_theta0_sd([x.theta0_deg for x in group])[own],
+                                                    rel=1e-12)
+        known = bayesian_shape(needle, r.measured, r.scenario.depth_mm, theta0_deg=r.theta0_loo_deg)
+        told = bayesian_shape(needle, r.measured, r.scenario.depth_mm, theta0_deg=r.theta0_loo_deg,
+                              theta0_sd_deg=r.theta0_loo_sd_deg)
+        assert r.shape_loo.tip_radius95_mm == pytest.approx(told.tip_radius95_mm, rel=1e-9)
+        assert told.tip_radius95_mm > known.tip_radius95_mm
+        np.testing.assert_allclose(r.shape_loo.positions_mm, known.positions_mm, atol=1e-9)
+    tab = res.tables["error_bar"]
+    assert "| **all** |" in tab and "theta0 from other trials" in tab
+    table_rows = list(csv.DictReader((res.out_dir / "tables" / "error_bar.csv").open()))
+    assert len(table_rows) == len(RUN) * len(demo.CALIBRATIONS)
+    assert all(0.0 <= float(t["coverage_loo"]) <= 1.0 for t in table_rows)
+    rows_csv = list(csv.DictReader((res.out_dir / "results.csv").open()))
+    assert {"theta0_loo_sd_deg", "tip_radius95_loo_mm"} <= set(rows_csv[0])
+
+
 def test_demo_primary_tables_take_theta0_from_the_other_trials(deep_run):
     res, _, _ = deep_run
     for sc in RUN:

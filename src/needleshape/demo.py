@@ -45,7 +45,7 @@ from .needle import example_needle
 from .rod import rot_x
 
 __all__ = ["Scenario", "SCENARIOS", "CALIBRATIONS", "TrialResult", "DemoResult", "run_demo", "fit_theta0",
-           "leave_one_out_theta0"]
+           "leave_one_out_theta0", "leave_one_out_theta0_sd"]
 
 
 @dataclass(frozen=True)
@@ -104,8 +104,11 @@ class TrialResult:
     theta0_loo_deg : float
         theta0 from the other trials of the scenario: the mean of their ``theta0_deg`` for this method
         and calibration (leave-one-trial-out; no truth of this trial enters it).
+    theta0_loo_sd_deg : float
+        How far this trial's theta0 may be from ``theta0_loo_deg``, as the other trials' fits say
+        (:func:`leave_one_out_theta0_sd`); the default method's error bar counts it.
     shape_loo : ShapeResult
-        The shape with ``theta0_loo_deg``.
+        The shape with ``theta0_loo_deg`` (and, for the default method, its sd in the error bar).
     errors_loo : ShapeErrors
         Against the image-like truth, with ``theta0_loo_deg``: the primary tables.
     """
@@ -124,6 +127,7 @@ class TrialResult:
     theta0_loo_deg: float = math.nan
     shape_loo: object = None
     errors_loo: ev.ShapeErrors | None = None
+    theta0_loo_sd_deg: float = math.nan
 
     @property
     def label(self) -> str:
@@ -224,6 +228,34 @@ def leave_one_out_theta0(fitted_deg) -> np.ndarray:
     return np.array([np.delete(th, i).mean() for i in range(th.size)])
 
 
+def leave_one_out_theta0_sd(fitted_deg) -> np.ndarray:
+    """How far each trial's theta0 may be from :func:`leave_one_out_theta0`'s, from the other trials alone (deg).
+
+    The sd of a new trial about the mean of m = n - 1 others, s sqrt(1 + 1/m) (s: their sample sd), widened by
+    t_{0.975, m-1} / z_{0.975} so that a Gaussian 95 % interval of it is Student's (s itself is estimated from
+    m values: 1.18x for m = 9). It is what ``theta0_sd_deg`` of the default method wants.
+
+    Parameters
+    ----------
+    fitted_deg : array_like, shape (n,)
+        theta0 fitted per trial (deg), n >= 2.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        NaN when n < 3 (one other trial has no spread).
+    """
+    from scipy.stats import norm, t
+
+    th = np.asarray(fitted_deg, dtype=float).reshape(-1)
+    leave_one_out_theta0(th)  # the same checks
+    m = th.size - 1
+    if m < 2:
+        return np.full(th.size, math.nan)
+    widen = math.sqrt(1.0 + 1.0 / m) * float(t.ppf(0.975, m - 1) / norm.ppf(0.975))
+    return np.array([np.delete(th, i).std(ddof=1) * widen for i in range(th.size)])
+
+
 def _theta0_and_shape(fn, kappa, truth: ev.Truth, rigid: bool):
     """theta0 fitted to the image truth (eq. 10), and the shape at it.
 
@@ -270,8 +302,15 @@ def _estimators(needle, scenario: Scenario, layered: dict | None, notes: list[st
     name = _default_method()
     if name is not None:
         from .methods import METHODS as registry
+        from .methods import method_options
 
-        out[f"default ({name})"] = lambda k, th: registry[name](needle, k, depth, theta0_deg=th)  # noqa: E731
+        takes_sd = "theta0_sd_deg" in method_options(name)
+
+        def default(k, th, sd=0.0):
+            return registry[name](needle, k, depth, theta0_deg=th, **({"theta0_sd_deg": sd} if takes_sd else {}))
+
+        default.takes_theta0_sd = takes_sd  # its error bar counts how well theta0 is known
+        out[f"default ({name})"] = default
     return out
 
 
@@ -496,13 +535,15 @@ def _leave_one_out(results: list[TrialResult], sc: Scenario, estimators: dict) -
     for c in CALIBRATIONS:
         for m, fn in estimators[c].items():
             idx = [i for i, r in enumerate(results) if r.scenario == sc and r.calibration == c and r.method == m]
-            loo = leave_one_out_theta0([results[i].theta0_deg for i in idx])
-            for i, th in zip(idx, loo):
+            fits = [results[i].theta0_deg for i in idx]
+            for i, th, sd in zip(idx, leave_one_out_theta0(fits), leave_one_out_theta0_sd(fits)):
                 r = results[i]
-                shape = fn(r.measured, float(th))
+                told = getattr(fn, "takes_theta0_sd", False) and math.isfinite(sd)
+                shape = fn(r.measured, float(th), float(sd)) if told else fn(r.measured, float(th))
                 errs = ev.compare(shape.positions_mm, ev.Truth(r.trial.truth_yz, "image"), s_mm=shape.s_mm,
                                   method=r.label)
-                results[i] = replace(r, theta0_loo_deg=float(th), shape_loo=shape, errors_loo=errs)
+                results[i] = replace(r, theta0_loo_deg=float(th), shape_loo=shape, errors_loo=errs,
+                                     theta0_loo_sd_deg=float(sd))
 
 
 def _layered_inputs(results: list[TrialResult], tissue: sm.Tissue, calibration: str) -> dict | None:
@@ -608,6 +649,9 @@ def _tables(results: list[TrialResult], scenarios: Sequence[Scenario]):
         results, [sc for sc in scenarios if sc.depth_mm == 90.0] or list(scenarios), "errors_3d",
         "Against the exact 3D truth, true theta0 (out-of-plane included)",
         metrics=("tip_distance_mm", "rmse_3d_mm", "max_error_mm"))
+    bar = _error_bar_table(results, scenarios)
+    if bar is not None:
+        tables["error_bar"], csvs["error_bar"] = bar
     tables["verdict"] = _verdict(results, scenarios)
 
     # Table V: theta0
@@ -683,6 +727,53 @@ def _mean_metric(results, sc, c, m, attr, metric):
                       if r.scenario == sc and r.calibration == c and r.method == m).mean
 
 
+def _error_bar_table(results, scenarios) -> tuple[str, str] | None:
+    """How often the default method's 95 % tip sphere holds the exact 3D tip: with theta0 from the other trials
+    (and their spread in the bar: the primary protocol), and with the true theta0. None without a default of its own."""
+    own = [r for r in results if r.method.startswith("default") and math.isfinite(getattr(r.shape, "tip_radius95_mm",
+                                                                                             math.nan))]
+    if not own:
+        return None
+
+    def tip_3d(shape, trial) -> float:
+        return float(np.linalg.norm(np.asarray(shape.positions_mm)[-1] - trial.truth_xyz[-1]))
+
+    lines = [f"**Error bar of the default method ({own[0].method}): trials whose exact 3D tip lies inside "
+             "tip_radius95_mm**", "",
+             "| scenario | calibration | n | theta0 sd [deg] | theta0 from other trials: holds | median radius / "
+             "median error | true theta0: holds | median radius / median error |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    rows = ["scenario,calibration,n,theta0_sd_deg,coverage_loo,radius_loo_mm,tip_3d_loo_mm,coverage_true_theta0,"
+            "radius_true_theta0_mm,tip_3d_true_theta0_mm"]
+    pooled = {"loo": [], "true": []}
+
+    def cells(pairs):
+        e, r = np.array(pairs).T
+        return float(np.mean(e <= r)), float(np.median(r)), float(np.median(e))
+
+    for sc in scenarios:
+        for c in CALIBRATIONS:
+            rs = [r for r in own if r.scenario == sc and r.calibration == c]
+            if not rs:
+                continue
+            loo = [(tip_3d(r.shape_loo, r.trial), r.shape_loo.tip_radius95_mm) for r in rs]
+            true = [(tip_3d(r.shape_true_theta0, r.trial), r.shape_true_theta0.tip_radius95_mm) for r in rs]
+            pooled["loo"] += loo
+            pooled["true"] += true
+            (cl, rl, el), (ct, rt, et) = cells(loo), cells(true)
+            sd = float(np.median([r.theta0_loo_sd_deg for r in rs]))
+            lines.append(f"| {sc.title} | {c} | {len(rs)} | {sd:.2f} | {cl:.0%} | {rl:.3f} / {el:.3f} mm | {ct:.0%} "
+                         f"| {rt:.3f} / {et:.3f} mm |")
+            rows.append(f"{sc.name},{c},{len(rs)},{sd:.6g},{cl:.6g},{rl:.6g},{el:.6g},{ct:.6g},{rt:.6g},{et:.6g}")
+    (cl, rl, el), (ct, rt, et) = cells(pooled["loo"]), cells(pooled["true"])
+    lines += [f"| **all** | | {len(pooled['loo'])} | | **{cl:.0%}** | {rl:.3f} / {el:.3f} mm | **{ct:.0%}** "
+              f"| {rt:.3f} / {et:.3f} mm |", "",
+              "With theta0 from the other trials the bar counts their spread (theta0_sd_deg, "
+              "leave_one_out_theta0_sd); each calibration is one draw shared by all its trials, so its trials miss "
+              "or hold together."]
+    return "\n".join(lines) + "\n", "\n".join(rows) + "\n"
+
+
 def _verdict(results, scenarios) -> str:
     """Where the model's mean RMSE beats the interpolation's, per protocol (computed, not asserted)."""
     lines = ["**Model against interpolation: mean RMSE (eq. 10), lower is better**", "",
@@ -715,7 +806,8 @@ def _results_csv(results: list[TrialResult]) -> str:
     # *_loo: theta0 from the other trials (the primary tables); *_fit: theta0 fitted to this trial's image
     w.writerow(["scenario", "trial", "calibration", "method", "theta0_loo_deg", "theta0_fit_deg", "theta0_true_deg",
                 "kappa_c_per_mm", "tip_error_loo_mm", "rmse_loo_mm", "tip_error_fit_mm", "rmse_fit_mm", "rmse_3d_mm",
-                "tip_distance_3d_mm", "tip_error_true_theta0_mm", "rmse_true_theta0_mm"])
+                "tip_distance_3d_mm", "tip_error_true_theta0_mm", "rmse_true_theta0_mm", "theta0_loo_sd_deg",
+                "tip_radius95_loo_mm"])
     for r in results:
         # kappa_c: one value per layer, semicolon-separated; empty for the baselines
         w.writerow([r.scenario.name, r.trial.index, r.calibration, r.method, f"{r.theta0_loo_deg:.6g}",
@@ -723,7 +815,8 @@ def _results_csv(results: list[TrialResult]) -> str:
                     ";".join(f"{v:.6g}" for v in r.shape.kappa_c)]
                    + [f"{v:.6g}" for v in (r.errors_loo.tip_error_mm, r.errors_loo.rmse_mm, r.errors.tip_error_mm,
                                            r.errors.rmse_mm, r.errors_3d.rmse_3d_mm, r.errors_3d.tip_distance_mm,
-                                           r.errors_true_theta0.tip_error_mm, r.errors_true_theta0.rmse_mm)])
+                                           r.errors_true_theta0.tip_error_mm, r.errors_true_theta0.rmse_mm,
+                                           r.theta0_loo_sd_deg, getattr(r.shape_loo, "tip_radius95_mm", math.nan))])
     return buf.getvalue()
 
 
