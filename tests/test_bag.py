@@ -356,6 +356,22 @@ def test_the_guides_stiffness_turns_the_bags_shapes(bags, needle, reference_file
                                                                           entry_stiffness_sd_nmm_per_rad=100.0))
 
 
+def test_theta0s_sd_widens_the_bags_error_bar(bags, needle, reference_file, tmp_path):
+    ref = fbg.read_recording(reference_file, needle.n_channels, needle.n_aa).mean()
+    out = {}
+    for name, extra in (("known", {}), ("loose", {"theta0_sd_deg": 0.5})):
+        sense_bag(bags["sqlite3"], needle, tmp_path / name, SenseOptions(method="bayesian", every=200, reference_nm=ref,
+                                                                         **extra))
+        data, _ = read_bag(tmp_path / name)
+        out[name] = ([rm.positions_of(m) for _, m in data["/needle/state/current_shape"]],
+                     np.array([m.data for _, m in data["/needle/state/tip_radius95"]]))
+    assert all(np.array_equal(a, b) for a, b in zip(out["known"][0], out["loose"][0]))
+    assert np.all(out["loose"][1] > out["known"][1])
+    with pytest.raises(NeedleShapeError, match="theta0_sd_deg"):
+        sense_bag(bags["sqlite3"], needle, tmp_path / "bad", SenseOptions(method="lie-group", reference_nm=ref,
+                                                                          theta0_sd_deg=0.5))
+
+
 # ------------------------------------------------------------------------------------------- bad input
 def run_error(args, capsys) -> str:
     assert cli_main(args) == 2

@@ -87,3 +87,9 @@ def test_bad_theta0_sd_is_refused(bad):
         bz.bayesian_shape(n, Y, 90.0, theta0_sd_deg=bad)
     with pytest.raises(EstimationError, match="theta0_sd_deg"):
         bz.BayesianEstimator(n, theta0_sd_deg=bad)
+
+
+def test_the_command_line_bound_is_the_methods():
+    from needleshape.cli import _args
+
+    assert _args.THETA0_SD_MAX_DEG == bz.THETA0_SD_MAX_DEG

@@ -155,6 +155,10 @@ def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
     (["--entry-stiffness", "inf"], "--entry-stiffness"),
     (["--entry-stiffness", "stiff"], "--entry-stiffness"),
     (["--entry-stiffness", "3000", "--method", "lie-group"], "--entry-stiffness is the bayesian method's"),
+    (["--theta0-sd", "-0.1"], "--theta0-sd"),
+    (["--theta0-sd", "21"], "--theta0-sd"),
+    (["--theta0-sd", "nan"], "--theta0-sd"),
+    (["--theta0-sd", "0.5", "--method", "interpolation"], "--theta0-sd widens the bayesian method's error bar"),
 ])
 def test_bad_options_fail_before_any_work(capsys, extra, message):
     needle, rec, ref = default_example()
@@ -162,6 +166,23 @@ def test_bad_options_fail_before_any_work(capsys, extra, message):
     code, out, err = run(args, capsys)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and message in err
+
+
+def test_theta0s_sd_widens_the_error_bar_and_leaves_the_shape(tmp_path, capsys):
+    # --theta0-sd: theta0 known only to within its sd; tip_radius95_mm counts the turn about x it allows (~L x sd)
+    needle, rec, ref = default_example()
+    base = ["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90"]
+    out = {}
+    for sd in ("0", "0.5"):
+        shape, pj = tmp_path / f"{sd}.csv", tmp_path / f"{sd}.json"
+        code, _, err = run([*base, "-o", str(shape), "--params-json", str(pj), "--theta0-sd", sd], capsys)
+        assert code == 0, err
+        out[sd] = (shape.read_text(), json.loads(pj.read_text())["tip_radius95_mm"])
+    code, _, _ = run([*base, "-o", str(tmp_path / "none.csv"), "--params-json", str(tmp_path / "none.json")], capsys)
+    assert code == 0 and json.loads((tmp_path / "none.json").read_text())["tip_radius95_mm"] == out["0"][1]
+    assert out["0.5"][0] == out["0"][0]
+    line = 1.96 * 90 * np.radians(0.5)  # the 95 % sphere of the turn alone: a line of sd ~L x sd(theta0)
+    assert max(out["0"][1], 0.95 * line) < out["0.5"][1] < out["0"][1] + line
 
 
 def test_the_guides_stiffness_turns_the_shape_and_its_sd_sizes_the_error_bar(tmp_path, capsys):

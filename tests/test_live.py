@@ -112,6 +112,27 @@ def test_the_guides_stiffness_turns_the_live_shape_and_is_recorded(needle, sourc
         ShapePipeline(needle, reference_nm=source.reference_nm, entry_stiffness_sd_nmm_per_rad=100.0)
 
 
+def test_theta0s_sd_widens_the_live_error_bar_and_is_recorded(needle, source):
+    # how well theta0 is known widens the bayesian bar (not the shape); it is in the config, so a recording
+    # replays with it (one made before it, without: theta0 known); another method has no bar to widen
+    wl = source.clean_wavelengths(0.0)
+    known = ShapePipeline(needle, reference_nm=source.reference_nm)
+    loose = ShapePipeline(needle, reference_nm=source.reference_nm, theta0_sd_deg=0.5)
+    a, b = (p.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH)) for p in (known, loose))
+    assert np.array_equal(a.tip_mm, b.tip_mm) and b.result.tip_radius95_mm > 2 * a.result.tip_radius95_mm
+    again = ShapePipeline.from_config(needle, loose.config())
+    assert again.theta0_sd_deg == 0.5 and known.config()["theta0_sd_deg"] is None
+    c = again.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    assert c.result.tip_radius95_mm == b.result.tip_radius95_mm
+    old = {k: v for k, v in loose.config().items() if k != "theta0_sd_deg"}
+    assert ShapePipeline.from_config(needle, old).theta0_sd_deg is None
+    with pytest.raises(NeedleShapeError, match="lie-group has none"):
+        ShapePipeline(needle, reference_nm=source.reference_nm, method="lie-group", theta0_sd_deg=0.5)
+    for bad in (-1.0, 21.0, float("inf"), float("nan"), "x", True):
+        with pytest.raises(NeedleShapeError, match="theta0_sd_deg"):
+            ShapePipeline(needle, reference_nm=source.reference_nm, theta0_sd_deg=bad)
+
+
 def test_lost_peak_leaves_its_aa_out_and_is_flagged(needle, source):
     pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
     wl = source.clean_wavelengths(0.0)
@@ -914,6 +935,7 @@ def test_live_cli_bounds_its_options(tmp_path, capsys):
         ("--depth-resolution", "nan"): "--depth-resolution",
         ("--allow-origin", "evil"): "not an origin",
         ("--entry-stiffness", "3000", "--method", "lie-group"): "--entry-stiffness is the bayesian method's",
+        ("--theta0-sd", "0.5", "--method", "lie-group"): "--theta0-sd widens the bayesian method's error bar",
     }
     for extra, expected in cases.items():
         args = list(base) + list(extra)

@@ -211,6 +211,29 @@ def add_entry_stiffness(p) -> None:
                         "the stiffness itself, known only in its size)")
 
 
+#: The largest --theta0-sd, deg (needleshape.bayesian.THETA0_SD_MAX_DEG; not imported: --help stays light).
+THETA0_SD_MAX_DEG = 20.0
+
+
+def add_theta0_sd(p) -> None:
+    """``--theta0-sd DEG`` (the bayesian method's; ``args.theta0_sd``, None: theta0 known exactly)."""
+    p.add_argument("--theta0-sd", type=real(0.0, THETA0_SD_MAX_DEG), metavar="DEG",
+                   help="bayesian: how well --theta0 is known, its standard deviation (deg, e.g. the spread of theta0 "
+                        "fitted to imaged calibration insertions: `needleshape calibrate theta0`): tip_radius95_mm "
+                        "counts the turn it allows (default: theta0 known exactly)")
+
+
+def theta0_options(args) -> dict:
+    """The keyword option of ``--theta0-sd`` (empty without it); refused for a method without an error bar."""
+    sd = getattr(args, "theta0_sd", None)
+    if sd is None:
+        return {}
+    if args.method != "bayesian":
+        raise NeedleShapeError(f"--theta0-sd widens the bayesian method's error bar (tip_radius95_mm); --method "
+                               f"{args.method} has none")
+    return {"theta0_sd_deg": sd}
+
+
 def check_entry_stiffness(args) -> None:
     """Refuse ``--entry-stiffness`` with a method that does not take it, and its sd without it."""
     from ..entry import check_stated

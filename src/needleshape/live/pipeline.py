@@ -181,6 +181,9 @@ class ShapePipeline:
         The guide's rotational stiffness at the insertion point and its sd (bayesian method only; None:
         a rigid hold, and an sd of the stiffness itself): the shape takes the base's tilt, the error bar
         its uncertainty (:func:`needleshape.bayesian.bayesian_shape`).
+    theta0_sd_deg : float, optional
+        How well theta0 is known, its sd in degrees (bayesian method only; None: known exactly): the error bar
+        counts the turn it allows (:func:`needleshape.bayesian.bayesian_shape`).
     """
 
     def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
@@ -189,7 +192,7 @@ class ShapePipeline:
                  method: str = methods.DEFAULT_METHOD, max_jump_nm: float | None = MAX_JUMP_NM,
                  confirm_samples: int = 3, max_peaks_per_channel: int | None = None,
                  entry_stiffness_nmm_per_rad: float | None = None,
-                 entry_stiffness_sd_nmm_per_rad: float | None = None) -> None:
+                 entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float | None = None) -> None:
         if isinstance(reference_samples, bool) or not 1 <= reference_samples <= MAX_REFERENCE_SAMPLES \
                 or int(reference_samples) != reference_samples:
             raise NeedleShapeError(f"reference_samples must be an integer in 1..{MAX_REFERENCE_SAMPLES}, "
@@ -228,6 +231,15 @@ class ShapePipeline:
                                        f"got {sd!r}")
             if k is None:
                 raise NeedleShapeError("entry_stiffness_sd_nmm_per_rad is the sd of entry_stiffness_nmm_per_rad: give both")
+        if theta0_sd_deg is not None:
+            from ..bayesian import THETA0_SD_MAX_DEG as most
+
+            t = theta0_sd_deg
+            if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 <= t <= most):
+                raise NeedleShapeError(f"theta0_sd_deg must be a number in [0, {most:g}] degrees or None, got {t!r}")
+            if method != "bayesian":
+                raise NeedleShapeError(f"theta0's sd widens the bayesian method's error bar; {method} has none")
+        self.theta0_sd_deg = None if theta0_sd_deg is None else float(theta0_sd_deg)
         self.entry_stiffness_nmm_per_rad = None if k is None else float(k)
         self.entry_stiffness_sd_nmm_per_rad = None if sd is None else float(sd)
         if method not in methods.TAKES_TISSUE and (tissue is not None or (rotations is not None and len(rotations))):
@@ -277,6 +289,8 @@ class ShapePipeline:
             if self.entry_stiffness_nmm_per_rad is not None:
                 options.update(entry_stiffness_nmm_per_rad=self.entry_stiffness_nmm_per_rad,
                                entry_stiffness_sd_nmm_per_rad=self.entry_stiffness_sd_nmm_per_rad)
+            if self.theta0_sd_deg is not None:
+                options.update(theta0_sd_deg=self.theta0_sd_deg)
         self.estimator = methods.estimator(self.method, self.needle, **options)
         if previous is not None and hasattr(self.estimator, "previous"):
             self.estimator.previous = previous
@@ -378,6 +392,7 @@ class ShapePipeline:
                 "max_peaks_per_channel": self.max_peaks_per_channel,
                 "entry_stiffness_nmm_per_rad": self.entry_stiffness_nmm_per_rad,
                 "entry_stiffness_sd_nmm_per_rad": self.entry_stiffness_sd_nmm_per_rad,
+                "theta0_sd_deg": self.theta0_sd_deg,
                 "initial_reference_nm": None if self.reference_nm is None else self.reference_nm.tolist()}
 
     @classmethod
@@ -400,7 +415,9 @@ class ShapePipeline:
                    max_jump_nm=config.get("max_jump_nm"), confirm_samples=config.get("confirm_samples", 3),
                    max_peaks_per_channel=config.get("max_peaks_per_channel"),
                    entry_stiffness_nmm_per_rad=config.get("entry_stiffness_nmm_per_rad"),
-                   entry_stiffness_sd_nmm_per_rad=config.get("entry_stiffness_sd_nmm_per_rad"))
+                   entry_stiffness_sd_nmm_per_rad=config.get("entry_stiffness_sd_nmm_per_rad"),
+                   # recordings made before it replay with theta0 known exactly, as they were made
+                   theta0_sd_deg=config.get("theta0_sd_deg"))
 
     def warm_up(self, depth_mm: float) -> None:
         """Run one throw-away fit so that compiled code is ready before the stream starts."""

@@ -142,8 +142,9 @@ def _replay(reader: RecordingReader, on_shape, method: str | None) -> ReplayResu
         if method not in methods.METHODS:
             raise EstimationError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
         config = {**config, "method": method}
-        if method != "bayesian":  # the guide's stiffness is the bayesian method's; another method takes none
+        if method != "bayesian":  # the guide's stiffness and theta0's sd are the bayesian method's; another takes none
             config["entry_stiffness_nmm_per_rad"] = config["entry_stiffness_sd_nmm_per_rad"] = None
+            config["theta0_sd_deg"] = None
     try:
         pipeline = ShapePipeline.from_config(needle, config)
     except NeedleShapeError as exc:

@@ -77,6 +77,9 @@ class SenseOptions:
     entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad : float, optional
         The guide's rotational stiffness and its sd (bayesian method; None: a rigid hold, and an sd of
         the stiffness itself), as ``sense --entry-stiffness --entry-stiffness-sd``.
+    theta0_sd_deg : float, optional
+        How well theta0 is known, its sd in degrees (bayesian method; None: known exactly), as
+        ``sense --theta0-sd``.
     """
 
     method: str
@@ -99,6 +102,7 @@ class SenseOptions:
     storage: str | None = None
     entry_stiffness_nmm_per_rad: float | None = None
     entry_stiffness_sd_nmm_per_rad: float | None = None
+    theta0_sd_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -178,6 +182,8 @@ class _Shaper:
         if options.entry_stiffness_nmm_per_rad is not None:
             opts["entry_stiffness_nmm_per_rad"] = options.entry_stiffness_nmm_per_rad
             opts["entry_stiffness_sd_nmm_per_rad"] = options.entry_stiffness_sd_nmm_per_rad
+        if options.theta0_sd_deg is not None:  # a method without an error bar refuses it (methods.estimator)
+            opts["theta0_sd_deg"] = options.theta0_sd_deg
         try:
             self.stream = methods.estimator(options.method, needle, **opts)
         except NeedleShapeError as exc:
