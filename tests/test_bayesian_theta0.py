@@ -93,3 +93,17 @@ def test_the_command_line_bound_is_the_methods():
     from needleshape.cli import _args
 
     assert _args.THETA0_SD_MAX_DEG == bz.THETA0_SD_MAX_DEG
+
+
+def test_theta0_prediction_sd_of_calibration_trials():
+    # a new draw about the mean of n: s sqrt(1 + 1/n), widened to Student's t (n - 1 dof); NaN for one trial
+    from scipy.stats import norm, t
+
+    fits = [1.1, 1.4, 0.9, 1.3, 1.6, 1.2]
+    n = len(fits)
+    expected = np.std(fits, ddof=1) * math.sqrt(1 + 1 / n) * t.ppf(0.975, n - 1) / norm.ppf(0.975)
+    assert tm.theta0_prediction_sd(fits) == pytest.approx(expected, rel=1e-12)
+    assert 1.3 < tm.theta0_prediction_sd(fits) / np.std(fits, ddof=1) < 1.5  # 1.42 for n = 6
+    assert math.isnan(tm.theta0_prediction_sd([1.0]))
+    with pytest.raises(Exception, match="finite"):
+        tm.theta0_prediction_sd([1.0, math.nan])

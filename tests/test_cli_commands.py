@@ -122,8 +122,14 @@ def test_fit_theta0_writes_the_shapes_at_the_fitted_theta0(tmp_path, capsys):
         assert s[-1] == pytest.approx(90.0)
     # the shapes differ by the fitted rotation: trial b's tip is turned further about x
     np.testing.assert_allclose([t["theta0_deg"] for t in fits["trials"]], [1.0, 2.0], atol=0.2)
+    # what a new insertion in this set-up is told: the mean, and the sd of a new draw about it (Student's, n = 2)
+    th = [t["theta0_deg"] for t in fits["trials"]]
+    widen = np.sqrt(1 + 1 / 2) * 12.706204736174707 / 1.959963984540054
+    assert fits["theta0_deg"]["prediction_sd"] == pytest.approx(np.std(th, ddof=1) * widen, rel=1e-9)
+    assert f"--theta0 {np.mean(th):.4f} --theta0-sd {np.std(th, ddof=1) * widen:.4f}" in text
     # a rerun replaces the folder whole: no shape of the two-trial run is left
     code, _, err = run(["fit-theta0", a, "--needle", npath, "--reference", ref, "--depth", "90", "--truth", ta,
                         "-o", out], capsys)
     assert code == 0, err
     assert sorted(p.name for p in out.iterdir()) == [".needleshape", "shape_01.csv", "theta0.json"]
+    assert json.loads((out / "theta0.json").read_text())["theta0_deg"]["prediction_sd"] is None  # one trial: no spread

@@ -1132,9 +1132,10 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     theta0_sd_deg : float
         Standard deviation of ``theta0_deg`` (deg, at most :data:`THETA0_SD_MAX_DEG`): how well the guide's
         misalignment is known, e.g. the spread of theta0 fitted to imaged calibration insertions
-        (``needleshape calibrate theta0``). The error bar counts the rigid turn about the insertion frame's x
-        axis that it allows (about L x sd at the tip); the shape is unchanged. Default 0: theta0 known exactly,
-        as in the paper's protocol (theta0 fitted to the trial's own image) and the accuracy harness.
+        (``needleshape fit-theta0``, :func:`needleshape.tissue.theta0_prediction_sd`). The error bar counts
+        the rigid turn about the insertion frame's x axis that it allows (about L x sd at the tip); the shape
+        is unchanged. Default 0: theta0 known exactly, as in the paper's protocol (theta0 fitted to the trial's
+        own image) and the accuracy harness.
 
     Returns
     -------

@@ -229,11 +229,8 @@ def leave_one_out_theta0(fitted_deg) -> np.ndarray:
 
 
 def leave_one_out_theta0_sd(fitted_deg) -> np.ndarray:
-    """How far each trial's theta0 may be from :func:`leave_one_out_theta0`'s, from the other trials alone (deg).
-
-    The sd of a new trial about the mean of m = n - 1 others, s sqrt(1 + 1/m) (s: their sample sd), widened by
-    t_{0.975, m-1} / z_{0.975} so that a Gaussian 95 % interval of it is Student's (s itself is estimated from
-    m values: 1.18x for m = 9). It is what ``theta0_sd_deg`` of the default method wants.
+    """How far each trial's theta0 may be from :func:`leave_one_out_theta0`'s, from the other trials alone (deg):
+    :func:`needleshape.tissue.theta0_prediction_sd` of the others, what the default method's ``theta0_sd_deg`` wants.
 
     Parameters
     ----------
@@ -245,15 +242,11 @@ def leave_one_out_theta0_sd(fitted_deg) -> np.ndarray:
     ndarray, shape (n,)
         NaN when n < 3 (one other trial has no spread).
     """
-    from scipy.stats import norm, t
+    from .tissue import theta0_prediction_sd
 
     th = np.asarray(fitted_deg, dtype=float).reshape(-1)
     leave_one_out_theta0(th)  # the same checks
-    m = th.size - 1
-    if m < 2:
-        return np.full(th.size, math.nan)
-    widen = math.sqrt(1.0 + 1.0 / m) * float(t.ppf(0.975, m - 1) / norm.ppf(0.975))
-    return np.array([np.delete(th, i).std(ddof=1) * widen for i in range(th.size)])
+    return np.array([theta0_prediction_sd(np.delete(th, i)) for i in range(th.size)])
 
 
 def _theta0_and_shape(fn, kappa, truth: ev.Truth, rigid: bool):

@@ -67,7 +67,7 @@ __all__ = [
     "SCALING_LAWS", "DEFAULT_REFERENCE_DEPTH_MM", "Layer", "Tissue", "PRESETS", "preset", "load_tissue",
     "Rotations", "parse_rotations", "load_rotations", "LayeredIntrinsic", "layered_intrinsic",
     "insertion_frame_rotation", "to_insertion_frame", "model_kwargs", "estimate_in_tissue", "estimate_layered",
-    "layer_from_trials", "Theta0Fit", "fit_theta0", "theta0_statistics",
+    "layer_from_trials", "Theta0Fit", "fit_theta0", "theta0_statistics", "theta0_prediction_sd",
 ]
 
 #: kappa_c depth-scaling laws: exponent p of (L_i / L_ref)^p ("power" takes p from the tissue).
@@ -771,6 +771,24 @@ def fit_theta0(shape_for: Callable[[float], object], truth, *, bound_deg: float 
     best, res = cache[th]
     e = evaluate.compare(res.positions_mm, t, s_mm=res.s_mm)
     return Theta0Fit(th, float(best), float(e.tip_error_mm), res, int(opt.nfev))
+
+
+def theta0_prediction_sd(fits: Iterable[Theta0Fit | float]) -> float:
+    """How far a new insertion's theta0 may be from the mean of these trials' (deg): its ``theta0_sd_deg``.
+
+    The sd of a new draw about the mean of n, s sqrt(1 + 1/n) (s: the trials' sample sd), widened by
+    t_{0.975, n-1} / z_{0.975} so that its Gaussian 95 % interval is Student's (s is itself estimated from n
+    values: 1.18x for n = 9). NaN for fewer than two trials.
+    """
+    from scipy.stats import norm, t
+
+    th = np.array([f.theta0_deg if isinstance(f, Theta0Fit) else float(f) for f in fits], dtype=float)
+    if not np.isfinite(th).all():
+        raise NeedleShapeError(f"theta0 values must be finite, got {th.tolist()}")
+    n = th.size
+    if n < 2:
+        return math.nan
+    return float(th.std(ddof=1) * math.sqrt(1.0 + 1.0 / n) * t.ppf(0.975, n - 1) / norm.ppf(0.975))
 
 
 def theta0_statistics(fits: Iterable[Theta0Fit | float]):

@@ -219,7 +219,7 @@ def add_theta0_sd(p) -> None:
     """``--theta0-sd DEG`` (the bayesian method's; ``args.theta0_sd``, None: theta0 known exactly)."""
     p.add_argument("--theta0-sd", type=real(0.0, THETA0_SD_MAX_DEG), metavar="DEG",
                    help="bayesian: how well --theta0 is known, its standard deviation (deg, e.g. the spread of theta0 "
-                        "fitted to imaged calibration insertions: `needleshape calibrate theta0`): tip_radius95_mm "
+                        "fitted to imaged calibration insertions, as `needleshape fit-theta0` prints it): tip_radius95_mm "
                         "counts the turn it allows (default: theta0 known exactly)")
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -159,11 +160,16 @@ def run(args: argparse.Namespace) -> int:
               for r in rows]
     std = f"{stat.std:.4f}" if stat.n > 1 else "-"
     lines.append(f"theta0: mean {stat.mean:.4f} deg, std {std} deg over {stat.n} trial(s)")
+    predicted = tm.theta0_prediction_sd(r["theta0_deg"] for r in rows)  # NaN for one trial
+    if math.isfinite(predicted):
+        lines.append(f"a new insertion in this set-up: --theta0 {stat.mean:.4f} --theta0-sd {predicted:.4f} (sense, live, "
+                     "bag sense; the sd widens the bayesian method's tip_radius95_mm)")
     if args.output is not None:
         width = max(2, len(str(len(rows))))
         for r in rows:
             r["shape"] = f"shape_{r['trial']:0{width}d}.csv"
-        payload = {"trials": rows, "theta0_deg": {"mean": stat.mean, "std": stat.std if stat.n > 1 else None, "n": stat.n},
+        payload = {"trials": rows, "theta0_deg": {"mean": stat.mean, "std": stat.std if stat.n > 1 else None, "n": stat.n,
+                                                  "prediction_sd": predicted if math.isfinite(predicted) else None},
                    "tissue": args.tissue.to_dict() if args.tissue is not None else None,
                    "rotations": args.rotations.to_text() if args.rotations is not None else None}
         with atomic_folder(args.output, what="needleshape fit-theta0") as folder:
