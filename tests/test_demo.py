@@ -205,12 +205,13 @@ def test_the_default_error_bar_counts_the_other_trials_theta0_spread(deep_run):
                               theta0_sd_deg=r.theta0_loo_sd_deg)
         assert r.shape_loo.tip_radius95_mm == pytest.approx(told.tip_radius95_mm, rel=1e-9)
         assert told.tip_radius95_mm > known.tip_radius95_mm
+        assert r.radius_loo_theta0_known_mm == pytest.approx(known.tip_radius95_mm, rel=1e-9)
         np.testing.assert_allclose(r.shape_loo.positions_mm, known.positions_mm, atol=1e-9)
     tab = res.tables["error_bar"]
     assert "| **all** |" in tab and "theta0 from other trials" in tab
     table_rows = list(csv.DictReader((res.out_dir / "tables" / "error_bar.csv").open()))
     assert len(table_rows) == len(RUN) * len(demo.CALIBRATIONS)
-    assert all(0.0 <= float(t["coverage_loo"]) <= 1.0 for t in table_rows)
+    assert all(0.0 <= float(t["coverage_loo_without_sd"]) <= float(t["coverage_loo"]) <= 1.0 for t in table_rows)
     rows_csv = list(csv.DictReader((res.out_dir / "results.csv").open()))
     assert {"theta0_loo_sd_deg", "tip_radius95_loo_mm"} <= set(rows_csv[0])
 

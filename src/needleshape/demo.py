@@ -109,6 +109,9 @@ class TrialResult:
         (:func:`leave_one_out_theta0_sd`); the default method's error bar counts it.
     shape_loo : ShapeResult
         The shape with ``theta0_loo_deg`` (and, for the default method, its sd in the error bar).
+    radius_loo_theta0_known_mm : float
+        The default method's ``tip_radius95_mm`` of the same shape were ``theta0_loo_deg`` exact (NaN for the
+        other methods): what the bar would claim without the sd.
     errors_loo : ShapeErrors
         Against the image-like truth, with ``theta0_loo_deg``: the primary tables.
     """
@@ -128,6 +131,7 @@ class TrialResult:
     shape_loo: object = None
     errors_loo: ev.ShapeErrors | None = None
     theta0_loo_sd_deg: float = math.nan
+    radius_loo_theta0_known_mm: float = math.nan
 
     @property
     def label(self) -> str:
@@ -533,10 +537,11 @@ def _leave_one_out(results: list[TrialResult], sc: Scenario, estimators: dict) -
                 r = results[i]
                 told = getattr(fn, "takes_theta0_sd", False) and math.isfinite(sd)
                 shape = fn(r.measured, float(th), float(sd)) if told else fn(r.measured, float(th))
+                known = fn(r.measured, float(th)).tip_radius95_mm if told else math.nan
                 errs = ev.compare(shape.positions_mm, ev.Truth(r.trial.truth_yz, "image"), s_mm=shape.s_mm,
                                   method=r.label)
                 results[i] = replace(r, theta0_loo_deg=float(th), shape_loo=shape, errors_loo=errs,
-                                     theta0_loo_sd_deg=float(sd))
+                                     theta0_loo_sd_deg=float(sd), radius_loo_theta0_known_mm=float(known))
 
 
 def _layered_inputs(results: list[TrialResult], tissue: sm.Tissue, calibration: str) -> dict | None:
@@ -734,11 +739,11 @@ def _error_bar_table(results, scenarios) -> tuple[str, str] | None:
     lines = [f"**Error bar of the default method ({own[0].method}): trials whose exact 3D tip lies inside "
              "tip_radius95_mm**", "",
              "| scenario | calibration | n | theta0 sd [deg] | theta0 from other trials: holds | median radius / "
-             "median error | true theta0: holds | median radius / median error |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    rows = ["scenario,calibration,n,theta0_sd_deg,coverage_loo,radius_loo_mm,tip_3d_loo_mm,coverage_true_theta0,"
-            "radius_true_theta0_mm,tip_3d_true_theta0_mm"]
-    pooled = {"loo": [], "true": []}
+             "median error | the same without the sd: holds | true theta0: holds | median radius / median error |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    rows = ["scenario,calibration,n,theta0_sd_deg,coverage_loo,radius_loo_mm,tip_3d_loo_mm,coverage_loo_without_sd,"
+            "coverage_true_theta0,radius_true_theta0_mm,tip_3d_true_theta0_mm"]
+    pooled = {"loo": [], "known": [], "true": []}
 
     def cells(pairs):
         e, r = np.array(pairs).T
@@ -750,16 +755,18 @@ def _error_bar_table(results, scenarios) -> tuple[str, str] | None:
             if not rs:
                 continue
             loo = [(tip_3d(r.shape_loo, r.trial), r.shape_loo.tip_radius95_mm) for r in rs]
+            known = [(e, r.radius_loo_theta0_known_mm) for (e, _), r in zip(loo, rs)]
             true = [(tip_3d(r.shape_true_theta0, r.trial), r.shape_true_theta0.tip_radius95_mm) for r in rs]
             pooled["loo"] += loo
+            pooled["known"] += known
             pooled["true"] += true
-            (cl, rl, el), (ct, rt, et) = cells(loo), cells(true)
+            (cl, rl, el), (ck, _, _), (ct, rt, et) = cells(loo), cells(known), cells(true)
             sd = float(np.median([r.theta0_loo_sd_deg for r in rs]))
-            lines.append(f"| {sc.title} | {c} | {len(rs)} | {sd:.2f} | {cl:.0%} | {rl:.3f} / {el:.3f} mm | {ct:.0%} "
-                         f"| {rt:.3f} / {et:.3f} mm |")
-            rows.append(f"{sc.name},{c},{len(rs)},{sd:.6g},{cl:.6g},{rl:.6g},{el:.6g},{ct:.6g},{rt:.6g},{et:.6g}")
-    (cl, rl, el), (ct, rt, et) = cells(pooled["loo"]), cells(pooled["true"])
-    lines += [f"| **all** | | {len(pooled['loo'])} | | **{cl:.0%}** | {rl:.3f} / {el:.3f} mm | **{ct:.0%}** "
+            lines.append(f"| {sc.title} | {c} | {len(rs)} | {sd:.2f} | {cl:.0%} | {rl:.3f} / {el:.3f} mm | {ck:.0%} "
+                         f"| {ct:.0%} | {rt:.3f} / {et:.3f} mm |")
+            rows.append(f"{sc.name},{c},{len(rs)},{sd:.6g},{cl:.6g},{rl:.6g},{el:.6g},{ck:.6g},{ct:.6g},{rt:.6g},{et:.6g}")
+    (cl, rl, el), (ck, _, _), (ct, rt, et) = cells(pooled["loo"]), cells(pooled["known"]), cells(pooled["true"])
+    lines += [f"| **all** | | {len(pooled['loo'])} | | **{cl:.0%}** | {rl:.3f} / {el:.3f} mm | {ck:.0%} | **{ct:.0%}** "
               f"| {rt:.3f} / {et:.3f} mm |", "",
               "With theta0 from the other trials the bar counts their spread (theta0_sd_deg, "
               "leave_one_out_theta0_sd); each calibration is one draw shared by all its trials, so its trials miss "
