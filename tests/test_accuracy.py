@@ -563,6 +563,35 @@ def test_the_user_may_tell_the_methods_the_guides_stiffness(tmp_path, capsys):
         assert capsys.readouterr().err.count("\n") == 1
 
 
+def test_theta0_as_a_calibration_gives_it_and_the_default_told_its_sd(tmp_path, capsys):
+    # --theta0-error: every method gets the same theta0, off by a N(0, sd) draw per case that depends on the case
+    # alone; the default is told the sd, and its 95 % sphere then holds where, untold, it misses
+    cases = [acc.draw_case(f, t, i, seed=5) for f in ("paper-90", "depth-sweep") for t in ("A", "E") for i in range(4)]
+    guessed = acc.theta0_guessed(cases, 0.5, seed=5)
+    off = np.array([g.theta0_deg - c.theta0_deg for g, c in zip(guessed, cases)])
+    assert np.all(off != 0) and 0.2 < off.std() < 1.0
+    assert [g.theta0_deg for g in acc.theta0_guessed(cases[3:], 0.5, seed=5)] == [g.theta0_deg for g in guessed[3:]]
+    assert all(np.array_equal(g.curvatures, c.curvatures) for g, c in zip(guessed, cases))
+    told, _ = acc.available_methods({"theta0_sd_deg": 0.5})
+    known, _ = acc.available_methods()
+    inside = {"told": [], "known": []}
+    for g in guessed:
+        for name, ms in (("told", told), ("known", known)):
+            r = ms["bayesian"](g)
+            inside[name].append(np.linalg.norm(r.tip_mm - g.truth.tip_mm) <= r.tip_radius95_mm)
+        assert np.array_equal(told["interpolation"](g).positions_mm, known["interpolation"](g).positions_mm)
+    assert np.mean(inside["told"]) >= 13 / 16 and np.mean(inside["known"]) <= 11 / 16  # 14 and 9 of 16
+    out = tmp_path / "t.md"
+    assert acc.main(["-o", str(out), "--n", "1", "--families", "paper-90", "--truth", "A", "--quiet", "--methods",
+                     "bayesian", "interpolation", "--theta0-error", "0.5", "--cache", str(tmp_path / "c")]) == 0
+    text = out.read_text()
+    assert "--theta0-error 0.5" in text and "theta0 off by a N(0, 0.5 deg) draw per case" in text
+    for bad in ("0", "-1", "nan", "6"):
+        assert acc.main(["--n", "1", "--quiet", "--theta0-error", bad, "--cache", str(tmp_path / "c")]) == 2
+        err = capsys.readouterr().err
+        assert "theta0 error must be in" in err and err.count("\n") == 1
+
+
 def test_each_truths_guide_may_be_calibrated_from_its_own_images(tmp_path):
     # a user with a camera measures the guide (calibrate entry) on imaged insertions of the same set-up; the harness
     # does it per truth model on another seed's cases and tells the default what was found, only when significant

@@ -100,7 +100,7 @@ from .rod import rot_x
 __all__ = [
     "Family", "FAMILIES", "TRUTH_MODELS", "families", "CaseTruth", "Case", "draw_cases", "draw_case",
     "lie_group", "interpolation", "constant_curvature", "CURRENT_METHODS", "available_methods", "MethodSummary",
-    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "main",
+    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "theta0_guessed", "main",
 ]
 
 #: Truth models: name -> one line.
@@ -1102,6 +1102,28 @@ ENTRY_CALIBRATION_SEED_OFFSET = 1000
 ENTRY_CALIBRATION_IMAGE_NOISE_MM = 0.05
 
 
+#: The largest ``--theta0-error`` (deg): a guide known worse than this is not a set-up to measure shapes with.
+MAX_THETA0_ERROR_DEG = 5.0
+
+
+def theta0_guessed(cases: Sequence[Case], sd_deg: float, seed: int = 0) -> list[Case]:
+    """The cases with theta0 as a calibration of the set-up would give it: off by a N(0, sd_deg) draw each.
+
+    theta0 varies from insertion to insertion; a user takes the mean of calibration insertions, and each
+    insertion's is off from it by about their spread (``needleshape fit-theta0``). Every method gets the same
+    guessed theta0, the default is told its sd (``theta0_sd_deg``). The draw depends on (seed, family, truth
+    model, index) only, so a case's guess is the same whatever else is evaluated.
+    """
+    if not (isinstance(sd_deg, (int, float)) and math.isfinite(sd_deg) and 0 < sd_deg <= MAX_THETA0_ERROR_DEG):
+        raise NeedleShapeError(f"the theta0 error must be in (0, {MAX_THETA0_ERROR_DEG:g}] deg, got {sd_deg!r}")
+    fams, truths = list(FAMILIES), list(TRUTH_MODELS)
+    out = []
+    for c in cases:
+        rng = np.random.default_rng([seed, 7907, fams.index(c.family), truths.index(c.truth_model), c.index])
+        out.append(replace(c, theta0_deg=c.theta0_deg + float(rng.normal(0.0, sd_deg))))
+    return out
+
+
 def calibrated_entry(cases: Sequence[Case], seed: int = 0):
     """The guide's stiffness as a user would measure it: :func:`needleshape.entry.fit_entry_stiffness` on the
     default method's rigid-hold shapes of ``cases`` against their truth seen as an image would see it
@@ -1137,7 +1159,8 @@ def _entry_found(fit) -> str:
 
 def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float,
             calibration: str = "jig", entry_stiffness: float | None = None, entry_sd: float | None = None,
-            entry_fits: Mapping[str, object] | None = None, entry_images: int | None = None) -> str:
+            entry_fits: Mapping[str, object] | None = None, entry_images: int | None = None,
+            theta0_error: float | None = None) -> str:
     truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
     only = "" if truths == list(TRUTH_MODELS) else " --truth " + " ".join(truths)
     families = list(dict.fromkeys(ev.families))
@@ -1158,12 +1181,17 @@ def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: flo
                 f"({ENTRY_CALIBRATION_FAMILY}, seed {seed + ENTRY_CALIBRATION_SEED_OFFSET}; `calibrate entry`), and the "
                 "methods that take it are told what it found: "
                 + "; ".join(f"{t}: {_entry_found(f)}" for t, f in entry_fits.items()) + ".")
+    theta0_text = "true theta0"
+    if theta0_error is not None:
+        only += f" --theta0-error {theta0_error:g}"
+        theta0_text = (f"theta0 off by a N(0, {theta0_error:g} deg) draw per case, the same for every method "
+                       f"(the default told that sd: theta0_sd_deg)")
     cal_text = {"jig": f"{CALIBRATION} calibration error", "jig-aligned": "jig calibration error with an aligned holder",
                 "exact": "exact calibration"}[calibration]
     lines = [_START, "",
              f"Mean tip error [mm] (3D distance to the true tip), {n} cases per family and truth model, seed {seed}, "
              f"{cal_text}, {NOISE_PM:g} pm noise unless the family says otherwise, "
-             f"{GRATING_LENGTH_MM:g} mm gratings, one interrogator sample per case, true theta0. Bold: the lowest "
+             f"{GRATING_LENGTH_MM:g} mm gratings, one interrogator sample per case, {theta0_text}. Bold: the lowest "
              "in the row." + told
              + (f" \"{default} / best other\": the default's mean over the lowest mean of the other methods." if default else ""),
              "", accuracy_table(ev, default),
@@ -1223,6 +1251,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--entry-from-images", type=int, metavar="N",
                    help="calibrate each truth model's guide from N imaged insertions of its own (calibrated_entry) and "
                         "tell the methods that take it what was found (default: a rigid hold)")
+    p.add_argument("--theta0-error", type=float, metavar="DEG",
+                   help="give every method theta0 off by a N(0, DEG) draw per case, as calibration insertions would, "
+                        "and tell the methods that take it that sd (default: the true theta0)")
     p.add_argument("--cache", type=Path, help=f"cache folder of drawn cases (default ${CACHE_ENV}, else "
                    "~/.cache/needleshape/accuracy)")
     p.add_argument("--quiet", action="store_true")
@@ -1237,11 +1268,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise NeedleShapeError("--entry-stiffness-sd must be a finite number >= 0, with --entry-stiffness")
         if a.entry_from_images is not None and (a.entry_from_images < 3 or a.entry_stiffness is not None):
             raise NeedleShapeError("--entry-from-images needs N >= 3 insertions, and no --entry-stiffness")
+        if a.theta0_error is not None:
+            theta0_guessed([], a.theta0_error)  # its bounds, before any work
         if a.output is not None:
             _check_doc(a.output)  # refuse a file without the markers before minutes of drawing and evaluating
         options = {} if a.entry_stiffness is None else {"entry_stiffness_nmm_per_rad": a.entry_stiffness}
         if a.entry_stiffness_sd is not None:
             options["entry_stiffness_sd_nmm_per_rad"] = a.entry_stiffness_sd
+        if a.theta0_error is not None:
+            options["theta0_sd_deg"] = a.theta0_error
         cache = a.cache or Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "needleshape" / "accuracy")
         fits, by_truth = {}, {}
         if a.entry_from_images is not None:
@@ -1270,9 +1305,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if log:
                     log.write(f"drew {f}/{t} ({time.perf_counter() - t0:.0f} s)\n")
         t_draw = time.perf_counter() - t0
+        if a.theta0_error is not None:
+            cases = theta0_guessed(cases, a.theta0_error, a.seed)
         ev = evaluate(methods, cases, progress=log)
         report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw, a.calibration, a.entry_stiffness,
-                         a.entry_stiffness_sd, fits, a.entry_from_images)
+                         a.entry_stiffness_sd, fits, a.entry_from_images, a.theta0_error)
         if a.output is None:
             sys.stdout.write(report)
         else:
