@@ -233,19 +233,9 @@ def leave_one_out_theta0(fitted_deg) -> np.ndarray:
 
 
 def leave_one_out_theta0_sd(fitted_deg) -> np.ndarray:
-    """How far each trial's theta0 may be from :func:`leave_one_out_theta0`'s, from the other trials alone (deg):
-    :func:`needleshape.tissue.theta0_prediction_sd` of the others, what the default method's ``theta0_sd_deg`` wants.
-
-    Parameters
-    ----------
-    fitted_deg : array_like, shape (n,)
-        theta0 fitted per trial (deg), n >= 2.
-
-    Returns
-    -------
-    ndarray, shape (n,)
-        NaN when n < 3 (one other trial has no spread).
-    """
+    """How far each trial's theta0 may be from :func:`leave_one_out_theta0`'s (same input), from the other trials
+    alone (deg, shape (n,)): :func:`needleshape.tissue.theta0_prediction_sd` of the others, what the default
+    method's ``theta0_sd_deg`` wants; NaN when n < 3 (one other trial has no spread)."""
     from .tissue import theta0_prediction_sd
 
     th = np.asarray(fitted_deg, dtype=float).reshape(-1)
