@@ -1,9 +1,12 @@
 """The error bar counts an uncertain theta0 (``theta0_sd_deg``): the guide's misalignment as known from calibration."""
 
+import functools
 import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from needleshape import bayesian as bz
 from needleshape import fbg
@@ -14,6 +17,14 @@ from needleshape.errors import EstimationError
 from needleshape.needle import example_needle
 
 Y = np.array([[2.0e-3, 0.4e-3], [1.2e-3, 0.2e-3], [0.6e-3, 0.1e-3]])
+_NEEDLE = example_needle()
+
+
+@functools.lru_cache(maxsize=1)
+def _config() -> dict:
+    from needleshape.live.pipeline import ShapePipeline
+
+    return ShapePipeline(_NEEDLE, reference_nm=sm.default_reference_wavelengths(_NEEDLE)).config()
 
 
 @pytest.mark.parametrize("rotations", [None, tm.Rotations.from_degrees([(30.0, 180.0)]),
@@ -107,3 +118,20 @@ def test_theta0_prediction_sd_of_calibration_trials():
     assert math.isnan(tm.theta0_prediction_sd([1.0]))
     with pytest.raises(Exception, match="finite"):
         tm.theta0_prediction_sd([1.0, math.nan])
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.one_of(st.none(), st.floats(), st.integers(-10**30, 10**30), st.booleans(), st.text(max_size=6),
+                 st.lists(st.floats(), max_size=2), st.dictionaries(st.text(max_size=3), st.floats(), max_size=2)))
+def test_a_recordings_theta0_sd_is_taken_or_refused_in_one_error(value):
+    # the recording's settings are a file's: any JSON value of theta0_sd_deg builds a pipeline or is refused
+    from needleshape.errors import NeedleShapeError
+    from needleshape.live.pipeline import ShapePipeline
+
+    config = {**_config(), "theta0_sd_deg": value}
+    try:
+        pipe = ShapePipeline.from_config(_NEEDLE, config)
+    except NeedleShapeError as exc:
+        assert "theta0_sd_deg" in str(exc) and "\n" not in str(exc)
+        return
+    assert value is None or (0 <= float(value) <= bz.THETA0_SD_MAX_DEG and pipe.theta0_sd_deg == float(value))

@@ -15,7 +15,7 @@ import pytest
 
 from needleshape import fbg
 from needleshape.cli import main as cli_main
-from needleshape.errors import InputFileError, NeedleShapeError
+from needleshape.errors import EstimationError, InputFileError, NeedleShapeError
 from needleshape.interrogators import (
     HyperionClient,
     HyperionSimulator,
@@ -289,6 +289,23 @@ def test_session_publishes_every_sample_records_and_replays(needle, source, tmp_
     assert lines[0].startswith("sample,time_s,depth_mm,theta0_deg,tip_x_mm,tip_y_mm,tip_z_mm,flags")
     assert len(lines) == 1 + -(-session.shapes // 100)  # the tip track of every 100th shape
     assert cli_main(["replay", str(path), "-o", str(path)]) == 2  # never overwrite the input
+    # replayed with how well theta0 was known: the same shapes, wider bars; a method without a bar refuses it
+    radii = {}
+    for sd in (None, 0.5):
+        got = []
+        again = replay(path, on_shape=lambda s, got=got: got.append(s.result.tip_radius95_mm), theta0_sd_deg=sd)
+        assert again.n_compared == session.shapes and again.max_tip_difference_mm < 1e-9
+        radii[sd] = np.array(got)
+    assert np.all(radii[0.5] > 2 * radii[None])
+    with pytest.raises(EstimationError, match="lie-group method of this replay has none"):
+        replay(path, method="lie-group", theta0_sd_deg=0.5)
+    with pytest.raises(EstimationError, match="theta0_sd_deg must be"):
+        replay(path, theta0_sd_deg=-1.0)
+    track = tmp_path / "track.csv"
+    assert cli_main(["replay", str(path), "-o", str(track), "--every", "100", "--theta0-sd", "0.5"]) == 0
+    wide = np.loadtxt(track, delimiter=",", skiprows=1)[:, -1]
+    narrow = np.loadtxt(out, delimiter=",", skiprows=1)[:, -1]
+    assert np.all(wide > 2 * narrow)
 
 
 def test_session_survives_simulator_kill_and_restart(needle, source, tmp_path):

@@ -45,6 +45,7 @@ def register(subparsers) -> None:
     rep.add_argument("--method", choices=list(METHODS), default=None,
                      help="shape method (default: the one the session used, from the recording's settings, so "
                           "that replay reproduces it)")
+    _args.add_theta0_sd(rep)
     rep.set_defaults(handler=_replay)
 
 
@@ -174,7 +175,7 @@ def _replay(args) -> int:
             count += 1
             progress.update(shape.index)
 
-        result = replay(reader, on_shape=on_shape, method=args.method)
+        result = replay(reader, on_shape=on_shape, method=args.method, theta0_sd_deg=args.theta0_sd)
         if writer is not None:
             writer.flush()
     diff = result.max_tip_difference_mm

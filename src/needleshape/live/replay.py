@@ -105,7 +105,8 @@ class _TipComparison:
 
 
 def replay(recording: str | os.PathLike | RecordingReader, *,
-           on_shape: Callable[[LiveShape], None] | None = None, method: str | None = None) -> ReplayResult:
+           on_shape: Callable[[LiveShape], None] | None = None, method: str | None = None,
+           theta0_sd_deg: float | None = None) -> ReplayResult:
     """Recompute every shape of a recording with the same pipeline and settings.
 
     Parameters
@@ -120,6 +121,9 @@ def replay(recording: str | os.PathLike | RecordingReader, *,
         A key of :data:`needleshape.methods.METHODS`; default the method the session used (from
         the recording's settings), so that replay reproduces it. Another method recomputes the
         session with it (same reference, captures and depths) for comparison.
+    theta0_sd_deg : float, optional
+        How well theta0 was known (deg; bayesian method): the recomputed error bars count it (the shapes do not
+        change). Default: the session's setting.
 
     Returns
     -------
@@ -131,12 +135,12 @@ def replay(recording: str | os.PathLike | RecordingReader, *,
         If the file is missing, not a needleshape live recording, or malformed (naming what).
     """
     if isinstance(recording, RecordingReader):
-        return _replay(recording, on_shape, method)
+        return _replay(recording, on_shape, method, theta0_sd_deg)
     with RecordingReader(recording) as reader:
-        return _replay(reader, on_shape, method)
+        return _replay(reader, on_shape, method, theta0_sd_deg)
 
 
-def _replay(reader: RecordingReader, on_shape, method: str | None) -> ReplayResult:
+def _replay(reader: RecordingReader, on_shape, method: str | None, theta0_sd_deg: float | None) -> ReplayResult:
     needle, config = reader.needle, reader.config
     if method is not None:
         if method not in methods.METHODS:
@@ -145,6 +149,16 @@ def _replay(reader: RecordingReader, on_shape, method: str | None) -> ReplayResu
         if method != "bayesian":  # the guide's stiffness and theta0's sd are the bayesian method's; another takes none
             config["entry_stiffness_nmm_per_rad"] = config["entry_stiffness_sd_nmm_per_rad"] = None
             config["theta0_sd_deg"] = None
+    if theta0_sd_deg is not None:  # the caller's, not the file's: refused as such, before the file's settings
+        from ..bayesian import THETA0_SD_MAX_DEG
+
+        t = theta0_sd_deg
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 <= t <= THETA0_SD_MAX_DEG):
+            raise EstimationError(f"theta0_sd_deg must be a number in [0, {THETA0_SD_MAX_DEG:g}] degrees, got {t!r}")
+        if config.get("method", "lie-group") != "bayesian":
+            raise EstimationError(f"--theta0-sd widens the bayesian method's error bar (tip_radius95_mm); the "
+                                  f"{config.get('method', 'lie-group')} method of this replay has none")
+        config = {**config, "theta0_sd_deg": float(t)}
     try:
         pipeline = ShapePipeline.from_config(needle, config)
     except NeedleShapeError as exc:
