@@ -185,6 +185,33 @@ def test_theta0s_sd_widens_the_error_bar_and_leaves_the_shape(tmp_path, capsys):
     assert max(out["0"][1], 0.95 * line) < out["0.5"][1] < out["0"][1] + line
 
 
+def test_theta0_from_fit_theta0s_file(tmp_path, capsys):
+    # --theta0 THETA0.json: the fit's mean, and its sd for a new insertion as --theta0-sd's default (a stated
+    # --theta0-sd wins; a method without an error bar takes the mean alone); a bad file is one line, never written over
+    needle, rec, ref = default_example()
+    base = ["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90"]
+    fit = tmp_path / "theta0.json"
+    fit.write_text(json.dumps({"trials": [], "theta0_deg": {"mean": 1.2, "std": 0.3, "n": 6, "prediction_sd": 0.42}}))
+    radius = {}
+    for name, extra in (("file", ["--theta0", str(fit)]), ("numbers", ["--theta0", "1.2", "--theta0-sd", "0.42"]),
+                        ("stated", ["--theta0", str(fit), "--theta0-sd", "0"]), ("known", ["--theta0", "1.2"])):
+        shape, pj = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
+        code, _, err = run([*base, "-o", str(shape), "--params-json", str(pj), *extra], capsys)
+        assert code == 0, err
+        radius[name] = (shape.read_text(), json.loads(pj.read_text())["tip_radius95_mm"])
+    assert radius["file"] == radius["numbers"]
+    assert radius["stated"] == radius["known"] and radius["known"][1] < radius["file"][1]
+    code, _, err = run([*base, "-o", str(tmp_path / "lg.csv"), "--theta0", str(fit), "--method", "lie-group"], capsys)
+    assert code == 0, err
+    for text, message in ((str(tmp_path / "none.json"), "no such theta0 fit"), (needle, "no 'theta0_deg' object"),
+                          ("200", "out of range"), ("nan", "not a finite number")):
+        code, out, err = run([*base, "--theta0", text], capsys)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    before = fit.read_bytes()
+    code, _, err = run([*base, "--theta0", str(fit), "-o", str(fit)], capsys)
+    assert code == 2 and fit.read_bytes() == before
+
+
 def test_the_guides_stiffness_turns_the_shape_and_its_sd_sizes_the_error_bar(tmp_path, capsys):
     # a guide that gives lets the base tilt by its moment over k: the shape turns about the insertion point (the
     # same distance from it everywhere), tip_radius95_mm counts the tilt's uncertainty (sd k: the tilt itself)

@@ -940,8 +940,6 @@ def test_live_cli_bounds_its_options(tmp_path, capsys):
         ("--interrogator", "hyperion://127.0.0.1:99999"): "not a valid URL",
         ("--interrogator", "hyperion://127.0.0.1:0"): "port 0",
         ("--interrogator", "hyperion://127.0.0.1/x?y"): "without path",
-        ("--theta0", "nan"): "--theta0",
-        ("--theta0", "inf"): "--theta0",
         ("--stale-after", "-1"): "--stale-after",
         ("--stale-after", "nan"): "--stale-after",
         ("--stale-after", "1e9"): "--stale-after",
@@ -963,10 +961,14 @@ def test_live_cli_bounds_its_options(tmp_path, capsys):
         assert cli_main(args) == 2, extra
         err = capsys.readouterr().err
         assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (extra, err)
-    # --reference-samples 1e20 is not an integer: argparse says so in one line
-    with pytest.raises(SystemExit) as exc:
-        cli_main(base + ["--interrogator", "hyperion://127.0.0.1:9", "--reference-samples", "1e20"])
-    assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err
+    # --reference-samples 1e20 is not an integer, --theta0 takes a bounded number or fit-theta0's file:
+    # argparse says so in one line
+    for extra in (["--reference-samples", "1e20"], ["--theta0", "nan"], ["--theta0", "inf"], ["--theta0", "4000"],
+                  ["--theta0", str(tmp_path / "no-theta0.json")]):
+        with pytest.raises(SystemExit) as exc:
+            cli_main(base + ["--interrogator", "hyperion://127.0.0.1:9", *extra])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, (extra, err)
     depth_too_deep = ["live", "--needle", str(example_needle_path()), "--depth", "500", "--serve", "none",
                       "--interrogator", "hyperion://127.0.0.1:9"]
     assert cli_main(depth_too_deep) == 2 and "--depth" in capsys.readouterr().err

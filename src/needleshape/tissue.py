@@ -67,7 +67,7 @@ __all__ = [
     "SCALING_LAWS", "DEFAULT_REFERENCE_DEPTH_MM", "Layer", "Tissue", "PRESETS", "preset", "load_tissue",
     "Rotations", "parse_rotations", "load_rotations", "LayeredIntrinsic", "layered_intrinsic",
     "insertion_frame_rotation", "to_insertion_frame", "model_kwargs", "estimate_in_tissue", "estimate_layered",
-    "layer_from_trials", "Theta0Fit", "fit_theta0", "theta0_statistics", "theta0_prediction_sd",
+    "layer_from_trials", "Theta0Fit", "fit_theta0", "theta0_statistics", "theta0_prediction_sd", "read_theta0_fit",
 ]
 
 #: kappa_c depth-scaling laws: exponent p of (L_i / L_ref)^p ("power" takes p from the tissue).
@@ -789,6 +789,41 @@ def theta0_prediction_sd(fits: Iterable[Theta0Fit | float]) -> float:
     if n < 2:
         return math.nan
     return float(th.std(ddof=1) * math.sqrt(1.0 + 1.0 / n) * t.ppf(0.975, n - 1) / norm.ppf(0.975))
+
+
+def read_theta0_fit(path) -> tuple[float, float | None]:
+    """theta0 for a new insertion from ``needleshape fit-theta0 -o DIR``'s ``DIR/theta0.json``.
+
+    Returns
+    -------
+    mean_deg : float
+        The calibration trials' mean theta0 (deg, in [-180, 180]).
+    prediction_sd_deg : float or None
+        How far a new insertion's may be from it (:func:`theta0_prediction_sd`; deg, at most 20); None when the
+        fit had one trial.
+
+    Raises
+    ------
+    InputFileError
+        Unreadable, not fit-theta0's JSON, or values out of range (naming the file and the field).
+    """
+    from ._io import display_path, read_json
+
+    doc = read_json(path, "theta0 fit (fit-theta0's theta0.json)", max_bytes=2**20)
+    th = doc.get("theta0_deg")
+    where = display_path(path)
+    if not isinstance(th, dict):
+        raise InputFileError(f"{where}: no 'theta0_deg' object: not the theta0.json of `needleshape fit-theta0 -o`")
+
+    def number(key: str, lo: float, hi: float, required: bool) -> float | None:
+        v = th.get(key)
+        if v is None and not required:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+            raise InputFileError(f"{where}: theta0_deg.{key} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+        return float(v)
+
+    return number("mean", -180.0, 180.0, True), number("prediction_sd", 0.0, 20.0, False)
 
 
 def theta0_statistics(fits: Iterable[Theta0Fit | float]):

@@ -223,11 +223,50 @@ def add_theta0_sd(p) -> None:
                         "counts the turn it allows (default: theta0 known exactly)")
 
 
+class Theta0Action(argparse.Action):
+    """``--theta0 DEG|THETA0.json``: a number, or the theta0.json of ``fit-theta0 -o`` (its mean; its prediction sd
+    becomes the default of ``--theta0-sd``). Sets ``args.theta0``, ``args.theta0_file`` (the file or None) and
+    ``args.theta0_file_sd``; a number out of ``bound`` or a bad file is one argparse error."""
+
+    def __init__(self, option_strings, dest, *, bound: float, **kwargs) -> None:
+        self.parse = real(-bound, bound)
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        text = str(values)
+        try:
+            value, path, sd = self.parse(text), None, None
+        except argparse.ArgumentTypeError as exc:
+            number_like = re.fullmatch(r"\s*[-+0-9.eE]*\s*|\s*[-+]?(nan|inf|infinity)\s*", text, re.IGNORECASE)
+            if number_like:
+                parser.error(f"argument {option_string}: {exc}")
+            from ..tissue import read_theta0_fit
+
+            try:
+                value, sd = read_theta0_fit(text)
+            except NeedleShapeError as err:
+                parser.error(f"argument {option_string}: {err}")
+            path = text
+        setattr(namespace, self.dest, value)
+        setattr(namespace, f"{self.dest}_file", path)
+        setattr(namespace, f"{self.dest}_file_sd", sd)
+
+
+def add_theta0(p, bound_deg: float, help_: str) -> None:
+    """``--theta0 DEG|THETA0.json`` (see :class:`Theta0Action`), default 0."""
+    p.add_argument("--theta0", action=Theta0Action, bound=bound_deg, default=0.0, metavar="DEG|THETA0.json",
+                   help=help_ + "; or the theta0.json of `needleshape fit-theta0 -o DIR`: its mean, and its sd for a new "
+                                "insertion as the default of --theta0-sd")
+    p.set_defaults(theta0_file=None, theta0_file_sd=None)
+
+
 def theta0_options(args) -> dict:
-    """The keyword option of ``--theta0-sd`` (empty without it); refused for a method without an error bar."""
+    """The keyword option of ``--theta0-sd`` (empty without it): given, or from a ``--theta0`` file for the method
+    with an error bar; a given one is refused for a method without."""
     sd = getattr(args, "theta0_sd", None)
     if sd is None:
-        return {}
+        file_sd = getattr(args, "theta0_file_sd", None)
+        return {"theta0_sd_deg": file_sd} if file_sd is not None and args.method == "bayesian" else {}
     if args.method != "bayesian":
         raise NeedleShapeError(f"--theta0-sd widens the bayesian method's error bar (tip_radius95_mm); --method "
                                f"{args.method} has none")

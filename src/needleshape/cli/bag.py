@@ -24,7 +24,7 @@ _LAB = (("raw", "peak wavelengths"), ("processed", "wavelength shifts"), ("stage
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ._args import add_entry_stiffness, add_theta0_sd, integer, real
+    from ._args import add_entry_stiffness, add_theta0, add_theta0_sd, integer, real
 
     p = sub.add_parser("bag", help="ROS 2 bags: summary, reprocessing to shapes (rosbag2 sqlite3 and MCAP)",
                        description="Read the lab's ROS 2 recordings (rosbag2 folders, .db3 or .mcap) and reprocess "
@@ -62,8 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stage pose coordinate that is the insertion depth, mm (default y, as the lab's node)")
     s.add_argument("--depth-resolution", type=real(0.0, 100.0), default=0.0, metavar="MM",
                    help="round the stage depth to this step before fitting, mm (default 0: exact)")
-    s.add_argument("--theta0", type=real(-360.0, 360.0), default=0.0, metavar="DEG",
-                   help="initial rotation angle theta0, deg (default 0)")
+    add_theta0(s, 360.0, "initial rotation angle theta0, deg (default 0)")
     s.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
                    help=f"shape method (default {DEFAULT_METHOD}; see needleshape.methods)")
     s.add_argument("--ds", type=real(1e-3, 10.0), default=0.5, metavar="MM",
@@ -181,7 +180,7 @@ def run_sense(args) -> int:
     if args.fit_kappa_c and args.tissue is None:
         raise NeedleShapeError("--fit-kappa-c needs --tissue")
     topics = _topics(args)
-    inputs = [args.bag, args.needle, args.reference, args.tissue_file, args.rotations_file]
+    inputs = [args.bag, args.needle, args.reference, args.tissue_file, args.rotations_file, args.theta0_file]
     reports = [] if args.report is None else [args.report / n for n in ("summary.md", "summary.csv", "errors.csv")]
     check_output_bag(args.output, inputs)  # before any computing
     check_outputs(inputs + [args.output], reports, folders=[args.report])
@@ -196,7 +195,8 @@ def run_sense(args) -> int:
                            reference_source=args.reference or "reference", reference_samples=args.reference_samples,
                            frame_id=args.frame_id, topics=topics, storage=args.storage,
                            entry_stiffness_nmm_per_rad=args.entry_stiffness,
-                           entry_stiffness_sd_nmm_per_rad=args.entry_stiffness_sd, theta0_sd_deg=args.theta0_sd)
+                           entry_stiffness_sd_nmm_per_rad=args.entry_stiffness_sd,
+                           theta0_sd_deg=theta0_options(args).get("theta0_sd_deg"))
     bar = None if args.quiet else _Bar(sys.stderr)
     from ..ros.reprocess import depth_csv, depth_markdown, errors_csv, sense_bag
 

@@ -84,7 +84,7 @@ def register(subparsers) -> None:
                            "else the first --reference-samples samples (needle straight)")
     live.add_argument("--reference-samples", type=int, default=200, metavar="N",
                       help="samples of a reference capture (default 200)")
-    live.add_argument("--theta0", type=float, default=0.0, metavar="DEG", help="initial rotation angle theta0 (deg, default 0)")
+    _args.add_theta0(live, 3600.0, "initial rotation angle theta0 (deg, default 0)")
     from ..methods import DEFAULT_METHOD, METHODS
 
     live.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
@@ -293,7 +293,7 @@ def _live(args) -> int:
         for origin in args.allow_origin:
             normalize_origin(origin)
     # the recording against every input and special files, before anything is read or started
-    inputs = [args.needle, args.reference, args.depth_schedule, args.tissue, args.rotations]
+    inputs = [args.needle, args.reference, args.depth_schedule, args.tissue, args.rotations, args.theta0_file]
     if args.record is not None:
         from ..live.recording import check_target
 

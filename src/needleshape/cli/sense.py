@@ -17,7 +17,8 @@ from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
 from ..shape_files import shape_csv, shape_format, write_shapes
 from . import EXIT_NOT_CONVERGED
-from ._args import add_entry_stiffness, add_theta0_sd, check_entry_stiffness, entry_options, real, theta0_options
+from ._args import (add_entry_stiffness, add_theta0, add_theta0_sd, check_entry_stiffness, entry_options, real,
+                    theta0_options)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,8 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                       "(default: the needle file's reference wavelengths)")
     p.add_argument("--depth", type=real(0.0, 10_000.0, lo_open=True), metavar="MM",
                    help="insertion depth L (mm; default: the recording's depth_mm column)")
-    p.add_argument("--theta0", type=real(-180.0, 180.0), default=0.0, metavar="DEG",
-                   help="initial rotation angle theta0, R(0) = Rot_x(theta0) (deg, default 0)")
+    add_theta0(p, 180.0, "initial rotation angle theta0, R(0) = Rot_x(theta0) (deg, default 0)")
     p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
                    help=f"shape method (default {DEFAULT_METHOD})")
     p.add_argument("--ds", type=real(0.01, 10.0), default=0.5, metavar="MM",
@@ -90,7 +90,7 @@ def _model_kwargs(args, needle, depth_mm: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    inputs = [args.needle, args.fbg, args.reference, args.truth, args.tissue_file, args.rotations_file]
+    inputs = [args.needle, args.fbg, args.reference, args.truth, args.tissue_file, args.rotations_file, args.theta0_file]
     check_outputs(inputs, [args.output, args.params_json, args.plot])
     if args.output is not None:
         shape_format(args.output)  # an unknown extension, or .h5 without h5py: before any work
