@@ -162,8 +162,9 @@ def run(args: argparse.Namespace) -> int:
     lines.append(f"theta0: mean {stat.mean:.4f} deg, std {std} deg over {stat.n} trial(s)")
     predicted = tm.theta0_prediction_sd(r["theta0_deg"] for r in rows)  # NaN for one trial
     if math.isfinite(predicted):
-        lines.append(f"a new insertion in this set-up: --theta0 {stat.mean:.4f} --theta0-sd {predicted:.4f} (sense, live, "
-                     "bag sense; the sd widens the bayesian method's tip_radius95_mm)")
+        also = "" if args.output is None else f", or --theta0 {args.output}/theta0.json"
+        lines.append(f"a new insertion in this set-up: --theta0 {stat.mean:.4f} --theta0-sd {predicted:.4f}{also} (sense, "
+                     "live, bag sense; the sd widens the bayesian method's tip_radius95_mm)")
     if args.output is not None:
         width = max(2, len(str(len(rows))))
         for r in rows:
