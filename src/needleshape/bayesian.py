@@ -86,7 +86,8 @@ from .estimate import ShapeResult, _new_result, select_aas
 from .needle import CalibrationError
 
 __all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_PRIOR_4AA", "DEFAULT_CALIBRATION_ERROR",
-           "GRATING_LENGTH_MM", "NOISE_PM", "default_prior", "bayesian_shape", "BayesianEstimator"]
+           "GRATING_LENGTH_MM", "NOISE_PM", "THETA0_SD_MAX_DEG", "default_prior", "bayesian_shape", "BayesianEstimator",
+           "check_theta0_sd"]
 
 #: ``ShapeResult.message`` of a shape with nothing to report (a closed form always "converges").
 MESSAGE = "closed form"
@@ -1030,6 +1031,15 @@ def _calibration_error(needle, calibration_error) -> CalibrationError:
     return own if own is not None else DEFAULT_CALIBRATION_ERROR
 
 
+def check_theta0_sd(value) -> float:
+    """``theta0_sd_deg`` as a float (deg), or an EstimationError saying why not: the one check of it (the method,
+    the live pipeline and its recordings, replay)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+            math.isfinite(value) and 0 <= value <= THETA0_SD_MAX_DEG):
+        raise EstimationError(f"theta0_sd_deg must be a number in [0, {THETA0_SD_MAX_DEG:g}] (deg), got {value!r}")
+    return float(value)
+
+
 def _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
                    entry_stiffness_sd_nmm_per_rad, theta0_sd_deg):
     if not (isinstance(noise_pm, (int, float)) and math.isfinite(noise_pm) and noise_pm >= 0):
@@ -1056,10 +1066,7 @@ def _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error
     if calibration_error is not None and not isinstance(calibration_error, CalibrationError):
         raise EstimationError("calibration_error must be a needleshape.needle.CalibrationError or None, got "
                               f"{type(calibration_error).__name__}")
-    t = theta0_sd_deg
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 <= t <= THETA0_SD_MAX_DEG):
-        raise EstimationError(f"theta0_sd_deg must be a number in [0, {THETA0_SD_MAX_DEG:g}] (deg), got {t!r}")
-    return prior, temperature, (float(k), float(k) if sd is None else float(sd)), math.radians(t)
+    return prior, temperature, (float(k), float(k) if sd is None else float(sd)), math.radians(check_theta0_sd(theta0_sd_deg))
 
 
 def _readings(needle, curvatures, depth_mm, weights, selected=None):

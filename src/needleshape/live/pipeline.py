@@ -232,14 +232,12 @@ class ShapePipeline:
             if k is None:
                 raise NeedleShapeError("entry_stiffness_sd_nmm_per_rad is the sd of entry_stiffness_nmm_per_rad: give both")
         if theta0_sd_deg is not None:
-            from ..bayesian import THETA0_SD_MAX_DEG as most
+            from ..bayesian import check_theta0_sd
 
-            t = theta0_sd_deg
-            if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 <= t <= most):
-                raise NeedleShapeError(f"theta0_sd_deg must be a number in [0, {most:g}] degrees or None, got {t!r}")
+            theta0_sd_deg = check_theta0_sd(theta0_sd_deg)
             if method != "bayesian":
                 raise NeedleShapeError(f"theta0's sd widens the bayesian method's error bar; {method} has none")
-        self.theta0_sd_deg = None if theta0_sd_deg is None else float(theta0_sd_deg)
+        self.theta0_sd_deg = theta0_sd_deg
         self.entry_stiffness_nmm_per_rad = None if k is None else float(k)
         self.entry_stiffness_sd_nmm_per_rad = None if sd is None else float(sd)
         if method not in methods.TAKES_TISSUE and (tissue is not None or (rotations is not None and len(rotations))):

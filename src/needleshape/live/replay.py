@@ -150,15 +150,13 @@ def _replay(reader: RecordingReader, on_shape, method: str | None, theta0_sd_deg
             config["entry_stiffness_nmm_per_rad"] = config["entry_stiffness_sd_nmm_per_rad"] = None
             config["theta0_sd_deg"] = None
     if theta0_sd_deg is not None:  # the caller's, not the file's: refused as such, before the file's settings
-        from ..bayesian import THETA0_SD_MAX_DEG
+        from ..bayesian import check_theta0_sd
 
-        t = theta0_sd_deg
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 <= t <= THETA0_SD_MAX_DEG):
-            raise EstimationError(f"theta0_sd_deg must be a number in [0, {THETA0_SD_MAX_DEG:g}] degrees, got {t!r}")
+        sd = check_theta0_sd(theta0_sd_deg)
         if config.get("method", "lie-group") != "bayesian":
             raise EstimationError(f"--theta0-sd widens the bayesian method's error bar (tip_radius95_mm); the "
                                   f"{config.get('method', 'lie-group')} method of this replay has none")
-        config = {**config, "theta0_sd_deg": float(t)}
+        config = {**config, "theta0_sd_deg": sd}
     try:
         pipeline = ShapePipeline.from_config(needle, config)
     except NeedleShapeError as exc:
