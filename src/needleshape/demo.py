@@ -723,7 +723,7 @@ def _error_bar_table(results, scenarios) -> tuple[str, str] | None:
     if not own:
         return None
 
-    def tip_3d(shape, trial) -> float:
+    def tip_3d(shape, trial) -> float:  # as errors_3d's tip_distance_mm, which only the true theta0's shape has
         return float(np.linalg.norm(np.asarray(shape.positions_mm)[-1] - trial.truth_xyz[-1]))
 
     lines = [f"**Error bar of the default method ({own[0].method}): trials whose exact 3D tip lies inside "
@@ -746,7 +746,7 @@ def _error_bar_table(results, scenarios) -> tuple[str, str] | None:
                 continue
             loo = [(tip_3d(r.shape_loo, r.trial), r.shape_loo.tip_radius95_mm) for r in rs]
             known = [(e, r.radius_loo_theta0_known_mm) for (e, _), r in zip(loo, rs)]
-            true = [(tip_3d(r.shape_true_theta0, r.trial), r.shape_true_theta0.tip_radius95_mm) for r in rs]
+            true = [(r.errors_3d.tip_distance_mm, r.shape_true_theta0.tip_radius95_mm) for r in rs]
             pooled["loo"] += loo
             pooled["known"] += known
             pooled["true"] += true
