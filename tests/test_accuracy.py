@@ -464,8 +464,11 @@ def test_the_table_and_the_runner_take_ten_truth_models(tmp_path, monkeypatch):
              for c in acc.draw_cases(f, t, n=1, seed=0, cache_dir=False)]
     ev = acc.evaluate({"exact": _fake(1.0, 0.0), "off": _fake(1.0, 0.5)}, cases)
     rows = [ln for ln in acc.accuracy_table(ev, default="exact").splitlines() if ln.startswith("| ")][2:]
-    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDEFGHIJ" for _ in range(3)]  # each with its mean
+    # each truth with its mean, then each family over every truth (its error bar's coverage pooled)
+    assert [r.split(" | ")[1] for r in rows] == [t for t in "ABCDEFGHIJ" for _ in range(3)] + ["**every truth**"] * 2
     assert [r.split(" | ")[0] for r in rows if "mean over families" in r] == ["| **mean over families**"] * 10
+    assert [r.split(" | ")[0] for r in rows[-2:]] == ["| paper-90", "| depth-sweep"]
+    assert rows[-1].split(" | ")[2] == "10"  # one case of each truth
     assert ev.summary("off", truth="C").mean_tip_error_mm == pytest.approx(0.5)
     # the CLI draws model C alone
     out = tmp_path / "c.md"

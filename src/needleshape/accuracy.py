@@ -1038,7 +1038,8 @@ def _fmt(v: float, digits: int = 3) -> str:
 
 
 def accuracy_table(evaluation: Evaluation, default: str | None = None) -> str:
-    """Markdown: rows family x truth model, a mean-over-families row per truth model.
+    """Markdown: rows family x truth model, a mean-over-families row per truth model, and (with several truth
+    models) a row per family over every truth model (coverage and radius / error pooled over their cases).
 
     Columns: each method's mean tip error (mm, the lowest in bold; ``default`` first), the ratio of ``default``'s mean
     to the best other method's, and for each method with an error bar its coverage (true tip inside
@@ -1091,6 +1092,12 @@ def accuracy_table(evaluation: Evaluation, default: str | None = None) -> str:
         if len(per_family) > 1:
             means = {m: float(np.mean([s[m].mean_tip_error_mm for s in per_family.values()])) for m in names}
             lines.append(row("**mean over families**", t, means, {m: ev.summary(m, None, t) for m in names}))
+    if len(truths) > 1:  # each family over every truth model: its error bar's coverage and width, pooled
+        for f in fams:
+            per_truth = [t for t in truths if ev.mask(f, t).any()]
+            if len(per_truth) > 1:
+                means = {m: float(np.mean([ev.summary(m, f, t).mean_tip_error_mm for t in per_truth])) for m in names}
+                lines.append(row(f, "**every truth**", means, {m: ev.summary(m, f, None) for m in names}))
     return "\n".join(lines) + "\n"
 
 
