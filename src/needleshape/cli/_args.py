@@ -253,11 +253,12 @@ class Theta0Action(argparse.Action):
 
 
 def add_theta0(p, bound_deg: float, help_: str) -> None:
-    """``--theta0 DEG|THETA0.json`` (see :class:`Theta0Action`), default 0."""
+    """``--theta0 DEG|THETA0.json`` (see :class:`Theta0Action`), default 0, and ``--theta0-sd``."""
     p.add_argument("--theta0", action=Theta0Action, bound=bound_deg, default=0.0, metavar="DEG|THETA0.json",
                    help=help_ + "; or the theta0.json of `needleshape fit-theta0 -o DIR`: its mean, and its sd for a new "
                                 "insertion as the default of --theta0-sd")
     p.set_defaults(theta0_file=None, theta0_file_sd=None)
+    add_theta0_sd(p)
 
 
 def theta0_options(args) -> dict:

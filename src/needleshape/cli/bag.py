@@ -24,7 +24,7 @@ _LAB = (("raw", "peak wavelengths"), ("processed", "wavelength shifts"), ("stage
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ._args import add_entry_stiffness, add_theta0, add_theta0_sd, integer, real
+    from ._args import add_entry_stiffness, add_theta0, integer, real
 
     p = sub.add_parser("bag", help="ROS 2 bags: summary, reprocessing to shapes (rosbag2 sqlite3 and MCAP)",
                        description="Read the lab's ROS 2 recordings (rosbag2 folders, .db3 or .mcap) and reprocess "
@@ -71,7 +71,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     add_model_options(s)  # --tissue, --rotations, --fit-kappa-c
     add_entry_stiffness(s)
-    add_theta0_sd(s)
     every = s.add_mutually_exclusive_group()
     every.add_argument("--every", type=integer(1, 10_000_000), default=1, metavar="N",
                        help="shape for every N-th sample (default 1: all)")
@@ -170,7 +169,7 @@ def run_sense(args) -> int:
     if args.every < 1:
         raise NeedleShapeError(f"--every {args.every}: must be >= 1")
     check_entry_stiffness(args)
-    theta0_options(args)
+    theta0_kw = theta0_options(args)  # refused for a method without an error bar, before any work
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
         raise NeedleShapeError(f"--rate {args.rate}: must be > 0 Hz")
     if args.reference_samples < 1:
@@ -196,7 +195,7 @@ def run_sense(args) -> int:
                            frame_id=args.frame_id, topics=topics, storage=args.storage,
                            entry_stiffness_nmm_per_rad=args.entry_stiffness,
                            entry_stiffness_sd_nmm_per_rad=args.entry_stiffness_sd,
-                           theta0_sd_deg=theta0_options(args).get("theta0_sd_deg"))
+                           theta0_sd_deg=theta0_kw.get("theta0_sd_deg"))
     bar = None if args.quiet else _Bar(sys.stderr)
     from ..ros.reprocess import depth_csv, depth_markdown, errors_csv, sense_bag
 
