@@ -18,7 +18,7 @@ def _check(path):
         with guard("read_theta0_fit"):
             mean, sd = tissue.read_theta0_fit(path)
     except InputFileError as exc:
-        assert str(path) in str(exc) and "\n" not in str(exc)
+        assert str(path) in str(exc) and "\n" not in str(exc) and len(str(exc)) < len(str(path)) + 200
         return None
     assert math.isfinite(mean) and -180 <= mean <= 180
     assert sd is None or (math.isfinite(sd) and 0 <= sd <= bayesian.THETA0_SD_MAX_DEG)
@@ -48,12 +48,12 @@ def test_what_fit_theta0_writes_is_read_back(tmp_path):
     assert tissue.read_theta0_fit(path) == (1.25, 0.42)
     path.write_text(json.dumps({"theta0_deg": {"mean": 1.25, "std": None, "n": 1, "prediction_sd": None}}))
     assert tissue.read_theta0_fit(path) == (1.25, None)
-    for bad in ({"mean": "1"}, {"mean": 1e6}, {"mean": 1.0, "prediction_sd": -1}, {"mean": 1.0, "prediction_sd": 25},
+    for bad in ({"mean": "1"}, {"mean": "x" * 10_000}, {"mean": 1e6}, {"mean": 1.0, "prediction_sd": -1}, {"mean": 1.0, "prediction_sd": 25},
                 {"mean": True}, {}):
         path.write_text(json.dumps({"theta0_deg": bad}))
         try:
             tissue.read_theta0_fit(path)
         except InputFileError as exc:
-            assert "theta0_deg." in str(exc)
+            assert "theta0_deg." in str(exc) and len(str(exc)) < len(str(path)) + 200
         else:
             raise AssertionError(f"accepted {bad}")

@@ -799,7 +799,8 @@ def read_theta0_fit(path) -> tuple[float, float | None]:
     mean_deg : float
         The calibration trials' mean theta0 (deg, in [-180, 180]).
     prediction_sd_deg : float or None
-        How far a new insertion's may be from it (:func:`theta0_prediction_sd`; deg, at most 20); None when the
+        How far a new insertion's may be from it (:func:`theta0_prediction_sd`; deg, at most
+        :data:`needleshape.bayesian.THETA0_SD_MAX_DEG`); None when the
         fit had one trial.
 
     Raises
@@ -819,11 +820,14 @@ def read_theta0_fit(path) -> tuple[float, float | None]:
         v = th.get(key)
         if v is None and not required:
             return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
-            raise InputFileError(f"{where}: theta0_deg.{key} must be a number in [{lo:g}, {hi:g}], got {v!r}")
-        return float(v)
+        x = _number(v, f"{where}: theta0_deg.{key}")  # the module's check of a file's number (message shortened)
+        if not (math.isfinite(x) and lo <= x <= hi):
+            raise InputFileError(f"{where}: theta0_deg.{key} must be a number in [{lo:g}, {hi:g}], got {x:g}")
+        return x
 
-    return number("mean", -180.0, 180.0, True), number("prediction_sd", 0.0, 20.0, False)
+    from .bayesian import THETA0_SD_MAX_DEG  # the sd the default method takes
+
+    return number("mean", -180.0, 180.0, True), number("prediction_sd", 0.0, THETA0_SD_MAX_DEG, False)
 
 
 def theta0_statistics(fits: Iterable[Theta0Fit | float]):
