@@ -595,6 +595,16 @@ def test_theta0_as_a_calibration_gives_it_and_the_default_told_its_sd(tmp_path, 
         assert "theta0 error must be in" in err and err.count("\n") == 1
 
 
+def test_the_theta0_error_is_checked_by_one_function():
+    assert acc.check_theta0_error(0.5) == 0.5 and acc.check_theta0_error(np.float32(2)) == 2.0
+    assert acc.check_theta0_error(acc.MAX_THETA0_ERROR_DEG) == acc.MAX_THETA0_ERROR_DEG
+    for bad in (0, -0.1, math.nan, math.inf, acc.MAX_THETA0_ERROR_DEG * 1.01, True, "0.5", None):
+        with pytest.raises(NeedleShapeError, match="theta0 error must be in"):
+            acc.check_theta0_error(bad)
+        with pytest.raises(NeedleShapeError, match="theta0 error must be in"):
+            acc.theta0_guessed([], bad)
+
+
 def test_each_truths_guide_may_be_calibrated_from_its_own_images(tmp_path):
     # a user with a camera measures the guide (calibrate entry) on imaged insertions of the same set-up; the harness
     # does it per truth model on another seed's cases and tells the default what was found, only when significant

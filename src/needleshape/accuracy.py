@@ -100,7 +100,7 @@ from .rod import rot_x
 __all__ = [
     "Family", "FAMILIES", "TRUTH_MODELS", "families", "CaseTruth", "Case", "draw_cases", "draw_case",
     "lie_group", "interpolation", "constant_curvature", "CURRENT_METHODS", "available_methods", "MethodSummary",
-    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "theta0_guessed", "main",
+    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "theta0_guessed", "check_theta0_error", "main",
 ]
 
 #: Truth models: name -> one line.
@@ -1113,6 +1113,15 @@ ENTRY_CALIBRATION_IMAGE_NOISE_MM = 0.05
 MAX_THETA0_ERROR_DEG = 5.0
 
 
+def check_theta0_error(sd_deg) -> float:
+    """``sd_deg`` as a float if it is a theta0 error :func:`theta0_guessed` takes: in (0, MAX_THETA0_ERROR_DEG]
+    deg; else :class:`NeedleShapeError`."""
+    if isinstance(sd_deg, bool) or not (isinstance(sd_deg, (int, float, np.integer, np.floating))
+                                        and math.isfinite(sd_deg) and 0 < sd_deg <= MAX_THETA0_ERROR_DEG):
+        raise NeedleShapeError(f"the theta0 error must be in (0, {MAX_THETA0_ERROR_DEG:g}] deg, got {sd_deg!r}")
+    return float(sd_deg)
+
+
 def theta0_guessed(cases: Sequence[Case], sd_deg: float, seed: int = 0) -> list[Case]:
     """The cases with theta0 as a calibration of the set-up would give it: off by a N(0, sd_deg) draw each.
 
@@ -1121,8 +1130,7 @@ def theta0_guessed(cases: Sequence[Case], sd_deg: float, seed: int = 0) -> list[
     guessed theta0, the default is told its sd (``theta0_sd_deg``). The draw depends on (seed, family, truth
     model, index) only, so a case's guess is the same whatever else is evaluated.
     """
-    if not (isinstance(sd_deg, (int, float)) and math.isfinite(sd_deg) and 0 < sd_deg <= MAX_THETA0_ERROR_DEG):
-        raise NeedleShapeError(f"the theta0 error must be in (0, {MAX_THETA0_ERROR_DEG:g}] deg, got {sd_deg!r}")
+    sd_deg = check_theta0_error(sd_deg)
     fams, truths = list(FAMILIES), list(TRUTH_MODELS)
     out = []
     for c in cases:
@@ -1276,7 +1284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.entry_from_images is not None and (a.entry_from_images < 3 or a.entry_stiffness is not None):
             raise NeedleShapeError("--entry-from-images needs N >= 3 insertions, and no --entry-stiffness")
         if a.theta0_error is not None:
-            theta0_guessed([], a.theta0_error)  # its bounds, before any work
+            check_theta0_error(a.theta0_error)  # before any work
         if a.output is not None:
             _check_doc(a.output)  # refuse a file without the markers before minutes of drawing and evaluating
         options = {} if a.entry_stiffness is None else {"entry_stiffness_nmm_per_rad": a.entry_stiffness}
