@@ -90,6 +90,64 @@ def test_recovers_a_free_tip_on_a_held_shaft_exactly():
     np.testing.assert_allclose(res.curvature[:, 0], kappa * np.minimum(1.0, (L - res.s_mm) / lt), atol=1e-9)
 
 
+def _planar_tip(curvature, L, n=200_001):
+    """Tip (x, y, z) of a planar shaft in the yz plane bending towards -y with curvature(s) (1/mm), to ~1e-9 mm."""
+    s = np.linspace(0.0, L, n)
+    k = curvature(s)
+    th = np.concatenate([[0.0], np.cumsum(0.5 * (k[1:] + k[:-1]) * np.diff(s))])
+    f = np.stack([-np.sin(th), np.cos(th)])
+    y, z = np.sum(0.5 * (f[:, 1:] + f[:, :-1]) * np.diff(s), axis=1)
+    return np.array([0.0, y, z])
+
+
+def test_recovers_a_cantilever_under_a_tip_force_with_two_aas_read():
+    # early in an insertion two AAs are read; a needle held by springs bends there as a cantilever under the
+    # bevel's force, curvature k0 (1 - s/L): the tip force term alone is exact for it, and the default mixture,
+    # whose "loaded, tip force" regime lets the force be as large as the load, finds it where the loaded
+    # picture alone (a load much larger than the force) bends the unread base too much
+    n = example_needle()
+    L, k0 = 55.0, 0.0012
+    assert n.inserted(L).sum() == 2
+    prof = lambda p: k0 * (1 - p / L)  # noqa: E731
+    y = grating_average(lambda p: np.stack([prof(p), 0 * p], -1), n.aa_s_mm(L), L)
+    exact = _planar_tip(prof, L)
+    assert abs(exact[1] + k0 * L**2 / 3) < 0.01 * k0 * L**2  # the small-deflection closed form, k0 L^2 / 3
+    force_only = bz.Prior("force", arc_per_mm=0.0, force_per_mm=0.005, load_per_mm=0.0, residual_per_mm=0.0)
+    res = bz.bayesian_shape(n, y, L, prior=force_only, calibration_error=EXACT_CAL, noise_pm=0.0)
+    np.testing.assert_allclose(res.curvature[:, 0], prof(res.s_mm), atol=1e-9)
+    assert np.linalg.norm(res.tip_mm - exact) < 2e-3  # the rod's integration error at ds = 0.5 mm
+    mix = bz.bayesian_shape(n, y, L)
+    without = bz.bayesian_shape(n, y, L, prior=tuple(p for p in bz.DEFAULT_PRIOR if p.max_aas_read is None))
+    deflection = abs(exact[1])  # 1.2 mm
+    assert np.linalg.norm(mix.tip_mm - exact) < 0.08 * deflection  # 0.07 mm (the other regimes share the weight)
+    assert np.linalg.norm(without.tip_mm - exact) > 0.25 * deflection  # 0.41 mm
+    assert np.linalg.norm(mix.tip_mm - exact) < mix.tip_radius95_mm
+
+
+def test_a_regime_of_few_aas_is_used_only_when_as_few_are_read():
+    n = example_needle()
+    few = next(p for p in bz.DEFAULT_PRIOR if p.max_aas_read is not None)
+    assert few.max_aas_read == 2 and [p.name for p in bz.DEFAULT_PRIOR].count(few.name) == 1
+    three = np.array([[0.002, 0.0], [0.001, 0.0], [0.0005, 0.0]])
+    used = lambda y, L: bz._regime_log_evidence(n, y, L)[0]  # noqa: E731
+    assert few.name not in used(three, 90.0)
+    assert few.name in used(three, 55.0)  # the deepest AA is outside the tissue
+    lost = three.copy()
+    lost[0] = np.nan
+    assert few.name in used(lost, 90.0)  # a lost peak leaves two AAs read
+    only = replace(few, weight=1.0)
+    with pytest.raises(EstimationError, match="needs rotations or layers or fewer AAs read"):
+        bz.bayesian_shape(n, three, 90.0, prior=only)
+    assert np.isfinite(bz.bayesian_shape(n, three, 55.0, prior=only).tip_mm).all()
+    # the live stream keys its set-ups by the AAs read, so a lost peak switches the regime in and out
+    est = bz.BayesianEstimator(n)
+    for y in (three, lost, three):
+        np.testing.assert_allclose(est.update(y, 90.0).tip_mm, bz.bayesian_shape(n, y, 90.0).tip_mm, atol=1e-12)
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(EstimationError, match="max_aas_read"):
+            bz.Prior(max_aas_read=bad)
+
+
 @pytest.mark.parametrize("lt", [20.0, 60.0])
 def test_each_regime_has_its_own_free_tip_length(lt):
     # a free tip falling over lt mm is exact for the regime of that length, and the evidence of a
