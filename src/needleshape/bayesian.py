@@ -33,7 +33,8 @@ Model
     The prior is a mixture of regimes, each a physical picture of the shaft, weighed per sample by
     prior weight x evidence^(1/T) (:func:`default_prior`: :data:`DEFAULT_PRIOR` at :data:`EVIDENCE_TEMPERATURE`,
     and for a needle of four or more AAs the same regimes at other odds): a clamped shaft
-    under a tissue load (eq. 2), on an arc or not, a shaft on its arc, a shaft on the path its bevel cut
+    under a tissue load (eq. 2), on an arc or not, or, while at most two AAs are read, under a tip force as
+    well (``Prior.max_aas_read``), a shaft on its arc, a shaft on the path its bevel cut
     across rotations, a free tip on a shaft the tissue holds (over three lengths: firm to soft tissue),
     a path whose curvature changes at each layer boundary, and flexible profiles for what none of them
     explains. Their scales are relative to the largest curvature read
@@ -252,7 +253,8 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #: The regimes' scales, residuals and error-bar terms were set on the accuracy harness's training cases
 #: (seed 100) of truth models A-E; the weights and the temperature on its training cases (seeds 100 and 1)
 #: of truth models A-J but the 4-AA family (:data:`DEFAULT_PRIOR_4AA`), as prior odds on the tempered evidence
-#: (docs/accuracy.md, "What was tuned on what").
+#: (docs/accuracy.md, "What was tuned on what"); "loaded, tip force" came later (session 9, item 14 there):
+#: its odds alone, fitted on the cases of at most two AAs read, the others and T left as they were.
 #: A weight is not how common a picture is: a broad regime pays a large Occam factor in its evidence,
 #: which tempering sharpens, and its weight pays it back where the broad picture extrapolates best.
 #: ``error_bar_residual_per_mm`` is each regime's model-form error in the error bar.
