@@ -117,40 +117,35 @@ def test_recovers_a_cantilever_under_a_tip_force_with_two_aas_read():
     np.testing.assert_allclose(res.curvature[:, 0], prof(res.s_mm), atol=1e-9)
     assert np.linalg.norm(res.tip_mm - exact) < 2e-3  # the rod's integration error at ds = 0.5 mm
     mix = bz.bayesian_shape(n, y, L)
-    without = bz.bayesian_shape(n, y, L, prior=tuple(p for p in bz.DEFAULT_PRIOR if p.max_aas_inserted is None))
+    without = bz.bayesian_shape(n, y, L, prior=tuple(p for p in bz.DEFAULT_PRIOR if p.max_aas_read is None))
     deflection = abs(exact[1])  # 1.2 mm
     assert np.linalg.norm(mix.tip_mm - exact) < 0.08 * deflection  # 0.07 mm (the other regimes share the weight)
     assert np.linalg.norm(without.tip_mm - exact) > 0.25 * deflection  # 0.41 mm
     assert np.linalg.norm(mix.tip_mm - exact) < mix.tip_radius95_mm
 
 
-def test_a_regime_of_a_short_shaft_is_used_only_while_as_few_aas_are_inside():
+def test_a_regime_of_few_aas_is_used_only_when_as_few_are_read():
     n = example_needle()
-    few = next(p for p in bz.DEFAULT_PRIOR if p.max_aas_inserted is not None)
-    assert few.max_aas_inserted == 2 and [p.name for p in bz.DEFAULT_PRIOR].count(few.name) == 1
+    few = next(p for p in bz.DEFAULT_PRIOR if p.max_aas_read is not None)
+    assert few.max_aas_read == 2 and [p.name for p in bz.DEFAULT_PRIOR].count(few.name) == 1
     three = np.array([[0.002, 0.0], [0.001, 0.0], [0.0005, 0.0]])
     used = lambda y, L: bz._regime_log_evidence(n, y, L)[0]  # noqa: E731
     assert few.name not in used(three, 90.0)
     assert few.name in used(three, 55.0)  # the deepest AA is outside the tissue
-    # a lost peak leaves two AAs read, but the shaft is as long as before: the regime stays out
-    # (with the deepest AA lost at 90 mm it bent C's, D's and J's held shafts 2-4x further off)
     lost = three.copy()
     lost[0] = np.nan
-    assert few.name not in used(lost, 90.0)
-    short_lost = three.copy()
-    short_lost[1] = np.nan
-    assert few.name in used(short_lost, 55.0)  # one AA read of two inside
+    assert few.name in used(lost, 90.0)  # a lost peak leaves two AAs read
     only = replace(few, weight=1.0)
-    with pytest.raises(EstimationError, match="needs rotations or layers or fewer AAs inserted"):
+    with pytest.raises(EstimationError, match="needs rotations or layers or fewer AAs read"):
         bz.bayesian_shape(n, three, 90.0, prior=only)
     assert np.isfinite(bz.bayesian_shape(n, three, 55.0, prior=only).tip_mm).all()
-    # the live stream keys its set-ups by depth and AAs read: the regime follows the depth
+    # the live stream keys its set-ups by the AAs read, so a lost peak switches the regime in and out
     est = bz.BayesianEstimator(n)
-    for y, L in ((three, 90.0), (three, 55.0), (lost, 90.0), (short_lost, 55.0), (three, 90.0)):
-        np.testing.assert_allclose(est.update(y, L).tip_mm, bz.bayesian_shape(n, y, L).tip_mm, atol=1e-12)
+    for y in (three, lost, three):
+        np.testing.assert_allclose(est.update(y, 90.0).tip_mm, bz.bayesian_shape(n, y, 90.0).tip_mm, atol=1e-12)
     for bad in (0, -1, 1.5, True, "2"):
-        with pytest.raises(EstimationError, match="max_aas_inserted"):
-            bz.Prior(max_aas_inserted=bad)
+        with pytest.raises(EstimationError, match="max_aas_read"):
+            bz.Prior(max_aas_read=bad)
 
 
 @pytest.mark.parametrize("lt", [20.0, 60.0])

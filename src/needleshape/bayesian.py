@@ -33,8 +33,8 @@ Model
     The prior is a mixture of regimes, each a physical picture of the shaft, weighed per sample by
     prior weight x evidence^(1/T) (:func:`default_prior`: :data:`DEFAULT_PRIOR` at :data:`EVIDENCE_TEMPERATURE`,
     and for a needle of four or more AAs the same regimes at other odds): a clamped shaft
-    under a tissue load (eq. 2), on an arc or not, or, while at most two AAs are inside the tissue, under a
-    tip force as well (``Prior.max_aas_inserted``), a shaft on its arc, a shaft on the path its bevel cut
+    under a tissue load (eq. 2), on an arc or not, or, while at most two AAs are read, under a tip force as
+    well (``Prior.max_aas_read``), a shaft on its arc, a shaft on the path its bevel cut
     across rotations, a free tip on a shaft the tissue holds (over three lengths: firm to soft tissue),
     a path whose curvature changes at each layer boundary, and flexible profiles for what none of them
     explains. Their scales are relative to the largest curvature read
@@ -156,12 +156,11 @@ class Prior:
         model-form error, which is larger where the regime is only an approximation.
     needs_layers : bool
         The regime is used only when a tissue layer boundary lies along the inserted shaft.
-    max_aas_inserted : int or None
-        The regime is used only while at most this many AAs are inside the tissue (a short shaft; a
-        lost peak does not make the shaft shorter); None: always. A shaft held by springs bends early
-        in its insertion as a cantilever under the bevel's force, and two readings tell that from a
-        distributed load only by the ratio of two numbers; deeper, the narrow loaded picture
-        extrapolates better (docs/accuracy.md, "What was tuned on what").
+    max_aas_read : int or None
+        The regime is used only when at most this many AAs are read (inside the tissue, peaks not
+        lost); None: always. Two readings leave a tip force and a distributed load apart only in the
+        ratio of two numbers, and a broad picture there extrapolates better than the narrow loaded
+        one; from three on, the narrow picture does (docs/accuracy.md, "What was tuned on what").
     error_bar_turned_base : float
         For a regime that does not follow the rotations: the error bar's std of the curvature of
         the turned, uninstrumented base (the shaft cut before the last rotation, short of the
@@ -196,7 +195,7 @@ class Prior:
     weight: float = 1.0
     needs_rotations: bool = False
     needs_layers: bool = False
-    max_aas_inserted: int | None = None
+    max_aas_read: int | None = None
     relative: bool = False
     error_bar_residual_per_mm: float | None = None
     error_bar_turned_base: float = 0.0
@@ -223,9 +222,9 @@ class Prior:
                 raise EstimationError(f"prior: free_tip_length_mm must be a finite number > 0 or None, got {v!r}")
         if not self.weight > 0:
             raise EstimationError(f"prior: weight must be > 0, got {self.weight!r}")
-        v = self.max_aas_inserted
+        v = self.max_aas_read
         if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-            raise EstimationError(f"prior: max_aas_inserted must be an integer >= 1 or None, got {v!r}")
+            raise EstimationError(f"prior: max_aas_read must be an integer >= 1 or None, got {v!r}")
         if not (isinstance(self.n_residual, int) and 0 <= self.n_residual <= 64):
             raise EstimationError(f"prior: n_residual must be an integer in [0, 64], got {self.n_residual!r}")
 
@@ -237,9 +236,8 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #:
 #: - loaded: a shaft clamped in the guide and loaded by the tissue, eq. 2's (1 - s/L)^2 per segment;
 #: - loaded arc: the same on an arc of its own size (a loaded shaft in a channel);
-#: - loaded, tip force: the same with a tip force (1 - s/L) as free as the load, only while at most two AAs
-#:   are inside the tissue (a needle held by springs bends early in its insertion as a cantilever under the
-#:   bevel's force);
+#: - loaded, tip force: the same with a tip force (1 - s/L) as free as the load, only with at most two AAs
+#:   read (a virtual-springs needle early in its insertion bends as a cantilever under the bevel's force);
 #: - arc: the shaft on one arc (constant in the FBGs' frame, a curvature of each layer's own);
 #: - exact arc: one arc and hardly anything else (constant curvature, as the shaft on its cut path is), but
 #:   each layer's own (the arc's segment terms: a layer the AAs do not reach may bend otherwise);
@@ -256,7 +254,7 @@ _SHAPE = dict(perpendicular=0.25, residual_per_mm=0.059, residual_length_mm=7.0,
 #: (seed 100) of truth models A-E; the weights and the temperature on its training cases (seeds 100 and 1)
 #: of truth models A-J but the 4-AA family (:data:`DEFAULT_PRIOR_4AA`), as prior odds on the tempered evidence
 #: (docs/accuracy.md, "What was tuned on what"); "loaded, tip force" came later (session 9, item 14 there):
-#: its odds alone, fitted on the cases of at most two AAs inside, the others and T left as they were.
+#: its odds alone, fitted on the cases of at most two AAs read, the others and T left as they were.
 #: A weight is not how common a picture is: a broad regime pays a large Occam factor in its evidence,
 #: which tempering sharpens, and its weight pays it back where the broad picture extrapolates best.
 #: ``error_bar_residual_per_mm`` is each regime's model-form error in the error bar.
@@ -274,7 +272,7 @@ _FREE = dict(arc_per_mm=1.5, force_per_mm=1.5, load_per_mm=1.5, perpendicular=0.
 DEFAULT_PRIOR: tuple[Prior, ...] = (
     Prior("loaded", weight=1.0, **_LOADED),
     Prior("loaded arc", weight=0.148, **{**_LOADED, "arc_per_mm": 0.56}),
-    Prior("loaded, tip force", weight=4.3, max_aas_inserted=2, **{**_LOADED, "force_per_mm": 1.8}),
+    Prior("loaded, tip force", weight=4.3, max_aas_read=2, **{**_LOADED, "force_per_mm": 1.8}),
     Prior("arc", weight=0.175, **_ARC),
     Prior("exact arc", weight=0.11, **{**_ARC, "force_per_mm": 0.002, "load_per_mm": 0.02, "residual_per_mm": 0.02}),
     Prior("cut path", arc_per_mm=0.0, cut_arc_per_mm=0.56, segment_arc_per_mm=0.078, force_per_mm=0.03,
@@ -305,7 +303,7 @@ EVIDENCE_TEMPERATURE = 0.513
 #: milder and the evidence plain (T = 1). Set on the training cases (seeds 100 and 1) of the 4-AA family of
 #: truths A-J; each truth left out in turn kept its 4-AA row within 1.08x of the best older method
 #: (docs/accuracy.md). Regimes the family never uses (rotations, layers) keep the 3-AA odds, and so does "loaded,
-#: tip force" (added later: on the 4-AA cases with at most two AAs inside it helped at every odds tried, 0.1-30).
+#: tip force" (added later: on the 4-AA cases with at most two AAs read it helped at every odds tried, 0.1-30).
 _WEIGHTS_4AA = {"loaded": 1.0, "loaded arc": 1.07, "arc": 0.251, "exact arc": 4.57, "free tip": 0.0253,
                 "free tip, 45 mm": 1.38e-3, "free tip, soft tissue": 0.159, "exact free tip, soft tissue": 3.94e-6,
                 "free": 348.0, "free, small residual": 96.2}
@@ -528,10 +526,10 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
     if not (math.isfinite(ds_mm) and ds_mm > 0):
         raise EstimationError(f"integration step must be > 0 mm, got {ds_mm}")
     edges = _segment_edges(depth_mm, tissue, rotations, theta0_deg)
-    prior = _regimes_used(prior, needle, depth_mm, tissue, rotations, theta0_deg)
+    prior = _regimes_used(prior, depth_mm, tissue, rotations, theta0_deg, aa.size)
     if not prior:
-        raise EstimationError("prior: every regime needs rotations or layers or fewer AAs inserted, and the "
-                              "insertion has none of them")
+        raise EstimationError("prior: every regime needs rotations or layers or fewer AAs read, and the insertion "
+                              "has none of them")
     basis = _Basis(float(depth_mm), edges, rotations, max(p.n_residual for p in prior),
                    tuple(sorted({p.tip_length_mm for p in prior})))
     grid = rod.make_grid(depth_mm, ds_mm, basis)
@@ -570,14 +568,13 @@ def _make_setup(needle, depth_mm: float, aa: np.ndarray, aa_s: np.ndarray, w: np
                   np.array([p.error_bar_physical**2 for p in prior]), 1.0 / float(temperature))
 
 
-def _regimes_used(prior: tuple, needle, depth_mm: float, tissue, rotations, theta0_deg: float) -> tuple:
+def _regimes_used(prior: tuple, depth_mm: float, tissue, rotations, theta0_deg: float, n_read: int) -> tuple:
     """The regimes of ``prior`` this insertion uses: those that need rotations or layers only when it has them,
-    those of a short shaft only while as few AAs are inside the tissue."""
+    those of few AAs only when ``n_read`` is as few."""
     rotated = rotations is not None and len(rotations) > 0
     layered = _segment_edges(depth_mm, tissue, None, theta0_deg).size > 2
-    inside = int(np.count_nonzero(needle.inserted(depth_mm)))
     return tuple(p for p in prior if (rotated or not p.needs_rotations) and (layered or not p.needs_layers)
-                 and (p.max_aas_inserted is None or inside <= p.max_aas_inserted))
+                 and (p.max_aas_read is None or n_read <= p.max_aas_read))
 
 
 def _regime_log_evidence(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, tissue=None,
@@ -594,7 +591,7 @@ def _regime_log_evidence(needle, curvatures, depth_mm: float, *, theta0_deg: flo
     post = _posterior(y, setup.noise_cov, setup.inv_w, _calibration_vector(_calibration_error(needle, None)),
                       setup.apa_phys, setup.apa_res, setup.pa_phys, setup.pa_res, setup.res_floor2, setup.res_rel2,
                       np.zeros_like(setup.log_w), setup.rel, 1.0)
-    names = [p.name for p in _regimes_used(prior, needle, depth_mm, tissue, rotations, theta0_deg)]
+    names = [p.name for p in _regimes_used(prior, depth_mm, tissue, rotations, theta0_deg, idx.size)]
     return names, np.log(np.maximum(post[2], 1e-300))
 
 
