@@ -134,7 +134,7 @@ def test_a_regime_of_few_aas_is_used_only_when_as_few_are_read():
     assert few.name in used(three, 55.0)  # the deepest AA is outside the tissue
     lost = three.copy()
     lost[0] = np.nan
-    assert few.name in used(lost, 90.0)  # a lost peak leaves two AAs read
+    assert few.name in used(lost, 90.0)  # a lost peak leaves two AAs read (see the next test for why)
     only = replace(few, weight=1.0)
     with pytest.raises(EstimationError, match="needs rotations or layers or fewer AAs read"):
         bz.bayesian_shape(n, three, 90.0, prior=only)
@@ -146,6 +146,26 @@ def test_a_regime_of_few_aas_is_used_only_when_as_few_are_read():
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(EstimationError, match="max_aas_read"):
             bz.Prior(max_aas_read=bad)
+
+
+def test_with_the_deepest_peak_lost_the_bar_holds_because_the_short_shaft_regime_comes_in():
+    # two readings 11 and 26 mm from the tip of a 90 mm shaft pin the unread 64 mm of base no better than a
+    # short shaft's: gated on the AAs read, the broad tip-force regime comes in and the bar widens to hold the
+    # tip; gated on the AAs inside, the narrow loaded picture kept the bar at the error's size and missed
+    # (truth model I, fibrous tissue loaded out of the bevel's plane, seed 3: 12 and 0 of 12)
+    from needleshape import accuracy as acc
+
+    without = tuple(p for p in bz.DEFAULT_PRIOR if p.max_aas_read is None)
+    held = {"default": 0, "without": 0}
+    for i in range(12):
+        c = acc.draw_case("paper-90", "I", i, seed=3)
+        y = np.array(c.curvatures, dtype=float)
+        y[0] = np.nan  # AA 1, 70 mm from the tip
+        for name, prior in (("default", None), ("without", without)):
+            r = bz.bayesian_shape(c.needle, y, c.depth_mm, theta0_deg=c.theta0_deg, prior=prior)
+            assert "AA 1 left out" in r.message
+            held[name] += int(np.linalg.norm(r.tip_mm - c.truth.tip_mm) <= r.tip_radius95_mm)
+    assert held["default"] >= 11 and held["without"] <= 3
 
 
 @pytest.mark.parametrize("lt", [20.0, 60.0])
