@@ -595,6 +595,39 @@ def test_theta0_as_a_calibration_gives_it_and_the_default_told_its_sd(tmp_path, 
         assert "theta0 error must be in" in err and err.count("\n") == 1
 
 
+def test_a_lost_peak_is_one_aa_inside_the_tissue_read_as_nan(tmp_path):
+    # --lose-peak: of each case with two or more AAs inside, one of them at random reads NaN (wavelengths and
+    # curvature); a case with one AA inside keeps it; the draw depends on the case alone
+    cases = [acc.draw_case("depth-sweep", "A", i, seed=5) for i in range(12)]
+    lost = acc.peak_lost(cases, seed=5)
+    assert [c.label for c in lost] == [c.label for c in cases]
+    for c, d in zip(cases, lost):
+        inside = c.needle.inserted(c.depth_mm)
+        nan_rows = np.isnan(d.curvatures).all(axis=1)
+        assert np.isnan(d.curvatures).any(axis=1).tolist() == nan_rows.tolist()
+        if inside.sum() < 2:
+            assert not nan_rows.any() and np.array_equal(d.curvatures, c.curvatures)
+            continue
+        assert nan_rows.sum() == 1 and inside[nan_rows].all()
+        assert np.isnan(d.wavelengths_nm[:, nan_rows]).all() and np.isfinite(d.wavelengths_nm[:, ~nan_rows]).all()
+        np.testing.assert_array_equal(d.curvatures[~nan_rows], c.curvatures[~nan_rows])
+        assert np.isfinite(c.curvatures).all()  # the case given is not changed
+    assert sum(np.isnan(d.curvatures).any() for d in lost) >= 8
+    again = acc.peak_lost(cases[4:], seed=5)
+    assert all(np.array_equal(a.curvatures, b.curvatures, equal_nan=True) for a, b in zip(again, lost[4:]))
+    # every method reads the rest; the default says which AA it left out
+    methods, _ = acc.available_methods()
+    d = next(d for d in lost if np.isnan(d.curvatures).any())
+    for name, m in methods.items():
+        assert np.isfinite(np.asarray(m(d).positions_mm)).all(), name
+    assert "left out (lost peak)" in methods["bayesian"](d).message
+    out = tmp_path / "t.md"
+    assert acc.main(["-o", str(out), "--n", "2", "--families", "paper-90", "--truth", "A", "--quiet", "--lose-peak",
+                     "--cache", str(tmp_path / "c")]) == 0
+    text = out.read_text()
+    assert "--lose-peak" in text and "one peak lost per case" in text
+
+
 def test_the_theta0_error_is_checked_by_one_function():
     assert acc.check_theta0_error(0.5) == 0.5 and acc.check_theta0_error(np.float32(2)) == 2.0
     assert acc.check_theta0_error(acc.MAX_THETA0_ERROR_DEG) == acc.MAX_THETA0_ERROR_DEG

@@ -100,7 +100,7 @@ from .rod import rot_x
 __all__ = [
     "Family", "FAMILIES", "TRUTH_MODELS", "families", "CaseTruth", "Case", "draw_cases", "draw_case",
     "lie_group", "interpolation", "constant_curvature", "CURRENT_METHODS", "available_methods", "MethodSummary",
-    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "theta0_guessed", "check_theta0_error", "main",
+    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "theta0_guessed", "check_theta0_error", "peak_lost", "main",
 ]
 
 #: Truth models: name -> one line.
@@ -1139,6 +1139,29 @@ def theta0_guessed(cases: Sequence[Case], sd_deg: float, seed: int = 0) -> list[
     return out
 
 
+def peak_lost(cases: Sequence[Case], seed: int = 0) -> list[Case]:
+    """The cases with one AA's peak lost, as an interrogator loses a peak (its reading NaN).
+
+    Of each case with two or more AAs inside the tissue, one of those AAs at random (its wavelengths and
+    curvature NaN); a case with one AA inside is left as it is (nothing would be left to read). The draw
+    depends on (seed, family, truth model, index) only, as :func:`theta0_guessed`'s.
+    """
+    fams, truths = list(FAMILIES), list(TRUTH_MODELS)
+    out = []
+    for c in cases:
+        inside = np.flatnonzero(c.needle.inserted(c.depth_mm))
+        if inside.size < 2:
+            out.append(c)
+            continue
+        rng = np.random.default_rng([seed, 7919, fams.index(c.family), truths.index(c.truth_model), c.index])
+        aa = int(rng.choice(inside))
+        kappa, wl = np.array(c.curvatures, dtype=float), np.array(c.wavelengths_nm, dtype=float)
+        kappa[aa] = np.nan
+        wl[:, aa] = np.nan
+        out.append(replace(c, curvatures=kappa, wavelengths_nm=wl))
+    return out
+
+
 def calibrated_entry(cases: Sequence[Case], seed: int = 0):
     """The guide's stiffness as a user would measure it: :func:`needleshape.entry.fit_entry_stiffness` on the
     default method's rigid-hold shapes of ``cases`` against their truth seen as an image would see it
@@ -1175,7 +1198,7 @@ def _entry_found(fit) -> str:
 def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float,
             calibration: str = "jig", entry_stiffness: float | None = None, entry_sd: float | None = None,
             entry_fits: Mapping[str, object] | None = None, entry_images: int | None = None,
-            theta0_error: float | None = None) -> str:
+            theta0_error: float | None = None, lose_peak: bool = False) -> str:
     truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
     only = "" if truths == list(TRUTH_MODELS) else " --truth " + " ".join(truths)
     families = list(dict.fromkeys(ev.families))
@@ -1201,12 +1224,18 @@ def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: flo
         only += f" --theta0-error {theta0_error:g}"
         theta0_text = (f"theta0 off by a N(0, {theta0_error:g} deg) draw per case, the same for every method "
                        f"(the default told that sd: theta0_sd_deg)")
+    lost_text = ""
+    if lose_peak:
+        only += " --lose-peak"
+        lost_text = (", one peak lost per case (an AA inside the tissue at random, its reading NaN, when two or "
+                     "more are inside)")
     cal_text = {"jig": f"{CALIBRATION} calibration error", "jig-aligned": "jig calibration error with an aligned holder",
                 "exact": "exact calibration"}[calibration]
     lines = [_START, "",
              f"Mean tip error [mm] (3D distance to the true tip), {n} cases per family and truth model, seed {seed}, "
              f"{cal_text}, {NOISE_PM:g} pm noise unless the family says otherwise, "
-             f"{GRATING_LENGTH_MM:g} mm gratings, one interrogator sample per case, {theta0_text}. Bold: the lowest "
+             f"{GRATING_LENGTH_MM:g} mm gratings, one interrogator sample per case{lost_text}, {theta0_text}. Bold: "
+             "the lowest "
              "in the row." + told
              + (f" \"{default} / best other\": the default's mean over the lowest mean of the other methods." if default else ""),
              "", accuracy_table(ev, default),
@@ -1269,6 +1298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--theta0-error", type=float, metavar="DEG",
                    help="give every method theta0 off by a N(0, DEG) draw per case, as calibration insertions would, "
                         "and tell the methods that take it that sd (default: the true theta0)")
+    p.add_argument("--lose-peak", action="store_true",
+                   help="lose one peak per case (an AA inside the tissue at random, when two or more are inside), "
+                        "as an interrogator does")
     p.add_argument("--cache", type=Path, help=f"cache folder of drawn cases (default ${CACHE_ENV}, else "
                    "~/.cache/needleshape/accuracy)")
     p.add_argument("--quiet", action="store_true")
@@ -1322,9 +1354,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         t_draw = time.perf_counter() - t0
         if a.theta0_error is not None:
             cases = theta0_guessed(cases, a.theta0_error, a.seed)
+        if a.lose_peak:
+            cases = peak_lost(cases, a.seed)
         ev = evaluate(methods, cases, progress=log)
         report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw, a.calibration, a.entry_stiffness,
-                         a.entry_stiffness_sd, fits, a.entry_from_images, a.theta0_error)
+                         a.entry_stiffness_sd, fits, a.entry_from_images, a.theta0_error, a.lose_peak)
         if a.output is None:
             sys.stdout.write(report)
         else:
