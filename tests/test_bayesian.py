@@ -281,6 +281,28 @@ def test_default_prior_follows_the_needles_layout(monkeypatch):
     monkeypatch.setattr(bz, "EVIDENCE_TEMPERATURE", bz.EVIDENCE_TEMPERATURE_4AA)
     explicit = bz.bayesian_shape(four, y, 120.0, prior=bz.DEFAULT_PRIOR_4AA)
     assert np.array_equal(explicit.positions_mm, default.positions_mm)
+    monkeypatch.undo()
+    # three AAs with one inside not read (a lost peak, or weight 0): the lost-peak odds at their own T, per sample
+    assert bz.default_prior(three, peak_lost=True) == (bz.DEFAULT_PRIOR_LOST, bz.EVIDENCE_TEMPERATURE_LOST)
+    assert bz.default_prior(four, peak_lost=True) == (bz.DEFAULT_PRIOR_4AA, bz.EVIDENCE_TEMPERATURE_4AA)
+    assert [p.name for p in bz.DEFAULT_PRIOR_LOST] == [p.name for p in bz.DEFAULT_PRIOR]
+    y3 = np.array([[0.0012, 0.0001], [0.0009, 0.0], [0.0005, -0.0001]])
+    lost = y3.copy()
+    lost[0] = np.nan
+    default = bz.bayesian_shape(three, lost, 90.0)
+    by_weight = bz.bayesian_shape(three, y3, 90.0, weights=[0.0, 1.0, 1.0])
+    assert np.array_equal(default.positions_mm, by_weight.positions_mm)
+    est = bz.BayesianEstimator(three)
+    for yy in (y3, lost, y3):
+        np.testing.assert_array_equal(est.update(yy, 90.0).positions_mm, bz.bayesian_shape(three, yy, 90.0).positions_mm)
+    as_read = bz.bayesian_shape(three, lost, 90.0, prior=bz.DEFAULT_PRIOR)
+    assert np.linalg.norm(as_read.tip_mm - default.tip_mm) > 1e-3
+    # nothing lost at 55 mm (two AAs inside, two read): the usual odds
+    np.testing.assert_array_equal(bz.bayesian_shape(three, y3, 55.0).positions_mm,
+                                  bz.bayesian_shape(three, y3, 55.0, prior=bz.DEFAULT_PRIOR).positions_mm)
+    monkeypatch.setattr(bz, "EVIDENCE_TEMPERATURE", bz.EVIDENCE_TEMPERATURE_LOST)
+    explicit = bz.bayesian_shape(three, lost, 90.0, prior=bz.DEFAULT_PRIOR_LOST)
+    assert np.array_equal(explicit.positions_mm, default.positions_mm)
 
 
 def test_four_aa_odds_follow_a_held_tip_and_keep_the_loaded_shaft():

@@ -91,3 +91,25 @@ def test_fuzz_a_cached_file_is_refused_in_one_line(tune, tmp_path_factory, data)
     with pytest.raises(SystemExit) as exc:
         tune.main(["fit", str(path)])
     assert exc.value.code == 2
+
+
+def test_lost_peak_odds_are_tuned_on_the_kernels_tip_with_a_peak_lost(tune, tmp_path):
+    # cache --lose-peak keeps the cases that lose a peak; the mixture at the lost-peak odds and T is the default's
+    # tip on those readings (the kernel picks DEFAULT_PRIOR_LOST when an AA inside is not read)
+    out = tmp_path / "l7.npz"
+    tune.main(["cache", "--seed", "7", "--n", "3", "--truths", "AB", "--families", "paper-90", "depth-sweep",
+               "--lose-peak", "-o", str(out)])
+    names = [p.name for p in bz.DEFAULT_PRIOR_LOST]
+    cases = tune.Cases([str(out)], names, lambda t, f, n_aa: n_aa < 4)
+    offline = cases.errors(np.log([p.weight for p in bz.DEFAULT_PRIOR_LOST]), bz.EVIDENCE_TEMPERATURE_LOST)
+    kernel = []
+    for truth in "AB":
+        for fam in ("paper-90", "depth-sweep"):
+            for c in acc.peak_lost(acc.draw_cases(fam, truth, 3, 7), 7):
+                if not np.isnan(c.curvatures).any():
+                    continue  # one AA inside: nothing to lose
+                r = bz.bayesian_shape(c.needle, c.curvatures, c.depth_mm, theta0_deg=c.theta0_deg, noise_pm=c.noise_pm)
+                assert "left out (lost peak)" in r.message
+                kernel.append(np.linalg.norm(r.tip_mm - c.truth.tip_mm))
+    assert len(cases) == len(kernel) >= 8
+    assert np.allclose(np.sort(offline), np.sort(kernel), atol=2e-3)

@@ -13,6 +13,9 @@ are cached, odds and T can be fitted in seconds instead of re-running the kernel
     # fit the 3-AA odds on seeds 100 and 1 and score them on seed 0 (the 4-AA family has its own odds)
     python tools/tune_odds.py fit s100.npz s1.npz --test s0.npz
     python tools/tune_odds.py fit s100.npz s1.npz --test s0.npz --layout 4
+    # the odds with a peak lost (DEFAULT_PRIOR_LOST): the same on caches of --lose-peak cases
+    python tools/tune_odds.py cache --seed 100 --lose-peak -o l100.npz   # and seeds 1, 0
+    python tools/tune_odds.py fit l100.npz l1.npz --test l0.npz
     # each truth left out of the fit in turn, scored on its seed-0 cases: what an unseen tissue may expect
     python tools/tune_odds.py loto s100.npz s1.npz --test s0.npz
 
@@ -48,7 +51,10 @@ def cache(args) -> None:
     t0 = time.time()
     for truth in args.truths:
         for family in args.families:
-            for case in acc.draw_cases(family, truth, args.n, args.seed, cache_dir=args.cache):
+            cases = acc.draw_cases(family, truth, args.n, args.seed, cache_dir=args.cache)
+            if args.lose_peak:  # only the cases that lose one: their odds are DEFAULT_PRIOR_LOST's
+                cases = [c for c in acc.peak_lost(cases, args.seed) if np.isnan(c.curvatures).any()]
+            for case in cases:
                 kw = dict(theta0_deg=case.theta0_deg, tissue=case.tissue, rotations=case.rotations,
                           noise_pm=case.noise_pm)
                 used, ev = bz._regime_log_evidence(case.needle, case.curvatures, case.depth_mm, **kw)
@@ -195,6 +201,8 @@ def main(argv=None) -> None:
     c.add_argument("--truths", default="ABCDEFGHIJ")
     c.add_argument("--families", nargs="+", default=list(acc.FAMILIES))
     c.add_argument("--cache", default=None, help="the harness's case cache (default: its own)")
+    c.add_argument("--lose-peak", action="store_true",
+                   help="one peak lost per case (accuracy.peak_lost), only the cases that lose one")
     c.add_argument("-o", "--output", required=True)
     for name, help_ in (("fit", "fit the odds and T"), ("loto", "leave each truth out of the fit in turn")):
         p = sub.add_parser(name, help=help_)

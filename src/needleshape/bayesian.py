@@ -86,8 +86,8 @@ from .errors import EstimationError
 from .estimate import ShapeResult, _new_result, select_aas
 from .needle import CalibrationError
 
-__all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_PRIOR_4AA", "DEFAULT_CALIBRATION_ERROR",
-           "GRATING_LENGTH_MM", "NOISE_PM", "THETA0_SD_MAX_DEG", "default_prior", "bayesian_shape", "BayesianEstimator",
+__all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_PRIOR_4AA", "DEFAULT_PRIOR_LOST",
+           "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM", "NOISE_PM", "THETA0_SD_MAX_DEG", "default_prior", "bayesian_shape", "BayesianEstimator",
            "check_theta0_sd"]
 
 #: ``ShapeResult.message`` of a shape with nothing to report (a closed form always "converges").
@@ -311,19 +311,42 @@ DEFAULT_PRIOR_4AA: tuple[Prior, ...] = tuple(replace(p, weight=_WEIGHTS_4AA.get(
                                              for p in DEFAULT_PRIOR)
 #: T of :data:`DEFAULT_PRIOR_4AA` (1: plain Bayes).
 EVIDENCE_TEMPERATURE_4AA = 1.0
+#: The regimes' odds for a needle of three AAs when an AA inside the tissue is not read (a lost peak, or weight
+#: 0). The odds pay back what the readings cannot tell apart, and two readings leave other things untold than
+#: three: which picture extrapolates over the stretch the lost AA read. With the 3-AA odds a lost peak put the
+#: default at 0.67-1.65x the best older method per truth (docs/accuracy.md, item 15); these odds, with their
+#: own T, were set by ``tools/tune_odds.py`` on the training seeds' cases with a peak lost (``cache
+#: --lose-peak``), as the 3-AA ones on all the cases.
+_WEIGHTS_LOST = {"loaded": 1.0, "loaded arc": 0.00355, "loaded, tip force": 0.0979, "arc": 0.0881, "exact arc": 4.23,
+                 "cut path": 1.02e-05, "cut path, free tip": 0.000108, "free tip": 0.762, "free tip, 45 mm": 0.0711,
+                 "free tip, soft tissue": 0.00187, "exact free tip, soft tissue": 0.000421, "layered path": 0.0219,
+                 "free": 0.0058, "free, small residual": 0.83}
+DEFAULT_PRIOR_LOST: tuple[Prior, ...] = tuple(replace(p, weight=_WEIGHTS_LOST[p.name]) for p in DEFAULT_PRIOR)
+#: T of :data:`DEFAULT_PRIOR_LOST`.
+EVIDENCE_TEMPERATURE_LOST = 0.734
 
 
-def default_prior(needle) -> tuple[tuple[Prior, ...], float]:
+def default_prior(needle, peak_lost: bool = False) -> tuple[tuple[Prior, ...], float]:
     """The default mixture for ``needle`` and its evidence temperature T.
 
     :data:`DEFAULT_PRIOR` at :data:`EVIDENCE_TEMPERATURE`, or for a needle of four or more AAs
     :data:`DEFAULT_PRIOR_4AA` at :data:`EVIDENCE_TEMPERATURE_4AA` (the odds depend on where the AAs read the
-    shaft: see there). A prior given explicitly to :func:`bayesian_shape` is weighed at
-    :data:`EVIDENCE_TEMPERATURE`.
+    shaft: see there); for three AAs with ``peak_lost`` (an AA inside the tissue not read: a lost peak or
+    weight 0) :data:`DEFAULT_PRIOR_LOST` at :data:`EVIDENCE_TEMPERATURE_LOST`. A prior given explicitly to
+    :func:`bayesian_shape` is weighed at :data:`EVIDENCE_TEMPERATURE`.
     """
     if needle.n_aa >= 4:
         return DEFAULT_PRIOR_4AA, EVIDENCE_TEMPERATURE_4AA
+    if peak_lost:
+        return DEFAULT_PRIOR_LOST, EVIDENCE_TEMPERATURE_LOST
     return DEFAULT_PRIOR, EVIDENCE_TEMPERATURE
+
+
+def _resolved(needle, prior, temperature, depth_mm: float, idx: np.ndarray) -> tuple[tuple, float]:
+    """``prior`` and T as given, or (None) the default for these readings: whether an AA inside is not read."""
+    if prior is not None:
+        return prior, temperature
+    return default_prior(needle, peak_lost=idx.size < int(np.count_nonzero(needle.inserted(depth_mm))))
 
 
 #: The measurement model's calibration error when neither the caller nor the needle file states one:
@@ -1064,13 +1087,12 @@ def _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error
         raise EstimationError(f"noise_pm must be a finite number >= 0, got {noise_pm!r}")
     if not (isinstance(grating_length_mm, (int, float)) and math.isfinite(grating_length_mm) and grating_length_mm >= 0):
         raise EstimationError(f"grating_length_mm must be a finite number >= 0, got {grating_length_mm!r}")
-    if prior is None:
-        prior, temperature = default_prior(needle)
-    else:
+    temperature = None  # None: the default's, chosen per sample by _resolved
+    if prior is not None:
         prior = (prior,) if isinstance(prior, Prior) else tuple(prior) if isinstance(prior, (tuple, list)) else None
         temperature = EVIDENCE_TEMPERATURE
-    if not prior or not all(isinstance(p, Prior) for p in prior):
-        raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture), or None")
+        if not prior or not all(isinstance(p, Prior) for p in prior):
+            raise EstimationError("prior must be a bayesian.Prior or a non-empty sequence of them (a mixture), or None")
     k = entry_stiffness_nmm_per_rad
     if isinstance(k, bool) or not isinstance(k, (int, float)) or not k > 0 or math.isnan(k):
         raise EstimationError(f"entry_stiffness_nmm_per_rad must be a number > 0 (inf: a rigid hold), got {k!r}")
@@ -1179,6 +1201,7 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
                                                           entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad,
                                                           theta0_sd_deg)
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
+    prior, temperature = _resolved(needle, prior, temperature, depth_mm, idx)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
                         rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm,
                         temperature=temperature)
@@ -1222,7 +1245,9 @@ class BayesianEstimator:
         key = (depth_key, idx.tobytes())
         setup = self._setups.get(key)
         if setup is None:
-            setup = _make_setup(self.needle, depth_mm, idx, s, w, **self._kw)
+            prior, temperature = _resolved(self.needle, self._kw["prior"], self._kw["temperature"], depth_mm, idx)
+            setup = _make_setup(self.needle, depth_mm, idx, s, w, **{**self._kw, "prior": prior,
+                                                                     "temperature": temperature})
             self._setups[key] = setup
             if len(self._setups) > self._cache_size:
                 self._setups.popitem(last=False)
