@@ -87,8 +87,8 @@ from .estimate import ShapeResult, _new_result, select_aas
 from .needle import CalibrationError
 
 __all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_PRIOR_4AA", "DEFAULT_PRIOR_LOST",
-           "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM", "NOISE_PM", "THETA0_SD_MAX_DEG", "default_prior", "bayesian_shape", "BayesianEstimator",
-           "check_theta0_sd"]
+           "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM", "NOISE_PM", "THETA0_SD_MAX_DEG", "default_prior",
+           "bayesian_shape", "BayesianEstimator", "check_theta0_sd"]
 
 #: ``ShapeResult.message`` of a shape with nothing to report (a closed form always "converges").
 MESSAGE = "closed form"
