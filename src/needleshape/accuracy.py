@@ -1122,6 +1122,13 @@ def check_theta0_error(sd_deg) -> float:
     return float(sd_deg)
 
 
+def _case_stream(case: Case, seed: int, stream: int) -> np.random.Generator:
+    """A random stream of ``case`` alone (seed, stream, family, truth model, index): a draw on it is the same
+    whatever else is evaluated."""
+    return np.random.default_rng([seed, stream, list(FAMILIES).index(case.family),
+                                  list(TRUTH_MODELS).index(case.truth_model), case.index])
+
+
 def theta0_guessed(cases: Sequence[Case], sd_deg: float, seed: int = 0) -> list[Case]:
     """The cases with theta0 as a calibration of the set-up would give it: off by a N(0, sd_deg) draw each.
 
@@ -1131,12 +1138,8 @@ def theta0_guessed(cases: Sequence[Case], sd_deg: float, seed: int = 0) -> list[
     model, index) only, so a case's guess is the same whatever else is evaluated.
     """
     sd_deg = check_theta0_error(sd_deg)
-    fams, truths = list(FAMILIES), list(TRUTH_MODELS)
-    out = []
-    for c in cases:
-        rng = np.random.default_rng([seed, 7907, fams.index(c.family), truths.index(c.truth_model), c.index])
-        out.append(replace(c, theta0_deg=c.theta0_deg + float(rng.normal(0.0, sd_deg))))
-    return out
+    return [replace(c, theta0_deg=c.theta0_deg + float(_case_stream(c, seed, 7907).normal(0.0, sd_deg)))
+            for c in cases]
 
 
 def peak_lost(cases: Sequence[Case], seed: int = 0) -> list[Case]:
@@ -1146,15 +1149,13 @@ def peak_lost(cases: Sequence[Case], seed: int = 0) -> list[Case]:
     curvature NaN); a case with one AA inside is left as it is (nothing would be left to read). The draw
     depends on (seed, family, truth model, index) only, as :func:`theta0_guessed`'s.
     """
-    fams, truths = list(FAMILIES), list(TRUTH_MODELS)
     out = []
     for c in cases:
         inside = np.flatnonzero(c.needle.inserted(c.depth_mm))
         if inside.size < 2:
             out.append(c)
             continue
-        rng = np.random.default_rng([seed, 7919, fams.index(c.family), truths.index(c.truth_model), c.index])
-        aa = int(rng.choice(inside))
+        aa = int(_case_stream(c, seed, 7919).choice(inside))
         kappa, wl = np.array(c.curvatures, dtype=float), np.array(c.wavelengths_nm, dtype=float)
         kappa[aa] = np.nan
         wl[:, aa] = np.nan
