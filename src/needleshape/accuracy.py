@@ -100,7 +100,8 @@ from .rod import rot_x
 __all__ = [
     "Family", "FAMILIES", "TRUTH_MODELS", "families", "CaseTruth", "Case", "draw_cases", "draw_case",
     "lie_group", "interpolation", "constant_curvature", "CURRENT_METHODS", "available_methods", "MethodSummary",
-    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "theta0_guessed", "check_theta0_error", "peak_lost", "main",
+    "Evaluation", "evaluate", "accuracy_table", "calibrated_entry", "calibrated_error_bar", "theta0_guessed",
+    "check_theta0_error", "peak_lost", "main",
 ]
 
 #: Truth models: name -> one line.
@@ -838,7 +839,8 @@ def _registry_adapter(name: str, fn: Callable, options: Mapping[str, object] | N
     """A registry method ``fn(needle, curvatures, depth_mm, *, theta0_deg, [tissue], [rotations], [noise_pm])``
     as a case callable; it gets tissue, rotations and noise_pm when its signature takes them, and each of
     ``options`` that it takes (what the user would tell it about the set-up, the same for every case), and of
-    ``by_truth[case.truth_model]`` (what a calibration of that truth model's set-up found)."""
+    ``by_truth[case.truth_model]`` (what a calibration of that truth model's set-up found) and
+    ``by_truth[(case.truth_model, case.family)]`` (of that truth model's kind of insertion)."""
     try:
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
@@ -854,7 +856,7 @@ def _registry_adapter(name: str, fn: Callable, options: Mapping[str, object] | N
             raise NeedleShapeError(f"method {name!r} does not take rotations")
         kw = {k: getattr(case, k) for k in takes}
         return fn(case.needle, case.curvatures, case.depth_mm, theta0_deg=case.theta0_deg, **kw, **told,
-                  **per_truth.get(case.truth_model, {}))
+                  **per_truth.get(case.truth_model, {}), **per_truth.get((case.truth_model, case.family), {}))
 
     call.__name__ = f"registry_{name}"
     return call
@@ -1109,6 +1111,11 @@ ENTRY_CALIBRATION_SEED_OFFSET = 1000
 ENTRY_CALIBRATION_IMAGE_NOISE_MM = 0.05
 
 
+#: Imaged insertions of an error bar's calibration (:func:`calibrated_error_bar`): of the evaluated kind of insertion
+#: (family and truth model), a seed apart from the table's and from the guide's; the tip seen as a camera sees it.
+BAR_CALIBRATION_SEED_OFFSET = 2000
+
+
 #: The largest ``--theta0-error`` (deg): a guide known worse than this is not a set-up to measure shapes with.
 MAX_THETA0_ERROR_DEG = 5.0
 
@@ -1186,6 +1193,32 @@ def calibrated_entry(cases: Sequence[Case], seed: int = 0):
     return fit_entry_stiffness(shapes, truths, cases[0].needle.stiffness)
 
 
+def calibrated_error_bar(cases: Sequence[Case], seed: int = 0, options: Mapping[str, object] | None = None):
+    """The error bar's scale as a user would measure it: :func:`needleshape.errorbar.fit_error_bar_scale` on the
+    default's tips of ``cases`` against their true tips seen as an image of the (z, y) plane sees them (y and z, with
+    Gaussian noise of :data:`ENTRY_CALIBRATION_IMAGE_NOISE_MM`; x unseen). ``options`` go to the default (e.g.
+    ``theta0_sd_deg``), as to the cases it will be used on.
+
+    Returns
+    -------
+    needleshape.errorbar.ErrorBarFit
+    """
+    from .bayesian import tip_covariance
+    from .errorbar import fit_error_bar_scale
+
+    rng = np.random.default_rng(seed)
+    errors, covs = [], []
+    for c in cases:
+        tc = tip_covariance(c.needle, c.curvatures, c.depth_mm, theta0_deg=c.theta0_deg, tissue=c.tissue,
+                            rotations=c.rotations, noise_pm=c.noise_pm, **dict(options or {}))
+        seen = c.truth.tip_mm + np.r_[0.0, rng.normal(0.0, ENTRY_CALIBRATION_IMAGE_NOISE_MM, 2)]
+        errors.append(tc.tip_mm - seen)
+        covs.append(tc)
+    observed = np.tile([False, True, True], (len(covs), 1))
+    return fit_error_bar_scale(np.where(observed, errors, np.nan), covs, observed=observed,
+                               truth_sd_mm=ENTRY_CALIBRATION_IMAGE_NOISE_MM)
+
+
 # ------------------------------------------------------------------------------------------ runner
 _START, _END = "<!-- accuracy-table:start -->", "<!-- accuracy-table:end -->"
 
@@ -1199,7 +1232,8 @@ def _entry_found(fit) -> str:
 def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: float, draw_seconds: float,
             calibration: str = "jig", entry_stiffness: float | None = None, entry_sd: float | None = None,
             entry_fits: Mapping[str, object] | None = None, entry_images: int | None = None,
-            theta0_error: float | None = None, lose_peak: bool = False) -> str:
+            theta0_error: float | None = None, lose_peak: bool = False, bar_fits: Mapping | None = None,
+            bar_images: int | None = None) -> str:
     truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
     only = "" if truths == list(TRUTH_MODELS) else " --truth " + " ".join(truths)
     families = list(dict.fromkeys(ev.families))
@@ -1220,6 +1254,14 @@ def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: flo
                 f"({ENTRY_CALIBRATION_FAMILY}, seed {seed + ENTRY_CALIBRATION_SEED_OFFSET}; `calibrate entry`), and the "
                 "methods that take it are told what it found: "
                 + "; ".join(f"{t}: {_entry_found(f)}" for t, f in entry_fits.items()) + ".")
+    if bar_fits:
+        only += f" --bar-from-images {bar_images}"
+        sc = np.array([f.scale for f in bar_fits.values()])
+        told += (f" Each kind of insertion's error bar (family and truth model) was scaled as `calibrate error-bar` "
+                 f"scales it, from {bar_images} imaged insertions of its own "
+                 f"(seed {seed + BAR_CALIBRATION_SEED_OFFSET}; "
+                 f"the tip's y and z as a camera sees them): scales {sc.min():.2g}-{sc.max():.2g}, median "
+                 f"{np.median(sc):.2g}.")
     theta0_text = "true theta0"
     if theta0_error is not None:
         only += f" --theta0-error {theta0_error:g}"
@@ -1296,6 +1338,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--entry-from-images", type=int, metavar="N",
                    help="calibrate each truth model's guide from N imaged insertions of its own (calibrated_entry) and "
                         "tell the methods that take it what was found (default: a rigid hold)")
+    p.add_argument("--bar-from-images", type=int, metavar="N",
+                   help="scale the default's error bar per family and truth model from N imaged insertions of its own "
+                        "(calibrated_error_bar, as `calibrate error-bar`; default: the bar as tuned)")
     p.add_argument("--theta0-error", type=float, metavar="DEG",
                    help="give every method theta0 off by a N(0, DEG) draw per case, as calibration insertions would, "
                         "and tell the methods that take it that sd (default: the true theta0)")
@@ -1316,6 +1361,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise NeedleShapeError("--entry-stiffness-sd must be a finite number >= 0, with --entry-stiffness")
         if a.entry_from_images is not None and (a.entry_from_images < 3 or a.entry_stiffness is not None):
             raise NeedleShapeError("--entry-from-images needs N >= 3 insertions, and no --entry-stiffness")
+        if a.bar_from_images is not None and a.bar_from_images < 3:
+            raise NeedleShapeError(f"--bar-from-images needs N >= 3 insertions, got {a.bar_from_images}")
         if a.theta0_error is not None:
             check_theta0_error(a.theta0_error)  # before any work
         if a.output is not None:
@@ -1335,6 +1382,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if fits[t].significant:  # as `calibrate entry` advises: within 2 sd of none is a rigid hold
                     by_truth[t] = {"entry_stiffness_nmm_per_rad": fits[t].stiffness_nmm_per_rad,
                                    "entry_stiffness_sd_nmm_per_rad": fits[t].stiffness_sd_nmm_per_rad}
+        bar_fits = {}
+        if a.bar_from_images is not None:
+            bar_seed = a.seed + BAR_CALIBRATION_SEED_OFFSET
+            for f in a.families:
+                for t in a.truth:
+                    imaged = draw_cases(f, t, a.bar_from_images, bar_seed, cache_dir=cache,
+                                        calibration_error=a.calibration)
+                    if a.theta0_error is not None:
+                        imaged = theta0_guessed(imaged, a.theta0_error, bar_seed)
+                    if a.lose_peak:
+                        imaged = peak_lost(imaged, bar_seed)
+                    told = {**options, **by_truth.get(t, {})}
+                    bar_fits[(t, f)] = calibrated_error_bar(imaged, seed=bar_seed, options=told)
+                    by_truth[(t, f)] = {"error_bar_scale": bar_fits[(t, f)].scale}
         methods, default = available_methods(options, by_truth)
         if a.methods:
             unknown = [m for m in a.methods if m not in methods]
@@ -1359,7 +1420,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             cases = peak_lost(cases, a.seed)
         ev = evaluate(methods, cases, progress=log)
         report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw, a.calibration, a.entry_stiffness,
-                         a.entry_stiffness_sd, fits, a.entry_from_images, a.theta0_error, a.lose_peak)
+                         a.entry_stiffness_sd, fits, a.entry_from_images, a.theta0_error, a.lose_peak, bar_fits,
+                         a.bar_from_images)
         if a.output is None:
             sys.stdout.write(report)
         else:

@@ -88,7 +88,8 @@ from .needle import CalibrationError
 
 __all__ = ["Prior", "CalibrationError", "DEFAULT_PRIOR", "DEFAULT_PRIOR_4AA", "DEFAULT_PRIOR_LOST",
            "DEFAULT_CALIBRATION_ERROR", "GRATING_LENGTH_MM", "NOISE_PM", "THETA0_SD_MAX_DEG", "default_prior",
-           "bayesian_shape", "BayesianEstimator", "check_theta0_sd"]
+           "bayesian_shape", "BayesianEstimator", "check_theta0_sd", "check_error_bar_scale",
+           "TipCovariance", "tip_covariance", "ERROR_BAR_SCALE_MAX"]
 
 #: ``ShapeResult.message`` of a shape with nothing to report (a closed form always "converges").
 MESSAGE = "closed form"
@@ -370,6 +371,8 @@ ERROR_BAR_MODEL_SCALE = 1.3
 #: agree) keep its own amplitude; readings it explains only with strain (a tissue event near an AA)
 #: widen the bar where no AA reads the shaft. Empty: the regimes' own amplitudes only.
 ERROR_BAR_AMPLITUDES: tuple[float, ...] = (0.03, 0.1, 0.3)
+#: The largest ``error_bar_scale`` taken: a bar 100x the harness-tuned one says the model does not describe the tissue.
+ERROR_BAR_SCALE_MAX = 100.0
 #: The largest ``theta0_sd_deg`` taken (deg): beyond it the first-order turn of the error bar is no bound.
 THETA0_SD_MAX_DEG = 20.0
 
@@ -1023,26 +1026,33 @@ def _theta0_covariance(pos: np.ndarray, setup: _Setup, rotations, sd_rad: float)
     return sd_rad**2 * np.outer(g, g)
 
 
-def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations,
-           entry: tuple[float, float], theta0_sd_rad: float = 0.0) -> ShapeResult:
+def _kernel(setup: _Setup, y: np.ndarray, cal: CalibrationError, entry: tuple[float, float], model_scale: float):
+    """The kernel's mean, profile, frames, positions (untilted, the kernel's frame) and tip covariance, with the
+    model-form part of the covariance scaled by ``model_scale``."""
     g = setup.grid
-    calv = _calibration_vector(cal)
     k_entry, k_sd = entry
     # the bar counts the tilt's uncertainty: the compliance 1/k has sd k_sd / k^2 (first order; k_sd = k: the tilt)
     compliance_sd = k_sd / k_entry**2 if math.isfinite(k_entry) else 0.0
     try:
-        mean, w, frames, pos, cov = _shape_kernel(y, setup.noise_cov, setup.inv_w, calv, setup.apa_phys, setup.apa_res,
-                                                  setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
-                                                  setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
-                                                  setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
-                                                  ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
-                                                  g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
-                                                  setup.blind, setup.turned_base_mm, ERROR_BAR_MODEL_SCALE**2,
-                                                  setup.bar_phys, _amplitudes(tuple(ERROR_BAR_AMPLITUDES)),
-                                                  1.0 / k_entry, compliance_sd, setup.inv_t)
+        return _shape_kernel(y, setup.noise_cov, setup.inv_w, _calibration_vector(cal), setup.apa_phys, setup.apa_res,
+                             setup.pa_phys, setup.pa_res, setup.c_phys, setup.c_res,
+                             setup.res_floor2, setup.res_rel2, setup.log_w, setup.rel,
+                             setup.apa_res_bar, setup.pa_res_bar, setup.c_res_bar, setup.res_bar2,
+                             ERROR_BAR_SPREAD**2, setup.phi_ax, setup.phi_nodes,
+                             g.h, g.n_steps, setup.stiffness, setup.r0, setup.axes,
+                             setup.blind, setup.turned_base_mm, model_scale**2,
+                             setup.bar_phys, _amplitudes(tuple(ERROR_BAR_AMPLITUDES)),
+                             1.0 / k_entry, compliance_sd, setup.inv_t)
     except np.linalg.LinAlgError as exc:  # only with no noise, no calibration floor and a degenerate prior
         raise EstimationError("the readings' covariance is singular: give the interrogator noise or a calibration "
                               "floor > 0") from exc
+
+
+def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations,
+           entry: tuple[float, float], theta0_sd_rad: float = 0.0, bar_scale: float = 1.0) -> ShapeResult:
+    g = setup.grid
+    k_entry = entry[0]
+    mean, w, frames, pos, cov = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE * bar_scale)
     if theta0_sd_rad > 0.0:
         cov = cov + _theta0_covariance(pos, setup, rotations, theta0_sd_rad)
     radius = float(radius_kernel(cov, *_radius_args()))  # of a rigid turn's covariance R cov R^T too
@@ -1078,6 +1088,14 @@ def check_theta0_sd(value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
             math.isfinite(value) and 0 <= value <= THETA0_SD_MAX_DEG):
         raise EstimationError(f"theta0_sd_deg must be a number in [0, {THETA0_SD_MAX_DEG:g}] (deg), got {value!r}")
+    return float(value)
+
+
+def check_error_bar_scale(value) -> float:
+    """``error_bar_scale`` as a float, or :class:`EstimationError`: a finite number in (0, ERROR_BAR_SCALE_MAX]."""
+    number = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
+    if not (number and 0 < value <= ERROR_BAR_SCALE_MAX):
+        raise EstimationError(f"error_bar_scale must be a number in (0, {ERROR_BAR_SCALE_MAX:g}], got {value!r}")
     return float(value)
 
 
@@ -1134,7 +1152,8 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
                    grating_length_mm: float = GRATING_LENGTH_MM, prior=None,
                    calibration_error: CalibrationError | None = None,
                    entry_stiffness_nmm_per_rad: float = math.inf,
-                   entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float = 0.0) -> ShapeResult:
+                   entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float = 0.0,
+                   error_bar_scale: float = 1.0) -> ShapeResult:
     """Shape and error bar from the posterior of the curvature profile (module docstring).
 
     Parameters
@@ -1183,6 +1202,13 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
         the rigid turn about the insertion frame's x axis that it allows (about L x sd at the tip); the shape
         is unchanged. Default 0: theta0 known exactly, as in the paper's protocol (theta0 fitted to the trial's
         own image) and the accuracy harness.
+    error_bar_scale : float
+        Multiplies the model-form part of the error bar (the regimes' residuals, their spread, the turned
+        base; not the readings' own noise and calibration error, theta0's sd or the guide's give), in
+        (0, :data:`ERROR_BAR_SCALE_MAX`]. Default 1: as set on the accuracy harness's training truths.
+        ``needleshape calibrate error-bar`` (:func:`needleshape.errorbar.fit_error_bar_scale`) fits it to
+        imaged insertions of one's own tissue, where the harness's truths may be wrong either way. The
+        shape is unchanged.
 
     Returns
     -------
@@ -1200,12 +1226,84 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     prior, temperature, entry, theta0_sd = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
                                                           entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad,
                                                           theta0_sd_deg)
+    bar_scale = check_error_bar_scale(error_bar_scale)
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
     prior, temperature = _resolved(needle, prior, temperature, depth_mm, idx)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
                         rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm,
                         temperature=temperature)
-    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations, entry, theta0_sd)
+    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations, entry, theta0_sd,
+                  bar_scale)
+
+
+@dataclass(frozen=True)
+class TipCovariance:
+    """The default's tip and the two parts of its error bar, in the insertion frame.
+
+    Attributes
+    ----------
+    tip_mm : ndarray, shape (3,)
+        The shape's tip (as :func:`bayesian_shape`'s).
+    readings_mm2 : ndarray, shape (3, 3)
+        The part ``error_bar_scale`` leaves as stated (mm^2): interrogator noise, the stated calibration error,
+        theta0's sd, the guide's give.
+    model_form_mm2 : ndarray, shape (3, 3)
+        The model-form part at ``error_bar_scale`` 1 (mm^2); the tip's covariance at scale c is
+        ``readings_mm2 + c**2 * model_form_mm2``.
+    """
+
+    tip_mm: np.ndarray
+    readings_mm2: np.ndarray
+    model_form_mm2: np.ndarray
+
+    def covariance(self, error_bar_scale: float = 1.0) -> np.ndarray:
+        """The tip's covariance (mm^2) at ``error_bar_scale``, shape (3, 3)."""
+        return self.readings_mm2 + check_error_bar_scale(error_bar_scale) ** 2 * self.model_form_mm2
+
+    def radius95(self, error_bar_scale: float = 1.0) -> float:
+        """``tip_radius95_mm`` at ``error_bar_scale`` (mm)."""
+        return float(radius_kernel(self.covariance(error_bar_scale), *_radius_args()))
+
+
+def tip_covariance(needle, curvatures, depth_mm: float, **options) -> TipCovariance:
+    """The tip of :func:`bayesian_shape` and its error bar split into the readings' and the model-form part.
+
+    For fitting ``error_bar_scale`` to imaged insertions (:mod:`needleshape.errorbar`). ``options`` are
+    :func:`bayesian_shape`'s but ``error_bar_scale`` (the parts are at scale 1).
+
+    Returns
+    -------
+    TipCovariance
+    """
+    if "error_bar_scale" in options:
+        raise EstimationError("tip_covariance: its parts are at error_bar_scale 1 (TipCovariance.covariance "
+                              "scales them)")
+    kw = dict(theta0_deg=0.0, ds_mm=0.5, weights=None, tissue=None, rotations=None, noise_pm=NOISE_PM,
+              grating_length_mm=GRATING_LENGTH_MM, prior=None, calibration_error=None,
+              entry_stiffness_nmm_per_rad=math.inf, entry_stiffness_sd_nmm_per_rad=None, theta0_sd_deg=0.0)
+    unknown = sorted(set(options) - set(kw))
+    if unknown:
+        raise EstimationError(f"tip_covariance: unknown option(s) {', '.join(unknown)}")
+    kw.update(options)
+    prior, temperature, entry, theta0_sd = _check_options(needle, kw["noise_pm"], kw["grating_length_mm"], kw["prior"],
+                                                          kw["calibration_error"], kw["entry_stiffness_nmm_per_rad"],
+                                                          kw["entry_stiffness_sd_nmm_per_rad"], kw["theta0_sd_deg"])
+    idx, s, w, y, note = _readings(needle, curvatures, depth_mm, kw["weights"])
+    prior, temperature = _resolved(needle, prior, temperature, depth_mm, idx)
+    setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=kw["ds_mm"], theta0_deg=kw["theta0_deg"],
+                        tissue=kw["tissue"], rotations=kw["rotations"], prior=prior, noise_pm=kw["noise_pm"],
+                        grating_length_mm=kw["grating_length_mm"], temperature=temperature)
+    cal = _calibration_error(needle, kw["calibration_error"])
+    shape = _shape(setup, needle, y, cal, note, kw["rotations"], entry, theta0_sd)
+    *_, pos, c_read = _kernel(setup, y, cal, entry, 0.0)
+    c_model = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE)[4] - c_read  # the covariance is linear in scale^2
+    if theta0_sd > 0.0:
+        c_read = c_read + _theta0_covariance(pos, setup, kw["rotations"], theta0_sd)
+    from .tissue import insertion_frame_rotation
+
+    g = insertion_frame_rotation(setup.theta0_rad, kw["rotations"], setup.depth_mm)  # kernel frame -> insertion frame
+    c_read, c_model = g @ c_read @ g.T, g @ c_model @ g.T
+    return TipCovariance(np.array(shape.tip_mm, dtype=float), 0.5 * (c_read + c_read.T), 0.5 * (c_model + c_model.T))
 
 
 class BayesianEstimator:
@@ -1218,10 +1316,11 @@ class BayesianEstimator:
                  rotations=None, noise_pm: float = NOISE_PM, grating_length_mm: float = GRATING_LENGTH_MM,
                  prior=None, calibration_error: CalibrationError | None = None,
                  entry_stiffness_nmm_per_rad: float = math.inf, entry_stiffness_sd_nmm_per_rad: float | None = None,
-                 theta0_sd_deg: float = 0.0, cache_size: int = 64) -> None:
+                 theta0_sd_deg: float = 0.0, error_bar_scale: float = 1.0, cache_size: int = 64) -> None:
         prior, temperature, self._entry, self._theta0_sd = _check_options(
             needle, noise_pm, grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad,
             entry_stiffness_sd_nmm_per_rad, theta0_sd_deg)
+        self._bar_scale = check_error_bar_scale(error_bar_scale)
         self.needle = needle
         self.rotations = rotations
         self.calibration_error = _calibration_error(needle, calibration_error)
@@ -1254,7 +1353,7 @@ class BayesianEstimator:
         else:
             self._setups.move_to_end(key)
         return _shape(setup, self.needle, y, self.calibration_error, note, self.rotations, self._entry,
-                      self._theta0_sd)
+                      self._theta0_sd, self._bar_scale)
 
     def reset(self) -> None:
         """Nothing carries over between samples (the posterior is closed form); kept for the stream protocol."""

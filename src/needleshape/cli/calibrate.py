@@ -1,5 +1,6 @@
-"""``needleshape calibrate jig|beam|validate|entry``: fit and validate FBG calibration matrices, and the guide's
-rotational stiffness (``entry``, :mod:`needleshape.entry`).
+"""``needleshape calibrate jig|beam|validate|entry|error-bar``: fit and validate FBG calibration matrices, the
+guide's rotational stiffness (``entry``, :mod:`needleshape.entry`) and the error bar's model-form scale
+(``error-bar``, :mod:`needleshape.errorbar`).
 
 ``jig`` and ``beam`` write the new needle with its calibration error (``calibration_error``, from the
 fit's residuals and the validation rows; ``docs/calibration.md``) when the output is needleshape's
@@ -11,6 +12,7 @@ Examples::
     needleshape calibrate beam manifest.csv --needle needle.json -o new_needle.json
     needleshape calibrate validate manifest.csv --needle new_needle.json --compare needle.json --csv table.csv
     needleshape calibrate entry trials.csv --needle needle.json --json entry.json
+    needleshape calibrate error-bar trials.csv --needle needle.json --json error_bar.json
 """
 
 from __future__ import annotations
@@ -24,9 +26,14 @@ import numpy as np
 
 from .. import calibration as cal
 from .._io import atomic_write_text, check_outputs
-from ._args import real
+from ._args import add_entry_stiffness, add_theta0_sd, real
 from ..errors import CalibrationError
 from ..needle import Needle
+
+
+#: ``calibrate error-bar --truth-sd`` default (mm): the paper's camera resolves 0.18 mm per pixel and its extraction
+#: is good to ~0.2 mm (taken as 2 sd).
+TRUTH_SD_MM = 0.1
 
 
 def register(subparsers) -> None:
@@ -101,6 +108,31 @@ def register(subparsers) -> None:
     ent.add_argument("--json", type=Path, default=None, metavar="FIT.json",
                      help="also write the fit as JSON (never an input; default: none)")
     ent.set_defaults(handler=_entry)
+
+    bar = sub.add_parser("error-bar", help="the error bar's model-form scale, from imaged insertions",
+                         description="Check the default method's 95 % error bar (tip_radius95_mm) on insertions with "
+                                     "image truth and fit the scale of its model-form part (the regimes' residuals and "
+                                     "spread, set on simulated tissues) to them: the error bar's size the trials "
+                                     "support, with the harness's scale as the prior. Prints the scale, its sd and the "
+                                     "bar's coverage before, after and leave-one-out, to give to sense/live/bag sense "
+                                     "as --error-bar-scale. The tip is the truth's last point (in-plane truth: its y "
+                                     "and z). Give the options the insertions will be sensed with (--theta0-sd, "
+                                     "--entry-stiffness).")
+    bar.add_argument("manifest", type=Path, metavar="MANIFEST.csv",
+                     help="CSV of the insertions, as for `calibrate entry`: fbg, truth, depth_mm; optional reference "
+                          "and theta0_deg; paths relative to the manifest")
+    bar.add_argument("--needle", type=Path, required=True, metavar="NEEDLE.json",
+                     help="needle file (the lab's JSON or needleshape's own)")
+    bar.add_argument("--theta0", type=real(-180.0, 180.0), default=0.0, metavar="DEG",
+                     help="theta0 of the rows without theta0_deg (deg, default 0)")
+    bar.add_argument("--truth-sd", type=real(0.0, 100.0), default=TRUTH_SD_MM, metavar="MM",
+                     help="the image truth's own error at the tip, sd per coordinate (mm; default "
+                          f"{TRUTH_SD_MM:g}: the paper's camera, 0.18 mm per pixel and an extraction good to ~0.2 mm)")
+    add_theta0_sd(bar)
+    add_entry_stiffness(bar)
+    bar.add_argument("--json", type=Path, default=None, metavar="FIT.json",
+                     help="also write the fit as JSON (never an input; default: none)")
+    bar.set_defaults(handler=_error_bar, method="bayesian")
 
 
 def _warn(args, message: str) -> None:
@@ -280,3 +312,68 @@ def _entry(args) -> int:
         atomic_write_text(args.json, json.dumps(doc, indent=2) + "\n")
     sys.stdout.write(text)
     return 0
+
+
+def _error_bar(args) -> int:
+    import json
+    import math
+
+    from .. import entry, errorbar, fbg
+    from ..bayesian import NOISE_PM, tip_covariance
+    from ..errors import NeedleShapeError
+    from ..evaluate import read_truth
+    from ._args import check_entry_stiffness, entry_options
+
+    check_entry_stiffness(args)
+    trials = entry.read_trials_manifest(args.manifest)
+    inputs = [args.manifest, args.needle]
+    for t in trials:
+        inputs += [t.fbg, t.truth] + ([t.reference] if t.reference is not None else [])
+    check_outputs(inputs, [args.json])
+    needle = Needle.from_file(args.needle)
+    options = dict(entry_options(args))
+    if args.theta0_sd is not None:
+        options["theta0_sd_deg"] = args.theta0_sd
+    covs, truths, rows = [], [], []
+    for t in trials:
+        where = f"{args.manifest.name} line {t.line}"
+        try:
+            rec = fbg.read_recording(t.fbg, needle.n_channels, needle.n_aa)
+            if t.reference is not None:
+                reference = fbg.read_recording(t.reference, needle.n_channels, needle.n_aa).mean()
+            elif needle.reference_wavelengths_nm is None:
+                raise NeedleShapeError(f"{args.needle}: the needle file has no reference wavelengths; give a reference "
+                                       "column")
+            else:
+                reference = None
+            decode = fbg.CurvatureDecoder(needle, reference, reference_source=str(t.reference or args.needle))
+            theta0 = args.theta0 if t.theta0_deg is None else t.theta0_deg
+            # the average of n samples has 1/sqrt(n) of one sample's interrogator noise, as `sense`
+            covs.append(tip_covariance(needle, decode(rec.mean()), t.depth_mm, theta0_deg=theta0,
+                                       noise_pm=NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1)), **options))
+            truths.append(read_truth(t.truth))
+        except NeedleShapeError as exc:
+            raise type(exc)(f"{where}: {exc}") from None
+        rows.append((t, theta0))
+    errors, observed = errorbar.tip_errors([c.tip_mm for c in covs], truths)
+    fit = errorbar.fit_error_bar_scale(errors, covs, observed=observed, truth_sd_mm=args.truth_sd)
+    lines = [f"# The error bar's model-form scale ({len(trials)} imaged insertions of {args.manifest.name})", "",
+             fit.summary(), "",
+             "| line | depth [mm] | theta0 [deg] | tip error [mm] | radius at 1 [mm] | radius at the scale [mm] |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines += [f"| {t.line} | {t.depth_mm:g} | {th:g} | {e:.3f} | {r1:.3f} | {r2:.3f} |"
+              for (t, th), e, r1, r2 in zip(rows, fit.error_mm, fit.radius_before_mm, fit.radius_after_mm)]
+    lines += ["", f"Use: --error-bar-scale {fit.scale:.3g}"]
+    text = "\n".join(lines) + "\n"
+    if args.json is not None:
+        doc = {"error_bar_scale": fit.scale, "error_bar_scale_sd": fit.scale_sd, "n_trials": fit.n_trials,
+               "coverage_before": fit.coverage_before, "coverage_after": fit.coverage_after,
+               "coverage_leave_one_out": fit.coverage_loo, "at_bound": fit.at_bound, "truth_sd_mm": args.truth_sd,
+               "tip_error_mm": [float(v) for v in fit.error_mm],
+               "radius_before_mm": [float(v) for v in fit.radius_before_mm],
+               "radius_after_mm": [float(v) for v in fit.radius_after_mm],
+               "manifest": str(args.manifest), "needle": str(args.needle)}
+        atomic_write_text(args.json, json.dumps(doc, indent=2) + "\n")
+    sys.stdout.write(text)
+    return 0
+
