@@ -24,8 +24,9 @@ bar by it) because the 95 % bar is a sphere: it holds when the error is small en
 likelihood of the full covariance lets one trial whose error points where the model-form part is thin demand
 a huge scale). The harness's scale is the prior: log c ~ N(0, :data:`PRIOR_SD` ^2), so ten trials that happen to
 fall within the readings' own error do not shrink the model-form part to nothing, and trials far outside it
-widen it (on the harness's truths, from 10 imaged insertions of a truth's own kind, its 95 % bar then holds in
-82-98 % of each truth's other insertions instead of 56-99 %, docs/accuracy.md). c maximises the posterior;
+widen it (docs/accuracy.md, item 16: scaled from 20 imaged insertions of each kind of insertion of the
+harness's ten truth models, the 95 % bar holds in 92-97 % of each family's other insertions and 94-99 % of each
+truth's, instead of 87-97 % and 59-100 % as tuned). c maximises the posterior;
 its standard deviation is the jackknife's (leave one trial out). The fit also reports the bar's coverage before
 (c = 1) and after (in-sample, and leave-one-out: each trial against the scale fitted on the others, what a new
 insertion may expect). Conventions: ``docs/conventions.md`` (insertion frame).
