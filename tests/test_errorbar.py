@@ -70,7 +70,7 @@ def test_bad_scales_are_refused(bad):
         bz.bayesian_shape(n, k, 90.0, error_bar_scale=bad)
     with pytest.raises(EstimationError, match="error_bar_scale"):
         bz.BayesianEstimator(n, error_bar_scale=bad)
-    with pytest.raises(EstimationError, match="error_bar_scale"):
+    with pytest.raises(TypeError, match="error_bar_scale"):  # its parts are at scale 1
         bz.tip_covariance(n, k, 90.0, error_bar_scale=1.0)
 
 

@@ -1223,17 +1223,28 @@ def bayesian_shape(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
     EstimationError
         Wrong shapes, no usable AA, bad options.
     """
+    bar_scale = check_error_bar_scale(error_bar_scale)
+    setup, y, cal, note, entry, theta0_sd = _prepare(
+        needle, curvatures, depth_mm, theta0_deg=theta0_deg, ds_mm=ds_mm, weights=weights, tissue=tissue,
+        rotations=rotations, noise_pm=noise_pm, grating_length_mm=grating_length_mm, prior=prior,
+        calibration_error=calibration_error, entry_stiffness_nmm_per_rad=entry_stiffness_nmm_per_rad,
+        entry_stiffness_sd_nmm_per_rad=entry_stiffness_sd_nmm_per_rad, theta0_sd_deg=theta0_sd_deg)
+    return _shape(setup, needle, y, cal, note, rotations, entry, theta0_sd, bar_scale)
+
+
+def _prepare(needle, curvatures, depth_mm: float, *, theta0_deg, ds_mm, weights, tissue, rotations, noise_pm,
+             grating_length_mm, prior, calibration_error, entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad,
+             theta0_sd_deg):
+    """One sample's checked options, set-up and readings: (setup, y, calibration error, note, entry, theta0 sd)."""
     prior, temperature, entry, theta0_sd = _check_options(needle, noise_pm, grating_length_mm, prior, calibration_error,
                                                           entry_stiffness_nmm_per_rad, entry_stiffness_sd_nmm_per_rad,
                                                           theta0_sd_deg)
-    bar_scale = check_error_bar_scale(error_bar_scale)
     idx, s, w, y, note = _readings(needle, curvatures, depth_mm, weights)
     prior, temperature = _resolved(needle, prior, temperature, depth_mm, idx)
     setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=ds_mm, theta0_deg=theta0_deg, tissue=tissue,
                         rotations=rotations, prior=prior, noise_pm=noise_pm, grating_length_mm=grating_length_mm,
                         temperature=temperature)
-    return _shape(setup, needle, y, _calibration_error(needle, calibration_error), note, rotations, entry, theta0_sd,
-                  bar_scale)
+    return setup, y, _calibration_error(needle, calibration_error), note, entry, theta0_sd
 
 
 @dataclass(frozen=True)
@@ -1265,43 +1276,35 @@ class TipCovariance:
         return float(radius_kernel(self.covariance(error_bar_scale), *_radius_args()))
 
 
-def tip_covariance(needle, curvatures, depth_mm: float, **options) -> TipCovariance:
+def tip_covariance(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0.0, ds_mm: float = 0.5,
+                   weights=None, tissue=None, rotations=None, noise_pm: float = NOISE_PM,
+                   grating_length_mm: float = GRATING_LENGTH_MM, prior=None,
+                   calibration_error: CalibrationError | None = None,
+                   entry_stiffness_nmm_per_rad: float = math.inf,
+                   entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float = 0.0) -> TipCovariance:
     """The tip of :func:`bayesian_shape` and its error bar split into the readings' and the model-form part.
 
-    For fitting ``error_bar_scale`` to imaged insertions (:mod:`needleshape.errorbar`). ``options`` are
-    :func:`bayesian_shape`'s but ``error_bar_scale`` (the parts are at scale 1).
+    For fitting ``error_bar_scale`` to imaged insertions (:mod:`needleshape.errorbar`). The parameters are
+    :func:`bayesian_shape`'s but ``error_bar_scale``: the parts are at scale 1, and
+    :meth:`TipCovariance.covariance` scales them.
 
     Returns
     -------
     TipCovariance
     """
-    if "error_bar_scale" in options:
-        raise EstimationError("tip_covariance: its parts are at error_bar_scale 1 (TipCovariance.covariance "
-                              "scales them)")
-    kw = dict(theta0_deg=0.0, ds_mm=0.5, weights=None, tissue=None, rotations=None, noise_pm=NOISE_PM,
-              grating_length_mm=GRATING_LENGTH_MM, prior=None, calibration_error=None,
-              entry_stiffness_nmm_per_rad=math.inf, entry_stiffness_sd_nmm_per_rad=None, theta0_sd_deg=0.0)
-    unknown = sorted(set(options) - set(kw))
-    if unknown:
-        raise EstimationError(f"tip_covariance: unknown option(s) {', '.join(unknown)}")
-    kw.update(options)
-    prior, temperature, entry, theta0_sd = _check_options(needle, kw["noise_pm"], kw["grating_length_mm"], kw["prior"],
-                                                          kw["calibration_error"], kw["entry_stiffness_nmm_per_rad"],
-                                                          kw["entry_stiffness_sd_nmm_per_rad"], kw["theta0_sd_deg"])
-    idx, s, w, y, note = _readings(needle, curvatures, depth_mm, kw["weights"])
-    prior, temperature = _resolved(needle, prior, temperature, depth_mm, idx)
-    setup = _make_setup(needle, depth_mm, idx, s, w, ds_mm=kw["ds_mm"], theta0_deg=kw["theta0_deg"],
-                        tissue=kw["tissue"], rotations=kw["rotations"], prior=prior, noise_pm=kw["noise_pm"],
-                        grating_length_mm=kw["grating_length_mm"], temperature=temperature)
-    cal = _calibration_error(needle, kw["calibration_error"])
-    shape = _shape(setup, needle, y, cal, note, kw["rotations"], entry, theta0_sd)
+    setup, y, cal, note, entry, theta0_sd = _prepare(
+        needle, curvatures, depth_mm, theta0_deg=theta0_deg, ds_mm=ds_mm, weights=weights, tissue=tissue,
+        rotations=rotations, noise_pm=noise_pm, grating_length_mm=grating_length_mm, prior=prior,
+        calibration_error=calibration_error, entry_stiffness_nmm_per_rad=entry_stiffness_nmm_per_rad,
+        entry_stiffness_sd_nmm_per_rad=entry_stiffness_sd_nmm_per_rad, theta0_sd_deg=theta0_sd_deg)
+    shape = _shape(setup, needle, y, cal, note, rotations, entry, theta0_sd)
     *_, pos, c_read = _kernel(setup, y, cal, entry, 0.0)
     c_model = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE)[4] - c_read  # the covariance is linear in scale^2
     if theta0_sd > 0.0:
-        c_read = c_read + _theta0_covariance(pos, setup, kw["rotations"], theta0_sd)
+        c_read = c_read + _theta0_covariance(pos, setup, rotations, theta0_sd)
     from .tissue import insertion_frame_rotation
 
-    g = insertion_frame_rotation(setup.theta0_rad, kw["rotations"], setup.depth_mm)  # kernel frame -> insertion frame
+    g = insertion_frame_rotation(setup.theta0_rad, rotations, setup.depth_mm)  # kernel frame -> insertion frame
     c_read, c_model = g @ c_read @ g.T, g @ c_model @ g.T
     return TipCovariance(np.array(shape.tip_mm, dtype=float), 0.5 * (c_read + c_read.T), 0.5 * (c_model + c_model.T))
 
