@@ -372,6 +372,40 @@ def test_theta0s_sd_widens_the_bags_error_bar(bags, needle, reference_file, tmp_
                                                                           theta0_sd_deg=0.5))
 
 
+def test_the_error_bar_scale_widens_the_bags_error_bar(bags, needle, needle_file, reference_file, tmp_path, capsys):
+    # bag sense --error-bar-scale 2: the same shapes, each published bar wider (its model-form part doubled, the
+    # readings' part as it was); a method without a bar refuses it, before any work
+    out = {}
+    for name, extra in (("tuned", []), ("wide", ["--error-bar-scale", "2"])):
+        assert cli_main(["bag", "sense", str(bags["sqlite3"]), "--needle", str(needle_file), "-o", str(tmp_path / name),
+                         "--reference", str(reference_file), "--every", "200", "--quiet", *extra]) == 0
+        data, _ = read_bag(tmp_path / name)
+        out[name] = ([rm.positions_of(m) for _, m in data["/needle/state/current_shape"]],
+                     np.array([m.data for _, m in data["/needle/state/tip_radius95"]]))
+    capsys.readouterr()
+    assert len(out["tuned"][0]) == len(out["wide"][0]) > 3
+    assert all(np.array_equal(a, b) for a, b in zip(out["tuned"][0], out["wide"][0]))
+    assert np.all(out["tuned"][1] < out["wide"][1]) and np.all(out["wide"][1] < 2 * out["tuned"][1])
+    err = run_error(["bag", "sense", str(bags["sqlite3"]), "--needle", str(needle_file), "-o", str(tmp_path / "lg"),
+                     "--method", "lie-group", "--error-bar-scale", "2"], capsys)
+    assert "--error-bar-scale scales the bayesian method's error bar" in err and not (tmp_path / "lg").exists()
+    ref = fbg.read_recording(reference_file, needle.n_channels, needle.n_aa).mean()
+    with pytest.raises(NeedleShapeError, match="error_bar_scale"):
+        sense_bag(bags["sqlite3"], needle, tmp_path / "bad", SenseOptions(method="lie-group", error_bar_scale=2.0,
+                                                                          reference_nm=ref))
+
+
+def test_bad_error_bar_scales_are_refused_by_bag_senses_arguments(tmp_path, capsys):
+    for bad in ("0", "-1", "nan", "101", "abc"):
+        with pytest.raises(SystemExit) as exc:
+            cli_main(["bag", "sense", "in", "--needle", "n.json", "-o", str(tmp_path / "out"),
+                      "--error-bar-scale", bad])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and err.startswith("needleshape bag sense: error: argument --error-bar-scale"), err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
 # ------------------------------------------------------------------------------------------- bad input
 def run_error(args, capsys) -> str:
     assert cli_main(args) == 2

@@ -63,6 +63,18 @@ def test_out_of_range_arguments_are_one_line_naming_the_option(tmp_path, capsys,
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 
+def test_the_error_bar_scales_bound_is_the_methods():
+    # sense, live, bag sense and replay take --error-bar-scale in (0, 100], as the bayesian method takes it
+    from needleshape import bayesian
+
+    assert _args.ERROR_BAR_SCALE_MAX == bayesian.ERROR_BAR_SCALE_MAX
+    parse = _args.real(0.0, _args.ERROR_BAR_SCALE_MAX, lo_open=True)
+    for text in ("1e-3", "1", "100"):
+        assert bayesian.check_error_bar_scale(parse(text)) == float(text)
+    names = {name for name, parser in OWN if any("--error-bar-scale" in a.option_strings for a in parser._actions)}
+    assert {"sense", "live", "bag sense", "replay"} <= names
+
+
 def test_the_type_helpers():
     assert _args.integer(1, 5)("3") == 3
     for bad in ("1e3", "3.0", "", "1" * 40, "six"):

@@ -159,6 +159,12 @@ def test_lost_peak_in_every_sample_is_left_out_with_a_warning(tmp_path, capsys):
     (["--theta0-sd", "21"], "--theta0-sd"),
     (["--theta0-sd", "nan"], "--theta0-sd"),
     (["--theta0-sd", "0.5", "--method", "interpolation"], "--theta0-sd widens the bayesian method's error bar"),
+    (["--error-bar-scale", "0"], "--error-bar-scale"),
+    (["--error-bar-scale", "-1"], "--error-bar-scale"),
+    (["--error-bar-scale", "nan"], "--error-bar-scale"),
+    (["--error-bar-scale", "101"], "--error-bar-scale"),
+    (["--error-bar-scale", "abc"], "--error-bar-scale"),
+    (["--error-bar-scale", "2", "--method", "lie-group"], "--error-bar-scale scales the bayesian method's error bar"),
 ])
 def test_bad_options_fail_before_any_work(capsys, extra, message):
     needle, rec, ref = default_example()
@@ -183,6 +189,21 @@ def test_theta0s_sd_widens_the_error_bar_and_leaves_the_shape(tmp_path, capsys):
     assert out["0.5"][0] == out["0"][0]
     line = 1.96 * 90 * np.radians(0.5)  # the 95 % sphere of the turn alone: a line of sd ~L x sd(theta0)
     assert max(out["0"][1], 0.95 * line) < out["0.5"][1] < out["0"][1] + line
+
+
+def test_the_error_bar_scale_widens_the_error_bar_and_leaves_the_shape(tmp_path, capsys):
+    # --error-bar-scale c: the model-form part of tip_radius95_mm times c, the readings' part as it was (so the bar
+    # grows, by less than c); 1 is the default; the shape is the same
+    needle, rec, ref = default_example()
+    base = ["sense", "--needle", needle, rec, "--reference", ref, "--depth", "90"]
+    out = {}
+    for name, extra in (("default", []), ("1", ["--error-bar-scale", "1"]), ("2", ["--error-bar-scale", "2"])):
+        shape, pj = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
+        code, _, err = run([*base, "-o", str(shape), "--params-json", str(pj), *extra], capsys)
+        assert code == 0, err
+        out[name] = (shape.read_text(), json.loads(pj.read_text())["tip_radius95_mm"])
+    assert out["1"] == out["default"] and out["2"][0] == out["default"][0]
+    assert out["default"][1] < out["2"][1] < 2 * out["default"][1]
 
 
 def test_theta0_from_fit_theta0s_file(tmp_path, capsys):

@@ -133,6 +133,109 @@ def test_theta0s_sd_widens_the_live_error_bar_and_is_recorded(needle, source):
             ShapePipeline(needle, reference_nm=source.reference_nm, theta0_sd_deg=bad)
 
 
+def test_the_error_bar_scale_widens_the_live_error_bar_and_is_recorded(needle, source):
+    # error_bar_scale multiplies the model-form part of the bayesian bar (not the shape); it is in the config, so a
+    # recording replays with it (one made before it, without: 1, as tuned); another method has no bar to scale
+    wl = source.clean_wavelengths(0.0)
+    tuned = ShapePipeline(needle, reference_nm=source.reference_nm)
+    wide = ShapePipeline(needle, reference_nm=source.reference_nm, error_bar_scale=2)
+    a, b = (p.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH)) for p in (tuned, wide))
+    assert np.array_equal(a.tip_mm, b.tip_mm)
+    assert a.result.tip_radius95_mm < b.result.tip_radius95_mm < 2 * a.result.tip_radius95_mm
+    assert wide.error_bar_scale == 2.0 and isinstance(wide.error_bar_scale, float)
+    again = ShapePipeline.from_config(needle, wide.config())
+    assert again.error_bar_scale == 2.0 and tuned.config()["error_bar_scale"] is None
+    c = again.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH))
+    assert c.result.tip_radius95_mm == b.result.tip_radius95_mm and np.array_equal(c.tip_mm, b.tip_mm)
+    old = {k: v for k, v in wide.config().items() if k != "error_bar_scale"}
+    assert ShapePipeline.from_config(needle, old).error_bar_scale is None
+    with pytest.raises(NeedleShapeError, match="lie-group has none"):
+        ShapePipeline(needle, reference_nm=source.reference_nm, method="lie-group", error_bar_scale=2.0)
+    for bad in (0.0, -1.0, 101.0, float("inf"), float("nan"), "x", True):
+        with pytest.raises(NeedleShapeError, match="error_bar_scale"):
+            ShapePipeline(needle, reference_nm=source.reference_nm, error_bar_scale=bad)
+
+
+def test_live_cli_passes_the_error_bar_scale_to_its_pipeline(needle, source, monkeypatch, capsys):
+    # `live --error-bar-scale 2` builds the pipeline with it (caught as built, before anything is connected):
+    # the same shape as without, a wider bar
+    import needleshape.live as live_pkg
+    from needleshape.needle import example_needle_path
+
+    built = []
+
+    def caught(*args, **kwargs):
+        built.append(live_pkg.pipeline.ShapePipeline(*args, **kwargs))
+        raise NeedleShapeError("caught by the test")
+
+    monkeypatch.setattr(live_pkg, "ShapePipeline", caught)
+    base = ["live", "--needle", str(example_needle_path()), "--depth", str(DEPTH), "--serve", "none",
+            "--interrogator", "hyperion://127.0.0.1:9"]
+    for extra in ([], ["--error-bar-scale", "2"]):
+        assert cli_main(base + extra) == 2 and "caught by the test" in capsys.readouterr().err
+    tuned, wide = built
+    assert (tuned.error_bar_scale, wide.error_bar_scale) == (None, 2.0)
+    wl = source.clean_wavelengths(0.0)
+    for p in built:
+        p.set_reference(source.reference_nm)  # the needle file has none: the session would capture it first
+    a, b = (p.process(PeakFrame.from_channels(list(wl), 0.0), DepthReading(DEPTH)) for p in built)
+    assert np.array_equal(a.tip_mm, b.tip_mm)
+    assert a.result.tip_radius95_mm < b.result.tip_radius95_mm < 2 * a.result.tip_radius95_mm
+
+
+def test_replay_with_an_error_bar_scale(needle, source, tmp_path, capsys):
+    # a recording replays with its session's scale, or the caller's: the same shapes, wider bars; a method
+    # without a bar refuses the caller's (and drops the session's)
+    path = tmp_path / "run.h5"
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
+    rec = Recorder(path, needle, pipe.config(), n_eta=pipe.n_eta)
+    wl = source.clean_wavelengths(0.0)
+    for i in range(4):
+        f = PeakFrame.from_channels(list(wl), 0.001 * i)
+        rec.add_sample(f, DepthReading(DEPTH - i), 0.0, False)
+        rec.add_shape(pipe.process(f, DepthReading(DEPTH - i)))
+    rec.close()
+    radii = {}
+    for scale in (None, 2.0):
+        got = []
+        again = replay(path, on_shape=lambda s, got=got: got.append(s.result.tip_radius95_mm), error_bar_scale=scale)
+        assert again.n_compared == 4 and again.max_tip_difference_mm < 1e-9
+        radii[scale] = np.array(got)
+    assert np.all(radii[None] < radii[2.0]) and np.all(radii[2.0] < 2 * radii[None])
+    with pytest.raises(EstimationError, match="lie-group method of this replay has none"):
+        replay(path, method="lie-group", error_bar_scale=2.0)
+    for bad in (0.0, 101.0, float("nan"), True):
+        with pytest.raises(EstimationError, match="error_bar_scale must be"):
+            replay(path, error_bar_scale=bad)
+    narrow, wide = tmp_path / "narrow.csv", tmp_path / "wide.csv"
+    assert cli_main(["replay", str(path), "-o", str(narrow)]) == 0
+    assert cli_main(["replay", str(path), "-o", str(wide), "--error-bar-scale", "2"]) == 0
+    r_narrow, r_wide = (np.loadtxt(t, delimiter=",", skiprows=1)[:, -1] for t in (narrow, wide))
+    np.testing.assert_allclose(r_wide, radii[2.0], atol=1e-6)  # the track's 6 digits
+    assert np.all(r_narrow < r_wide)
+    capsys.readouterr()
+    assert cli_main(["replay", str(path), "--method", "lie-group", "--error-bar-scale", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "--error-bar-scale scales" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for bad in ("0", "-1", "nan", "101", "abc"):
+        with pytest.raises(SystemExit) as exc:
+            cli_main(["replay", str(path), "--error-bar-scale", bad])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and "--error-bar-scale" in err and len(err.strip().splitlines()) == 1, (bad, err)
+    # a session recorded with a scale replays with it; another method drops it
+    scaled = tmp_path / "scaled.h5"
+    pipe = ShapePipeline(needle, reference_nm=source.reference_nm, error_bar_scale=2.0)
+    rec = Recorder(scaled, needle, pipe.config(), n_eta=pipe.n_eta)
+    f = PeakFrame.from_channels(list(wl), 0.0)
+    rec.add_sample(f, DepthReading(DEPTH), 0.0, False)
+    rec.add_shape(pipe.process(f, DepthReading(DEPTH)))
+    rec.close()
+    got = []
+    assert replay(scaled, on_shape=lambda s: got.append(s.result.tip_radius95_mm)).max_tip_difference_mm < 1e-9
+    assert got == [radii[2.0][0]]
+    assert replay(scaled, method="lie-group").n_shapes == 1
+
+
 def test_lost_peak_leaves_its_aa_out_and_is_flagged(needle, source):
     pipe = ShapePipeline(needle, reference_nm=source.reference_nm)
     wl = source.clean_wavelengths(0.0)
@@ -951,6 +1054,7 @@ def test_live_cli_bounds_its_options(tmp_path, capsys):
         ("--allow-origin", "evil"): "not an origin",
         ("--entry-stiffness", "3000", "--method", "lie-group"): "--entry-stiffness is the bayesian method's",
         ("--theta0-sd", "0.5", "--method", "lie-group"): "--theta0-sd widens the bayesian method's error bar",
+        ("--error-bar-scale", "2", "--method", "lie-group"): "--error-bar-scale scales the bayesian method's error bar",
     }
     for extra, expected in cases.items():
         args = list(base) + list(extra)
@@ -964,7 +1068,8 @@ def test_live_cli_bounds_its_options(tmp_path, capsys):
     # --reference-samples 1e20 is not an integer, --theta0 takes a bounded number or fit-theta0's file:
     # argparse says so in one line
     for extra in (["--reference-samples", "1e20"], ["--theta0", "nan"], ["--theta0", "inf"], ["--theta0", "4000"],
-                  ["--theta0", str(tmp_path / "no-theta0.json")]):
+                  ["--theta0", str(tmp_path / "no-theta0.json")],
+                  *(["--error-bar-scale", bad] for bad in ("0", "-1", "nan", "101", "abc"))):
         with pytest.raises(SystemExit) as exc:
             cli_main(base + ["--interrogator", "hyperion://127.0.0.1:9", *extra])
         err = capsys.readouterr().err

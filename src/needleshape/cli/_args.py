@@ -274,6 +274,30 @@ def theta0_options(args) -> dict:
     return {"theta0_sd_deg": sd}
 
 
+#: The largest --error-bar-scale (needleshape.bayesian.ERROR_BAR_SCALE_MAX; not imported: --help stays light).
+ERROR_BAR_SCALE_MAX = 100.0
+
+
+def add_error_bar_scale(p) -> None:
+    """``--error-bar-scale SCALE`` (the bayesian method's; ``args.error_bar_scale``, None: 1, as tuned)."""
+    p.add_argument("--error-bar-scale", type=real(0.0, ERROR_BAR_SCALE_MAX, lo_open=True), metavar="SCALE",
+                   help="bayesian: multiplies the model-form part of tip_radius95_mm (the regimes' residuals and "
+                        "spread; not the readings' noise and calibration error), as `needleshape calibrate "
+                        "error-bar` fits it to imaged insertions of one's own tissue (default 1: as tuned on the "
+                        "accuracy harness)")
+
+
+def error_bar_options(args) -> dict:
+    """The keyword option of ``--error-bar-scale`` (empty without it); refused for a method without an error bar."""
+    scale = getattr(args, "error_bar_scale", None)
+    if scale is None:
+        return {}
+    if args.method != "bayesian":
+        raise NeedleShapeError(f"--error-bar-scale scales the bayesian method's error bar (tip_radius95_mm); --method "
+                               f"{args.method} has none")
+    return {"error_bar_scale": scale}
+
+
 def check_entry_stiffness(args) -> None:
     """Refuse ``--entry-stiffness`` with a method that does not take it, and its sd without it."""
     from ..entry import check_stated

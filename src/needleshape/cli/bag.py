@@ -24,7 +24,7 @@ _LAB = (("raw", "peak wavelengths"), ("processed", "wavelength shifts"), ("stage
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ._args import add_entry_stiffness, add_theta0, integer, real
+    from ._args import add_entry_stiffness, add_error_bar_scale, add_theta0, integer, real
 
     p = sub.add_parser("bag", help="ROS 2 bags: summary, reprocessing to shapes (rosbag2 sqlite3 and MCAP)",
                        description="Read the lab's ROS 2 recordings (rosbag2 folders, .db3 or .mcap) and reprocess "
@@ -71,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     add_model_options(s)  # --tissue, --rotations, --fit-kappa-c
     add_entry_stiffness(s)
+    add_error_bar_scale(s)
     every = s.add_mutually_exclusive_group()
     every.add_argument("--every", type=integer(1, 10_000_000), default=1, metavar="N",
                        help="shape for every N-th sample (default 1: all)")
@@ -157,7 +158,7 @@ class _Bar:
 def run_sense(args) -> int:
     from .. import fbg
     from .._io import check_outputs
-    from ._args import check_entry_stiffness, theta0_options
+    from ._args import check_entry_stiffness, error_bar_options, theta0_options
     from ..needle import Needle
     from ..ros.bag import check_output_bag
     from ..ros.reprocess import SenseOptions
@@ -170,6 +171,7 @@ def run_sense(args) -> int:
         raise NeedleShapeError(f"--every {args.every}: must be >= 1")
     check_entry_stiffness(args)
     theta0_kw = theta0_options(args)  # refused for a method without an error bar, before any work
+    bar_kw = error_bar_options(args)  # so is --error-bar-scale
     if args.rate is not None and not (math.isfinite(args.rate) and args.rate > 0):
         raise NeedleShapeError(f"--rate {args.rate}: must be > 0 Hz")
     if args.reference_samples < 1:
@@ -195,7 +197,8 @@ def run_sense(args) -> int:
                            frame_id=args.frame_id, topics=topics, storage=args.storage,
                            entry_stiffness_nmm_per_rad=args.entry_stiffness,
                            entry_stiffness_sd_nmm_per_rad=args.entry_stiffness_sd,
-                           theta0_sd_deg=theta0_kw.get("theta0_sd_deg"))
+                           theta0_sd_deg=theta0_kw.get("theta0_sd_deg"),
+                           error_bar_scale=bar_kw.get("error_bar_scale"))
     bar = None if args.quiet else _Bar(sys.stderr)
     from ..ros.reprocess import depth_csv, depth_markdown, errors_csv, sense_bag
 

@@ -95,6 +95,7 @@ def register(subparsers) -> None:
     live.add_argument("--fit-kappa-c", action="store_true",
                       help="with --tissue: fit the reached layers' kappa_c too (default: fixed)")
     _args.add_entry_stiffness(live)
+    _args.add_error_bar_scale(live)
     live.add_argument("--rotations", default=None, metavar="DEPTH:DEG[,...]|FILE",
                       help="rotations of the needle about its axis at given depths (mm:deg; default: none)")
     live.add_argument("--depth-resolution", type=float, default=0.0, metavar="MM",
@@ -273,6 +274,7 @@ def _live(args) -> int:
     _finite_in(args.stale_after, 0, MAX_SILENCE_S, "--stale-after", "s")
     _args.check_entry_stiffness(args)
     theta0_kw = _args.theta0_options(args)  # refused for a method without an error bar, before any work
+    bar_kw = _args.error_bar_options(args)  # so is --error-bar-scale
     _finite_in(args.depth_resolution, 0, 10, "--depth-resolution", "mm", open_lo=False)
     _finite_in(args.status_every, 0, 3600, "--status-every", "s", open_lo=False)
     if args.duration is not None:
@@ -319,7 +321,7 @@ def _live(args) -> int:
                              theta0_deg=args.theta0, tissue=tissue, rotations=rotations, fit_kappa_c=args.fit_kappa_c,
                              depth_resolution_mm=args.depth_resolution, method=args.method,
                              max_jump_nm=MAX_JUMP_NM if args.max_jump is None else (args.max_jump or None),
-                             **_args.entry_options(args), **theta0_kw)
+                             **_args.entry_options(args), **theta0_kw, **bar_kw)
     recorder = server = zmq = None
     if serve is not None:
         from ..live.server import ShapeServer

@@ -46,6 +46,7 @@ def register(subparsers) -> None:
                      help="shape method (default: the one the session used, from the recording's settings, so "
                           "that replay reproduces it)")
     _args.add_theta0_sd(rep)
+    _args.add_error_bar_scale(rep)
     rep.set_defaults(handler=_replay)
 
 
@@ -175,7 +176,8 @@ def _replay(args) -> int:
             count += 1
             progress.update(shape.index)
 
-        result = replay(reader, on_shape=on_shape, method=args.method, theta0_sd_deg=args.theta0_sd)
+        result = replay(reader, on_shape=on_shape, method=args.method, theta0_sd_deg=args.theta0_sd,
+                        error_bar_scale=args.error_bar_scale)
         if writer is not None:
             writer.flush()
     diff = result.max_tip_difference_mm

@@ -17,7 +17,8 @@ from ..errors import DepthError, NeedleShapeError
 from ..needle import Needle, example_needle_path
 from ..shape_files import shape_csv, shape_format, write_shapes
 from . import EXIT_NOT_CONVERGED
-from ._args import add_entry_stiffness, add_theta0, check_entry_stiffness, entry_options, real, theta0_options
+from ._args import (add_entry_stiffness, add_error_bar_scale, add_theta0, check_entry_stiffness, entry_options,
+                    error_bar_options, real, theta0_options)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="lie-group: curvature noise for the noise-only figure noise_uncertainty in --params-json "
                         "(1/mm; default: from the residuals)")
     add_entry_stiffness(p)
+    add_error_bar_scale(p)
     from .tissue import add_model_options
 
     add_model_options(p)  # --tissue, --rotations, --fit-kappa-c
@@ -96,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
         raise NeedleShapeError("--truth is drawn in the --plot figure; give --plot FIGURE.png too")
     check_entry_stiffness(args)
     theta0_kw = theta0_options(args)  # refused for a method without an error bar, before any work
+    bar_kw = error_bar_options(args)  # so is --error-bar-scale
     if args.plot is not None:
         _plot_ready(args.plot)
     needle = Needle.from_file(args.needle)
@@ -133,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
 
             # the average of n samples has 1/sqrt(n) of one sample's interrogator noise
             kw["noise_pm"] = NOISE_PM if args.each else NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1))
-            kw.update(entry_options(args), **theta0_kw)
+            kw.update(entry_options(args), **theta0_kw, **bar_kw)
         if args.method == "lie-group" and previous is not None:
             n_params = kw["intrinsic"].n_params if kw.get("intrinsic") is not None else 1
             if previous.eta.size == 3 + n_params:

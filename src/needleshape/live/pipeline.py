@@ -184,6 +184,10 @@ class ShapePipeline:
     theta0_sd_deg : float, optional
         How well theta0 is known, its sd in degrees (bayesian method only; None: known exactly): the error bar
         counts the turn it allows (:func:`needleshape.bayesian.bayesian_shape`).
+    error_bar_scale : float, optional
+        Multiplies the model-form part of the error bar, in (0, 100] (bayesian method only; None: 1, as tuned on the
+        accuracy harness; ``needleshape calibrate error-bar`` fits it): the shape is unchanged
+        (:func:`needleshape.bayesian.bayesian_shape`).
     """
 
     def __init__(self, needle, *, reference_nm=None, reference_samples: int = 200, window_nm: float | None = None,
@@ -192,7 +196,8 @@ class ShapePipeline:
                  method: str = methods.DEFAULT_METHOD, max_jump_nm: float | None = MAX_JUMP_NM,
                  confirm_samples: int = 3, max_peaks_per_channel: int | None = None,
                  entry_stiffness_nmm_per_rad: float | None = None,
-                 entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float | None = None) -> None:
+                 entry_stiffness_sd_nmm_per_rad: float | None = None, theta0_sd_deg: float | None = None,
+                 error_bar_scale: float | None = None) -> None:
         if isinstance(reference_samples, bool) or not 1 <= reference_samples <= MAX_REFERENCE_SAMPLES \
                 or int(reference_samples) != reference_samples:
             raise NeedleShapeError(f"reference_samples must be an integer in 1..{MAX_REFERENCE_SAMPLES}, "
@@ -238,6 +243,13 @@ class ShapePipeline:
             if method != "bayesian":
                 raise NeedleShapeError(f"theta0's sd widens the bayesian method's error bar; {method} has none")
         self.theta0_sd_deg = theta0_sd_deg
+        if error_bar_scale is not None:
+            from ..bayesian import check_error_bar_scale
+
+            error_bar_scale = check_error_bar_scale(error_bar_scale)
+            if method != "bayesian":
+                raise NeedleShapeError(f"error_bar_scale scales the bayesian method's error bar; {method} has none")
+        self.error_bar_scale = error_bar_scale
         self.entry_stiffness_nmm_per_rad = None if k is None else float(k)
         self.entry_stiffness_sd_nmm_per_rad = None if sd is None else float(sd)
         if method not in methods.TAKES_TISSUE and (tissue is not None or (rotations is not None and len(rotations))):
@@ -289,6 +301,8 @@ class ShapePipeline:
                                entry_stiffness_sd_nmm_per_rad=self.entry_stiffness_sd_nmm_per_rad)
             if self.theta0_sd_deg is not None:
                 options.update(theta0_sd_deg=self.theta0_sd_deg)
+            if self.error_bar_scale is not None:
+                options.update(error_bar_scale=self.error_bar_scale)
         self.estimator = methods.estimator(self.method, self.needle, **options)
         if previous is not None and hasattr(self.estimator, "previous"):
             self.estimator.previous = previous
@@ -391,6 +405,7 @@ class ShapePipeline:
                 "entry_stiffness_nmm_per_rad": self.entry_stiffness_nmm_per_rad,
                 "entry_stiffness_sd_nmm_per_rad": self.entry_stiffness_sd_nmm_per_rad,
                 "theta0_sd_deg": self.theta0_sd_deg,
+                "error_bar_scale": self.error_bar_scale,
                 "initial_reference_nm": None if self.reference_nm is None else self.reference_nm.tolist()}
 
     @classmethod
@@ -415,7 +430,9 @@ class ShapePipeline:
                    entry_stiffness_nmm_per_rad=config.get("entry_stiffness_nmm_per_rad"),
                    entry_stiffness_sd_nmm_per_rad=config.get("entry_stiffness_sd_nmm_per_rad"),
                    # recordings made before it replay with theta0 known exactly, as they were made
-                   theta0_sd_deg=config.get("theta0_sd_deg"))
+                   theta0_sd_deg=config.get("theta0_sd_deg"),
+                   # and with the error bar as tuned
+                   error_bar_scale=config.get("error_bar_scale"))
 
     def warm_up(self, depth_mm: float) -> None:
         """Run one throw-away fit so that compiled code is ready before the stream starts."""

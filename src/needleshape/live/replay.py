@@ -106,7 +106,7 @@ class _TipComparison:
 
 def replay(recording: str | os.PathLike | RecordingReader, *,
            on_shape: Callable[[LiveShape], None] | None = None, method: str | None = None,
-           theta0_sd_deg: float | None = None) -> ReplayResult:
+           theta0_sd_deg: float | None = None, error_bar_scale: float | None = None) -> ReplayResult:
     """Recompute every shape of a recording with the same pipeline and settings.
 
     Parameters
@@ -124,6 +124,9 @@ def replay(recording: str | os.PathLike | RecordingReader, *,
     theta0_sd_deg : float, optional
         How well theta0 was known (deg; bayesian method): the recomputed error bars count it (the shapes do not
         change). Default: the session's setting.
+    error_bar_scale : float, optional
+        Multiplies the model-form part of the recomputed error bars (bayesian method; the shapes do not change), as
+        ``needleshape calibrate error-bar`` fits it. Default: the session's setting.
 
     Returns
     -------
@@ -135,20 +138,21 @@ def replay(recording: str | os.PathLike | RecordingReader, *,
         If the file is missing, not a needleshape live recording, or malformed (naming what).
     """
     if isinstance(recording, RecordingReader):
-        return _replay(recording, on_shape, method, theta0_sd_deg)
+        return _replay(recording, on_shape, method, theta0_sd_deg, error_bar_scale)
     with RecordingReader(recording) as reader:
-        return _replay(reader, on_shape, method, theta0_sd_deg)
+        return _replay(reader, on_shape, method, theta0_sd_deg, error_bar_scale)
 
 
-def _replay(reader: RecordingReader, on_shape, method: str | None, theta0_sd_deg: float | None) -> ReplayResult:
+def _replay(reader: RecordingReader, on_shape, method: str | None, theta0_sd_deg: float | None,
+            error_bar_scale: float | None = None) -> ReplayResult:
     needle, config = reader.needle, reader.config
     if method is not None:
         if method not in methods.METHODS:
             raise EstimationError(f"unknown method {method!r} (one of {', '.join(methods.METHODS)})")
         config = {**config, "method": method}
-        if method != "bayesian":  # the guide's stiffness and theta0's sd are the bayesian method's; another takes none
+        if method != "bayesian":  # the guide's stiffness, theta0's sd and the bar's scale are the bayesian method's
             config["entry_stiffness_nmm_per_rad"] = config["entry_stiffness_sd_nmm_per_rad"] = None
-            config["theta0_sd_deg"] = None
+            config["theta0_sd_deg"] = config["error_bar_scale"] = None
     if theta0_sd_deg is not None:  # the caller's, not the file's: refused as such, before the file's settings
         from ..bayesian import check_theta0_sd
 
@@ -157,6 +161,14 @@ def _replay(reader: RecordingReader, on_shape, method: str | None, theta0_sd_deg
             raise EstimationError(f"--theta0-sd widens the bayesian method's error bar (tip_radius95_mm); the "
                                   f"{config.get('method', 'lie-group')} method of this replay has none")
         config = {**config, "theta0_sd_deg": sd}
+    if error_bar_scale is not None:  # the caller's too, refused as such
+        from ..bayesian import check_error_bar_scale
+
+        scale = check_error_bar_scale(error_bar_scale)
+        if config.get("method", "lie-group") != "bayesian":
+            raise EstimationError(f"--error-bar-scale scales the bayesian method's error bar (tip_radius95_mm); the "
+                                  f"{config.get('method', 'lie-group')} method of this replay has none")
+        config = {**config, "error_bar_scale": scale}
     try:
         pipeline = ShapePipeline.from_config(needle, config)
     except NeedleShapeError as exc:

@@ -80,6 +80,9 @@ class SenseOptions:
     theta0_sd_deg : float, optional
         How well theta0 is known, its sd in degrees (bayesian method; None: known exactly), as
         ``sense --theta0-sd``.
+    error_bar_scale : float, optional
+        Multiplies the model-form part of the error bar (bayesian method; None: 1, as tuned), as
+        ``sense --error-bar-scale``.
     """
 
     method: str
@@ -103,6 +106,7 @@ class SenseOptions:
     entry_stiffness_nmm_per_rad: float | None = None
     entry_stiffness_sd_nmm_per_rad: float | None = None
     theta0_sd_deg: float | None = None
+    error_bar_scale: float | None = None
 
 
 @dataclass(frozen=True)
@@ -184,6 +188,8 @@ class _Shaper:
             opts["entry_stiffness_sd_nmm_per_rad"] = options.entry_stiffness_sd_nmm_per_rad
         if options.theta0_sd_deg is not None:  # a method without an error bar refuses it (methods.estimator)
             opts["theta0_sd_deg"] = options.theta0_sd_deg
+        if options.error_bar_scale is not None:  # likewise refused by a method without an error bar
+            opts["error_bar_scale"] = options.error_bar_scale
         try:
             self.stream = methods.estimator(options.method, needle, **opts)
         except NeedleShapeError as exc:
