@@ -248,22 +248,29 @@ def _validate(args) -> int:
     return 0
 
 
-def _entry(args) -> int:
-    import json
-    import math
-
-    from .. import entry, fbg
-    from ..bayesian import NOISE_PM, bayesian_shape
-    from ..errors import NeedleShapeError
-    from ..evaluate import read_truth
+def _imaged_insertions(args):
+    """The needle and the trials of a manifest of imaged insertions, every output checked against every input."""
+    from .. import entry
 
     trials = entry.read_trials_manifest(args.manifest)
     inputs = [args.manifest, args.needle]
     for t in trials:
         inputs += [t.fbg, t.truth] + ([t.reference] if t.reference is not None else [])
     check_outputs(inputs, [args.json])
-    needle = Needle.from_file(args.needle)
-    shapes, truths, rows = [], [], []
+    return Needle.from_file(args.needle), trials
+
+
+def _estimate_trials(args, needle: Needle, trials, estimate) -> list[tuple]:
+    """(trial, theta0, estimate(curvatures, depth_mm, theta0_deg, noise_pm), truth) per trial, from the average of
+    its recording; an error names the manifest line."""
+    import math
+
+    from .. import fbg
+    from ..bayesian import NOISE_PM
+    from ..errors import NeedleShapeError
+    from ..evaluate import read_truth
+
+    rows = []
     for t in trials:
         where = f"{args.manifest.name} line {t.line}"
         try:
@@ -278,17 +285,32 @@ def _entry(args) -> int:
             decode = fbg.CurvatureDecoder(needle, reference, reference_source=str(t.reference or args.needle))
             theta0 = args.theta0 if t.theta0_deg is None else t.theta0_deg
             # the average of n samples has 1/sqrt(n) of one sample's interrogator noise, as `sense`
-            shape = bayesian_shape(needle, decode(rec.mean()), t.depth_mm, theta0_deg=theta0,
-                                   noise_pm=NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1)))
-            truths.append(read_truth(t.truth))
+            noise = NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1))
+            value = estimate(decode(rec.mean()), t.depth_mm, theta0, noise)
+            truth = read_truth(t.truth)
         except NeedleShapeError as exc:
             raise type(exc)(f"{where}: {exc}") from None
-        shapes.append(shape)
-        rows.append((t, theta0))
+        rows.append((t, theta0, value, truth))
+    return rows
+
+
+def _entry(args) -> int:
+    import json
+    import math
+
+    from .. import entry
+    from ..bayesian import bayesian_shape
+
+    def shape(curvatures, depth_mm, theta0, noise_pm):
+        return bayesian_shape(needle, curvatures, depth_mm, theta0_deg=theta0, noise_pm=noise_pm)
+
+    needle, trials = _imaged_insertions(args)
+    rows = _estimate_trials(args, needle, trials, shape)
+    shapes, truths = [r[2] for r in rows], [r[3] for r in rows]
     fit = entry.fit_entry_stiffness(shapes, truths, needle.stiffness, fit_theta0=args.fit_theta0, match=args.match)
     lines = [f"# The guide's rotational stiffness ({len(trials)} imaged insertions of {args.manifest.name})", "",
              fit.summary(), "", "| line | depth [mm] | theta0 [deg] | base tilt [deg] |", "| ---: | ---: | ---: | ---: |"]
-    lines += [f"| {t.line} | {t.depth_mm:g} | {th:g} | {tilt:.3f} |" for (t, th), tilt in zip(rows, fit.tilt_deg)]
+    lines += [f"| {t.line} | {t.depth_mm:g} | {th:g} | {tilt:.3f} |" for (t, th, *_), tilt in zip(rows, fit.tilt_deg)]
     lines.append("")
     if not fit.significant:
         lines.append(f"The data show no significant give (compliance {fit.compliance_rad_per_nmm / fit.compliance_sd_rad_per_nmm:+.1f} "
@@ -316,45 +338,22 @@ def _entry(args) -> int:
 
 def _error_bar(args) -> int:
     import json
-    import math
 
-    from .. import entry, errorbar, fbg
-    from ..bayesian import NOISE_PM, tip_covariance
-    from ..errors import NeedleShapeError
-    from ..evaluate import read_truth
+    from .. import errorbar
+    from ..bayesian import tip_covariance
     from ._args import check_entry_stiffness, entry_options
 
     check_entry_stiffness(args)
-    trials = entry.read_trials_manifest(args.manifest)
-    inputs = [args.manifest, args.needle]
-    for t in trials:
-        inputs += [t.fbg, t.truth] + ([t.reference] if t.reference is not None else [])
-    check_outputs(inputs, [args.json])
-    needle = Needle.from_file(args.needle)
+    needle, trials = _imaged_insertions(args)
     options = dict(entry_options(args))
     if args.theta0_sd is not None:
         options["theta0_sd_deg"] = args.theta0_sd
-    covs, truths, rows = [], [], []
-    for t in trials:
-        where = f"{args.manifest.name} line {t.line}"
-        try:
-            rec = fbg.read_recording(t.fbg, needle.n_channels, needle.n_aa)
-            if t.reference is not None:
-                reference = fbg.read_recording(t.reference, needle.n_channels, needle.n_aa).mean()
-            elif needle.reference_wavelengths_nm is None:
-                raise NeedleShapeError(f"{args.needle}: the needle file has no reference wavelengths; give a reference "
-                                       "column")
-            else:
-                reference = None
-            decode = fbg.CurvatureDecoder(needle, reference, reference_source=str(t.reference or args.needle))
-            theta0 = args.theta0 if t.theta0_deg is None else t.theta0_deg
-            # the average of n samples has 1/sqrt(n) of one sample's interrogator noise, as `sense`
-            covs.append(tip_covariance(needle, decode(rec.mean()), t.depth_mm, theta0_deg=theta0,
-                                       noise_pm=NOISE_PM / math.sqrt(max(len(rec.wavelengths_nm), 1)), **options))
-            truths.append(read_truth(t.truth))
-        except NeedleShapeError as exc:
-            raise type(exc)(f"{where}: {exc}") from None
-        rows.append((t, theta0))
+
+    def bar(curvatures, depth_mm, theta0, noise_pm):
+        return tip_covariance(needle, curvatures, depth_mm, theta0_deg=theta0, noise_pm=noise_pm, **options)
+
+    rows = _estimate_trials(args, needle, trials, bar)
+    covs, truths = [r[2] for r in rows], [r[3] for r in rows]
     errors, observed = errorbar.tip_errors([c.tip_mm for c in covs], truths)
     fit = errorbar.fit_error_bar_scale(errors, covs, observed=observed, truth_sd_mm=args.truth_sd)
     lines = [f"# The error bar's model-form scale ({len(trials)} imaged insertions of {args.manifest.name})", "",
@@ -362,7 +361,7 @@ def _error_bar(args) -> int:
              "| line | depth [mm] | theta0 [deg] | tip error [mm] | radius at 1 [mm] | radius at the scale [mm] |",
              "| ---: | ---: | ---: | ---: | ---: | ---: |"]
     lines += [f"| {t.line} | {t.depth_mm:g} | {th:g} | {e:.3f} | {r1:.3f} | {r2:.3f} |"
-              for (t, th), e, r1, r2 in zip(rows, fit.error_mm, fit.radius_before_mm, fit.radius_after_mm)]
+              for (t, th, *_), e, r1, r2 in zip(rows, fit.error_mm, fit.radius_before_mm, fit.radius_after_mm)]
     lines += ["", f"Use: --error-bar-scale {fit.scale:.3g}"]
     text = "\n".join(lines) + "\n"
     if args.json is not None:
