@@ -649,3 +649,27 @@ def test_each_truths_guide_may_be_calibrated_from_its_own_images(tmp_path):
     text = out.read_text()
     assert "--entry-from-images 6" in text and "calibrated from 6 imaged insertions" in text
     assert "A: no significant give" in text and "F: " in text
+
+
+def test_each_kinds_error_bar_may_be_calibrated_from_its_own_images(tmp_path):
+    # `calibrate error-bar` per family and truth model on another seed's cases (--bar-from-images), or once per truth
+    # model on one family and used for all (--bar-family): the shapes stay, the bars take the scale found
+    out, plain = tmp_path / "t.md", tmp_path / "p.md"
+    base = ["--n", "2", "--families", "paper-90", "large-deflection", "--truth", "G", "--quiet", "--methods", "bayesian",
+            "interpolation", "--cache", str(tmp_path / "c")]
+    assert acc.main(["-o", str(plain), *base]) == 0
+    assert acc.main(["-o", str(out), *base, "--bar-from-images", "3"]) == 0
+    text = out.read_text()
+    assert "--bar-from-images 3" in text and "scaled from 3 imaged insertions of its own" in text
+
+    def rows(path):
+        lines = [r for r in path.read_text().splitlines() if r.startswith("| large-deflection | G ")]
+        return [c.strip() for c in lines[0].strip("|").split("|")]
+
+    assert rows(out)[3] == rows(plain)[3]  # the default's mean tip error: the shapes did not change
+    assert float(rows(out)[-1]) > float(rows(plain)[-1])  # G's large deflections want a wider bar
+    once = tmp_path / "o.md"
+    assert acc.main(["-o", str(once), *base, "--bar-from-images", "3", "--bar-family", "paper-90"]) == 0
+    assert "--bar-family paper-90" in once.read_text() and "imaged paper-90 insertions" in once.read_text()
+    for bad in (["--bar-from-images", "2"], ["--bar-family", "paper-90"]):
+        assert acc.main(["--n", "1", "--quiet", *bad, "--cache", str(tmp_path / "c")]) == 2

@@ -1233,7 +1233,7 @@ def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: flo
             calibration: str = "jig", entry_stiffness: float | None = None, entry_sd: float | None = None,
             entry_fits: Mapping[str, object] | None = None, entry_images: int | None = None,
             theta0_error: float | None = None, lose_peak: bool = False, bar_fits: Mapping | None = None,
-            bar_images: int | None = None) -> str:
+            bar_images: int | None = None, bar_family: str | None = None) -> str:
     truths = [t for t in TRUTH_MODELS if t in set(ev.truth_models)]
     only = "" if truths == list(TRUTH_MODELS) else " --truth " + " ".join(truths)
     families = list(dict.fromkeys(ev.families))
@@ -1255,13 +1255,14 @@ def _report(ev: Evaluation, default: str | None, n: int, seed: int, seconds: flo
                 "methods that take it are told what it found: "
                 + "; ".join(f"{t}: {_entry_found(f)}" for t, f in entry_fits.items()) + ".")
     if bar_fits:
-        only += f" --bar-from-images {bar_images}"
+        only += f" --bar-from-images {bar_images}" + (f" --bar-family {bar_family}" if bar_family else "")
         sc = np.array([f.scale for f in bar_fits.values()])
-        told += (f" Each kind of insertion's error bar (family and truth model) was scaled as `calibrate error-bar` "
-                 f"scales it, from {bar_images} imaged insertions of its own "
-                 f"(seed {seed + BAR_CALIBRATION_SEED_OFFSET}; "
-                 f"the tip's y and z as a camera sees them): scales {sc.min():.2g}-{sc.max():.2g}, median "
-                 f"{np.median(sc):.2g}.")
+        what = (f"Each truth model's error bar, in every family, was scaled by what {bar_images} imaged {bar_family} "
+                "insertions of its own found" if bar_family else
+                "Each kind of insertion's error bar (family and truth model) was scaled from "
+                f"{bar_images} imaged insertions of its own")
+        told += (f" {what}, as `calibrate error-bar` scales it (seed {seed + BAR_CALIBRATION_SEED_OFFSET}; the tip's "
+                 f"y and z as a camera sees them): scales {sc.min():.2g}-{sc.max():.2g}, median {np.median(sc):.2g}.")
     theta0_text = "true theta0"
     if theta0_error is not None:
         only += f" --theta0-error {theta0_error:g}"
@@ -1341,6 +1342,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--bar-from-images", type=int, metavar="N",
                    help="scale the default's error bar per family and truth model from N imaged insertions of its own "
                         "(calibrated_error_bar, as `calibrate error-bar`; default: the bar as tuned)")
+    p.add_argument("--bar-family", choices=list(FAMILIES), metavar="FAMILY",
+                   help="with --bar-from-images: image that family only, and scale each truth model's bar in every "
+                        "family by what it found (a set-up calibrated once; default: each family its own)")
     p.add_argument("--theta0-error", type=float, metavar="DEG",
                    help="give every method theta0 off by a N(0, DEG) draw per case, as calibration insertions would, "
                         "and tell the methods that take it that sd (default: the true theta0)")
@@ -1363,6 +1367,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise NeedleShapeError("--entry-from-images needs N >= 3 insertions, and no --entry-stiffness")
         if a.bar_from_images is not None and a.bar_from_images < 3:
             raise NeedleShapeError(f"--bar-from-images needs N >= 3 insertions, got {a.bar_from_images}")
+        if a.bar_family is not None and a.bar_from_images is None:
+            raise NeedleShapeError("--bar-family names the imaged family of --bar-from-images; give both")
         if a.theta0_error is not None:
             check_theta0_error(a.theta0_error)  # before any work
         if a.output is not None:
@@ -1385,7 +1391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         bar_fits = {}
         if a.bar_from_images is not None:
             bar_seed = a.seed + BAR_CALIBRATION_SEED_OFFSET
-            for f in a.families:
+            for f in [a.bar_family] if a.bar_family else a.families:
                 for t in a.truth:
                     imaged = draw_cases(f, t, a.bar_from_images, bar_seed, cache_dir=cache,
                                         calibration_error=a.calibration)
@@ -1395,7 +1401,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         imaged = peak_lost(imaged, bar_seed)
                     told = {**options, **by_truth.get(t, {})}
                     bar_fits[(t, f)] = calibrated_error_bar(imaged, seed=bar_seed, options=told)
-                    by_truth[(t, f)] = {"error_bar_scale": bar_fits[(t, f)].scale}
+                    for g in a.families if a.bar_family else [f]:  # one set-up's scale serves every family
+                        by_truth[(t, g)] = {"error_bar_scale": bar_fits[(t, f)].scale}
         methods, default = available_methods(options, by_truth)
         if a.methods:
             unknown = [m for m in a.methods if m not in methods]
@@ -1421,7 +1428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ev = evaluate(methods, cases, progress=log)
         report = _report(ev, default, a.n, a.seed, time.perf_counter() - t0, t_draw, a.calibration, a.entry_stiffness,
                          a.entry_stiffness_sd, fits, a.entry_from_images, a.theta0_error, a.lose_peak, bar_fits,
-                         a.bar_from_images)
+                         a.bar_from_images, a.bar_family)
         if a.output is None:
             sys.stdout.write(report)
         else:
