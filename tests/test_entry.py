@@ -215,9 +215,10 @@ def test_a_bad_manifest_is_one_clear_line(tmp_path, capsys, body, message):
     manifest.write_text(body)
     with pytest.raises(InputFileError, match=message):
         entry.read_trials_manifest(manifest)
-    assert main(["calibrate", "entry", str(manifest), "--needle", str(tmp_path / "f.txt")]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Traceback" not in err
+    for command in ("entry", "error-bar"):  # both read this manifest
+        assert main(["calibrate", command, str(manifest), "--needle", str(tmp_path / "f.txt")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err
 
 
 def test_a_bad_trial_names_its_manifest_line(tmp_path, capsys):

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from needleshape import accuracy as acc
 from needleshape import bayesian as bz
@@ -126,7 +127,7 @@ def test_the_truths_own_error_is_not_taken_for_the_models():
 
 
 def test_errors_far_beyond_any_model_are_flagged():
-    fit = eb.fit_error_bar_scale(np.full((4, 3), 1e5), [_parts(1e-4, 1e-4)] * 4)
+    fit = eb.fit_error_bar_scale(np.full((4, 3), 1e3), [_parts(1e-4, 1e-4)] * 4)
     assert fit.at_bound and fit.scale == pytest.approx(bz.ERROR_BAR_SCALE_MAX, rel=1e-3)
     assert "bound" in fit.summary()
 
@@ -150,6 +151,8 @@ def test_tip_errors_take_the_truths_last_point():
     (lambda: (np.zeros((3, 3)), [_parts(1, 1)] * 3, np.zeros((3, 3), dtype=bool)), "at least one component"),
     (lambda: (np.zeros((3, 3)), [_parts(1, 1)] * 3, np.ones((3, 2), dtype=bool)), "observed"),
     (lambda: (np.zeros((3, 3)), [_parts(np.inf, 1)] * 3, None), "not finite"),
+    (lambda: (np.full((3, 3), 1e300), [_parts(1, 1)] * 3, None), "not a needle's tip error"),
+    (lambda: (np.zeros((3, 3)), [_parts(1, 1e200)] * 3, None), "exceeds"),
 ])
 def test_bad_fits_are_one_clear_error(make, message):
     e, covs, obs = make()
@@ -204,3 +207,28 @@ def test_calibrate_error_bar_cli(tmp_path, capsys):
     assert main(["calibrate", "error-bar", str(two), "--needle", str(needle)]) == 2
     err = capsys.readouterr().err
     assert "at least 3" in err and err.count("\n") == 1
+    for bad in ("-1", "nan", "abc", "1e9"):  # usage errors: argparse's exit 2
+        with pytest.raises(SystemExit) as exc:
+            main(["calibrate", "error-bar", str(manifest), "--needle", str(needle), "--truth-sd", bad])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert "--truth-sd" in err and "Traceback" not in err
+
+
+_number = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64), st.integers(-10**6, 10**6))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 6), st.lists(_number, min_size=0, max_size=30), st.lists(_number, min_size=2, max_size=12),
+       st.one_of(st.none(), st.lists(st.booleans(), min_size=0, max_size=30)), _number)
+def test_the_fit_takes_any_numbers_or_says_what_is_wrong(n, errs, parts, mask, truth_sd):
+    # whatever the numbers: a fit within its bounds, or one EstimationError
+    e = np.resize(np.array(errs, dtype=float), (n, 3)) if errs else np.zeros((n, 3))
+    covs = [_parts(parts[(2 * i) % len(parts)], parts[(2 * i + 1) % len(parts)]) for i in range(n)]
+    obs = None if mask is None else np.resize(np.array(mask or [True], dtype=bool), (n, 3))
+    try:
+        fit = eb.fit_error_bar_scale(e, covs, observed=obs, truth_sd_mm=truth_sd)
+    except EstimationError:
+        return
+    assert eb.SCALE_MIN * (1 - 1e-9) <= fit.scale <= bz.ERROR_BAR_SCALE_MAX * (1 + 1e-9)
+    assert 0.0 <= fit.coverage_loo <= 1.0 and math.isfinite(fit.scale_sd)

@@ -50,6 +50,8 @@ __all__ = ["ErrorBarFit", "fit_error_bar_scale", "tip_errors", "MIN_TRIALS", "SC
 MIN_TRIALS = 3
 #: The smallest scale the fit returns: a model-form part 1 % of the harness's says the readings' part alone holds.
 SCALE_MIN = 0.01
+#: The largest tip error and error-bar size taken (mm): a needle is at most a few hundred mm long.
+MAX_ERROR_MM = 1e4
 #: Prior standard deviation of log c about 0 (the harness's scale): a factor 1.65 either way at one sd. Set on the
 #: harness's training seeds (10 imaged insertions of seed 1 per truth and kind, scored on seed 100): 0.5 held
 #: 82-98 % per truth, 1.0 85-96 % with more rows under 90 %; no prior (plain likelihood) let 25 of 90 kinds of
@@ -125,9 +127,14 @@ def _check(errors_mm, covariances, observed) -> tuple[np.ndarray, list[TipCovari
         raise EstimationError("every trial must observe at least one component of its tip")
     if not np.isfinite(e[mask]).all():
         raise EstimationError("errors_mm has non-finite values on observed components")
+    if np.abs(e[mask]).max(initial=0.0) > MAX_ERROR_MM:
+        raise EstimationError(f"errors_mm of {np.abs(e[mask]).max():.3g} mm: not a needle's tip error (at most "
+                              f"{MAX_ERROR_MM:g} mm)")
     for c in covariances:
         if not (np.isfinite(c.readings_mm2).all() and np.isfinite(c.model_form_mm2).all()):
             raise EstimationError("a trial's error bar is not finite")
+        if max(np.abs(c.readings_mm2).max(), np.abs(c.model_form_mm2).max()) > MAX_ERROR_MM**2:
+            raise EstimationError(f"a trial's error bar exceeds {MAX_ERROR_MM:g} mm: not a needle's")
     return e, list(covariances), mask
 
 
