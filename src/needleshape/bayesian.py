@@ -1049,10 +1049,15 @@ def _kernel(setup: _Setup, y: np.ndarray, cal: CalibrationError, entry: tuple[fl
 
 
 def _shape(setup: _Setup, needle, y: np.ndarray, cal: CalibrationError, note: str, rotations,
-           entry: tuple[float, float], theta0_sd_rad: float = 0.0, bar_scale: float = 1.0) -> ShapeResult:
+           entry: tuple[float, float], theta0_sd_rad: float = 0.0, bar_scale: float = 1.0,
+           kernel_out: tuple | None = None) -> ShapeResult:
+    """The ShapeResult of one sample; ``kernel_out``: :func:`_kernel`'s output at this ``bar_scale``, if already
+    computed."""
     g = setup.grid
     k_entry = entry[0]
-    mean, w, frames, pos, cov = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE * bar_scale)
+    if kernel_out is None:
+        kernel_out = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE * bar_scale)
+    mean, w, frames, pos, cov = kernel_out
     if theta0_sd_rad > 0.0:
         cov = cov + _theta0_covariance(pos, setup, rotations, theta0_sd_rad)
     radius = float(radius_kernel(cov, *_radius_args()))  # of a rigid turn's covariance R cov R^T too
@@ -1297,9 +1302,10 @@ def tip_covariance(needle, curvatures, depth_mm: float, *, theta0_deg: float = 0
         rotations=rotations, noise_pm=noise_pm, grating_length_mm=grating_length_mm, prior=prior,
         calibration_error=calibration_error, entry_stiffness_nmm_per_rad=entry_stiffness_nmm_per_rad,
         entry_stiffness_sd_nmm_per_rad=entry_stiffness_sd_nmm_per_rad, theta0_sd_deg=theta0_sd_deg)
-    shape = _shape(setup, needle, y, cal, note, rotations, entry, theta0_sd)
+    full = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE)
+    shape = _shape(setup, needle, y, cal, note, rotations, entry, theta0_sd, kernel_out=full)
     *_, pos, c_read = _kernel(setup, y, cal, entry, 0.0)
-    c_model = _kernel(setup, y, cal, entry, ERROR_BAR_MODEL_SCALE)[4] - c_read  # the covariance is linear in scale^2
+    c_model = full[4] - c_read  # the covariance is linear in scale^2
     if theta0_sd > 0.0:
         c_read = c_read + _theta0_covariance(pos, setup, rotations, theta0_sd)
     from .tissue import insertion_frame_rotation

@@ -156,10 +156,6 @@ def _map(parts) -> float:
     return float(math.exp(min(max(res.x, lo), hi)))
 
 
-def _covered(e_obs: float, cov: TipCovariance, c: float) -> bool:
-    return bool(e_obs <= cov.radius95(c))
-
-
 def fit_error_bar_scale(errors_mm, covariances: Sequence[TipCovariance], *, observed=None,
                         truth_sd_mm: float = 0.0) -> ErrorBarFit:
     """The scale of the error bar's model-form part that imaged insertions support (module docstring).
@@ -204,7 +200,8 @@ def fit_error_bar_scale(errors_mm, covariances: Sequence[TipCovariance], *, obse
     err = np.array([math.sqrt(p[0]) for p in parts])
     before = np.array([cv.radius95(1.0) for cv in covs])
     after = np.array([cv.radius95(c) for cv in covs])
-    cov_loo = float(np.mean([_covered(err[i], covs[i], loo[i]) for i in range(n)]))
+    held_out = np.array([cv.radius95(ci) for cv, ci in zip(covs, loo)])  # each trial at the others' scale
+    cov_loo = float(np.mean(err <= held_out))
     at_bound = bool(c <= SCALE_MIN * (1 + 1e-3) or c >= ERROR_BAR_SCALE_MAX * (1 - 1e-3))
     return ErrorBarFit(c, sd, n, float(np.mean(err <= before)), float(np.mean(err <= after)), cov_loo, before, after,
                        err, at_bound)
